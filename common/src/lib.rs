@@ -1,0 +1,10 @@
+//! Shared pieces of LatentDrive: the 13 semantic classes with their stable ids, the typed
+//! configuration and a small deterministic random number generator.
+
+pub mod classes;
+pub mod config;
+pub mod image;
+pub mod rng;
+
+pub use classes::Class;
+pub use rng::Rng;

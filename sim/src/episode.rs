@@ -1,0 +1,335 @@
+//! One episode's pure core: a track, the car's physical state, the step counter. The step is a
+//! function of this explicit state, the configuration and the action, with a fixed `dt`: the
+//! same scenario and actions give the same trajectory, bit for bit.
+
+use crate::geometry::{LaneFractions, lane_fractions};
+use crate::physics::{CarParams, PhysicsWorld, Pose};
+use crate::reward::{paper_reward, terminates};
+use crate::track::{LANE_WIDTH, START_S, Track};
+use latentdrive_common::config::{SimConfig, TrackKind, Weather};
+use std::sync::Arc;
+
+/// What an episode is set in: the track layout, the weather and the seed that builds the track.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Scenario {
+    pub track: TrackKind,
+    pub weather: Weather,
+    pub seed: u64,
+}
+
+impl Scenario {
+    /// The configured track and weather with this seed.
+    pub fn from_config(cfg: &SimConfig, seed: u64) -> Self {
+        Scenario {
+            track: cfg.track,
+            weather: cfg.weather,
+            seed,
+        }
+    }
+}
+
+/// Everything a step reports besides the images.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepInfo {
+    /// Steps taken in this episode so far (0 right after a reset).
+    pub step: u32,
+    /// Normalized steering of the action taken (0 after a reset).
+    pub steer: f32,
+    pub reward: f32,
+    /// The episode ended by a crash or by leaving the road.
+    pub terminated: bool,
+    /// The episode ended by the step limit.
+    pub truncated: bool,
+    pub crashed: bool,
+    /// Fraction of the car in the opposing lane.
+    pub l: f32,
+    /// Fraction of the car off the road.
+    pub r: f32,
+    /// Distance driven along the route since the start, metres.
+    pub distance: f32,
+    /// Signed offset of the car's centre from its own lane's centre, metres, positive left.
+    pub lateral_offset: f32,
+    /// Speed along the heading, m/s.
+    pub speed: f32,
+    pub pose: Pose,
+}
+
+impl StepInfo {
+    pub fn done(&self) -> bool {
+        self.terminated || self.truncated
+    }
+}
+
+/// Centre of the car's own (right) lane.
+pub const OWN_LANE_D: f32 = -LANE_WIDTH / 2.0;
+
+/// Where the camera sits relative to the car and how it looks.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CameraPose {
+    /// Eye position, metres (x, y on the ground, z up).
+    pub eye: [f32; 3],
+    /// Heading, radians.
+    pub yaw: f32,
+    /// Downward tilt, radians (positive looks down).
+    pub pitch: f32,
+    /// Horizontal (= vertical) field of view, radians.
+    pub fov: f32,
+}
+
+/// Camera mount: metres ahead of the car's centre, height, tilt and field of view.
+pub const CAMERA_FORWARD: f32 = 1.2;
+pub const CAMERA_HEIGHT: f32 = 1.45;
+pub const CAMERA_PITCH_DEG: f32 = 8.0;
+pub const CAMERA_FOV_DEG: f32 = 90.0;
+
+/// One episode's state.
+pub struct Episode {
+    pub scenario: Scenario,
+    pub track: Arc<Track>,
+    car: CarParams,
+    world: PhysicsWorld,
+    steps: u32,
+    hint: usize,
+    last: StepInfo,
+}
+
+/// Metres an episode can drive, with a margin: how long tracks must be.
+pub fn max_drive(cfg: &SimConfig) -> f32 {
+    cfg.target_speed * cfg.dt * cfg.max_episode_steps as f32 * 1.1
+}
+
+impl Episode {
+    /// Builds the scenario's track and puts the car at the start of its own lane, at speed.
+    pub fn new(cfg: &SimConfig, scenario: Scenario) -> Episode {
+        let track = Arc::new(Track::generate(
+            scenario.track,
+            scenario.seed,
+            max_drive(cfg),
+        ));
+        Episode::on_track(cfg, scenario, track, START_S, OWN_LANE_D, 0.0)
+    }
+
+    /// The car at road coordinates `(s, d)`, turned `yaw_offset` from the road's heading.
+    pub fn on_track(
+        cfg: &SimConfig,
+        scenario: Scenario,
+        track: Arc<Track>,
+        s: f32,
+        d: f32,
+        yaw_offset: f32,
+    ) -> Episode {
+        let car = CarParams::new(cfg.target_speed, cfg.max_steer_deg);
+        let (_, heading, _) = track.frame_at(s);
+        let p = track.world(s, d);
+        let pose = Pose {
+            x: p.x,
+            y: p.y,
+            yaw: heading + yaw_offset,
+        };
+        let world = PhysicsWorld::new(&track, &car, pose, cfg.target_speed, cfg.dt);
+        let hint = track.project(p, None).index;
+        let mut episode = Episode {
+            scenario,
+            track,
+            car,
+            world,
+            steps: 0,
+            hint,
+            last: StepInfo {
+                step: 0,
+                steer: 0.0,
+                reward: 0.0,
+                terminated: false,
+                truncated: false,
+                crashed: false,
+                l: 0.0,
+                r: 0.0,
+                distance: 0.0,
+                lateral_offset: 0.0,
+                speed: 0.0,
+                pose,
+            },
+        };
+        episode.last = episode.measure(0.0, false, cfg);
+        episode.last.reward = 0.0;
+        episode
+    }
+
+    /// The last step's report (or the reset's).
+    pub fn info(&self) -> &StepInfo {
+        &self.last
+    }
+
+    pub fn done(&self) -> bool {
+        self.last.done()
+    }
+
+    /// Takes action `action` (an index into `cfg.actions`) for one step of `cfg.dt`.
+    ///
+    /// # Panics
+    /// If `action` is out of range; the environment wrappers check it first.
+    pub fn step(&mut self, cfg: &SimConfig, action: usize) -> StepInfo {
+        let steer = cfg.actions[action];
+        // Positive steering turns right, i.e. clockwise: a negative yaw rate.
+        let crashed = self.world.step(&self.car, -steer * self.car.max_steer);
+        self.steps += 1;
+        self.last = self.measure(steer, crashed, cfg);
+        self.last
+    }
+
+    fn measure(&mut self, steer: f32, crashed: bool, cfg: &SimConfig) -> StepInfo {
+        let pose = self.world.pose();
+        let pos = nalgebra::Point2::new(pose.x, pose.y);
+        let centre = self.track.project(pos, Some(self.hint));
+        self.hint = centre.index;
+        let LaneFractions { l, r } =
+            lane_fractions(&self.track, pos, pose.yaw, self.car.footprint, self.hint);
+        let terminated = terminates(r, crashed);
+        let end_of_road = centre.s >= self.track.length() - 1.0;
+        StepInfo {
+            step: self.steps,
+            steer,
+            reward: paper_reward(l, r, crashed),
+            terminated,
+            truncated: !terminated && (self.steps >= cfg.max_episode_steps || end_of_road),
+            crashed,
+            l,
+            r,
+            distance: centre.s - START_S,
+            lateral_offset: centre.d - OWN_LANE_D,
+            speed: self.world.speed(),
+            pose,
+        }
+    }
+
+    /// The front camera's pose now.
+    pub fn camera(&self) -> CameraPose {
+        let p = self.last.pose;
+        CameraPose {
+            eye: [
+                p.x + CAMERA_FORWARD * p.yaw.cos(),
+                p.y + CAMERA_FORWARD * p.yaw.sin(),
+                CAMERA_HEIGHT,
+            ],
+            yaw: p.yaw,
+            pitch: CAMERA_PITCH_DEG.to_radians(),
+            fov: CAMERA_FOV_DEG.to_radians(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reward::CRASH_REWARD;
+
+    fn cfg() -> SimConfig {
+        SimConfig::default()
+    }
+
+    fn scenario(track: TrackKind, seed: u64) -> Scenario {
+        Scenario {
+            track,
+            weather: Weather::Clear,
+            seed,
+        }
+    }
+
+    #[test]
+    fn starts_centred_in_own_lane_with_full_reward_ahead() {
+        let mut e = Episode::new(&cfg(), scenario(TrackKind::Straight, 1));
+        let i = e.info();
+        assert_eq!((i.l, i.r, i.step), (0.0, 0.0, 0));
+        assert!(i.lateral_offset.abs() < 1e-3);
+        let s = e.step(&cfg(), 1);
+        assert_eq!(s.reward, 1.0);
+        assert!((s.speed - 6.0).abs() < 0.05, "{}", s.speed);
+        assert!((s.distance - 0.6).abs() < 0.02, "{}", s.distance);
+    }
+
+    #[test]
+    fn straight_ahead_on_a_straight_lasts_500_steps() {
+        let c = cfg();
+        let mut e = Episode::new(&c, scenario(TrackKind::Straight, 2));
+        let mut n = 0;
+        loop {
+            let s = e.step(&c, 1);
+            n += 1;
+            assert!(!s.terminated, "step {n}: {s:?}");
+            assert_eq!(s.reward, 1.0);
+            if s.truncated {
+                break;
+            }
+        }
+        assert_eq!(n, 500);
+        assert!((e.info().distance - 300.0).abs() < 1.0);
+    }
+
+    #[test]
+    fn straight_into_the_left_turn_barrier_crashes() {
+        let c = cfg();
+        for seed in 0..5 {
+            let mut e = Episode::new(&c, scenario(TrackKind::LeftTurn, seed));
+            let mut last = *e.info();
+            for _ in 0..c.max_episode_steps {
+                let s = e.step(&c, 1);
+                if s.done() {
+                    last = s;
+                    break;
+                }
+                // Up to the impact the car is still on the road: the paper's missing warning.
+                assert!(s.r < 0.2, "{s:?}");
+                last = s;
+            }
+            assert!(last.crashed && last.terminated, "seed {seed}: {last:?}");
+            assert_eq!(last.reward, CRASH_REWARD);
+            assert!(last.step < 200);
+        }
+    }
+
+    #[test]
+    fn leaving_the_road_ends_the_episode() {
+        let c = cfg();
+        // Steer hard right on the straight: the car runs onto the sidewalk and beyond.
+        let mut e = Episode::new(&c, scenario(TrackKind::Straight, 3));
+        let mut end = None;
+        for _ in 0..200 {
+            let s = e.step(&c, 2);
+            if s.done() {
+                end = Some(s);
+                break;
+            }
+        }
+        let end = end.expect("episode must end");
+        assert!(end.terminated && (end.r >= 0.5 || end.crashed), "{end:?}");
+        assert!(end.reward <= -4.0 || end.crashed, "{end:?}");
+    }
+
+    #[test]
+    fn half_off_the_edge_terminates() {
+        let c = cfg();
+        let track = Arc::new(Track::generate(TrackKind::Straight, 1, max_drive(&c)));
+        let e = Episode::on_track(
+            &c,
+            scenario(TrackKind::Straight, 1),
+            track,
+            50.0,
+            -crate::track::ROAD_HALF_WIDTH,
+            0.0,
+        );
+        assert!((e.info().r - 0.5).abs() < 1e-3);
+        assert!(e.info().terminated);
+    }
+
+    #[test]
+    fn same_seed_same_trajectory() {
+        let c = cfg();
+        let run = || {
+            let mut e = Episode::new(&c, scenario(TrackKind::Curvy, 9));
+            (0..300)
+                .map(|i| e.step(&c, (i / 7) % 3).pose)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(run(), run());
+    }
+}

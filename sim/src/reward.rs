@@ -1,0 +1,75 @@
+//! The paper's reward and episode rules.
+//!
+//! `R = 1` when the car is wholly in its own lane and on the road; otherwise
+//! `R = 1 + α·l + β·r` with `α = (R_r − 1)·l`, `β = 4·(R_r − 1)·r`, `R_r = −5`, that is
+//! `1 − 6l² − 24r²`, which reaches `R_r = −5` at `l = 1` or `r = 0.5`. A crash gives `R_r`.
+//! Beyond those points the formula would fall below the crash penalty; the reward is clipped
+//! at `R_r` there, so that nothing is worse than a crash.
+
+/// The paper's `R_r`: the reward at the limit of the road, and of a crash.
+pub const CRASH_REWARD: f32 = -5.0;
+
+/// Fraction off-road at which the episode ends (the reward has reached `R_r` there).
+pub const OFF_ROAD_LIMIT: f32 = 0.5;
+
+/// The paper's reward for lane fraction `l`, off-road fraction `r` and a crash flag.
+pub fn paper_reward(l: f32, r: f32, crashed: bool) -> f32 {
+    if crashed {
+        return CRASH_REWARD;
+    }
+    if l == 0.0 && r == 0.0 {
+        return 1.0;
+    }
+    let alpha = (CRASH_REWARD - 1.0) * l;
+    let beta = 4.0 * (CRASH_REWARD - 1.0) * r;
+    (1.0 + alpha * l + beta * r).max(CRASH_REWARD)
+}
+
+/// Whether the episode ends (terminates) at this step: a crash, or half the car off the road.
+/// The paper says "r > 0.5"; at exactly 0.5 its reward already equals the crash penalty, so the
+/// episode ends there too (which makes "half off the road ends the episode" hold exactly).
+pub fn terminates(r: f32, crashed: bool) -> bool {
+    crashed || r >= OFF_ROAD_LIMIT
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reward_at_the_paper_points() {
+        assert_eq!(paper_reward(0.0, 0.0, false), 1.0);
+        assert_eq!(paper_reward(1.0, 0.0, false), -5.0);
+        assert_eq!(paper_reward(0.0, 0.5, false), -5.0);
+        assert_eq!(paper_reward(0.0, 0.0, true), -5.0);
+        assert!((paper_reward(0.5, 0.0, false) - (1.0 - 6.0 * 0.25)).abs() < 1e-6);
+        assert!((paper_reward(0.2, 0.1, false) - (1.0 - 6.0 * 0.04 - 24.0 * 0.01)).abs() < 1e-6);
+        assert_eq!(paper_reward(1.0, 0.4, false), -5.0, "clipped at the crash penalty");
+    }
+
+    #[test]
+    fn reward_is_continuous_and_monotone_in_l_and_r() {
+        let n = 10_000;
+        let mut prev_l = paper_reward(0.0, 0.0, false);
+        let mut prev_r = prev_l;
+        for i in 1..=n {
+            let x = i as f32 / n as f32;
+            let rl = paper_reward(x, 0.0, false);
+            let rr = paper_reward(0.0, x * 0.5, false);
+            // Steepest slope: d/dl = 12 at l = 1, d/dr = 48·0.5 = 24 per unit r.
+            assert!((rl - prev_l).abs() <= 12.0 / n as f32 + 1e-5, "jump in l at {x}");
+            assert!((rr - prev_r).abs() <= 12.0 / n as f32 + 1e-5, "jump in r at {x}");
+            assert!(rl <= prev_l && rr <= prev_r);
+            prev_l = rl;
+            prev_r = rr;
+        }
+    }
+
+    #[test]
+    fn episode_ends_on_crash_or_half_off() {
+        assert!(terminates(0.0, true));
+        assert!(terminates(0.5, false));
+        assert!(terminates(0.7, false));
+        assert!(!terminates(0.49, false));
+    }
+}

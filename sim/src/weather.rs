@@ -1,0 +1,86 @@
+//! Weather presets: the lighting, colour and fog parameters of the RGB shading. The label
+//! output of the shader never reads them, so weather cannot change a label pixel.
+
+use latentdrive_common::config::Weather;
+
+/// Shading parameters of one weather preset (linear RGB in [0, 1]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WeatherParams {
+    /// Direction towards the sun (x, y ground, z up); normalized by the shader.
+    pub sun_dir: [f32; 3],
+    pub sun_color: [f32; 3],
+    pub ambient: [f32; 3],
+    /// Sky colour at the horizon (the clear colour) and overhead.
+    pub sky_horizon: [f32; 3],
+    pub fog_color: [f32; 3],
+    /// Exponential fog density, 1/m.
+    pub fog_density: f32,
+    /// 0 dry … 1 soaked: darker, glossier road.
+    pub wetness: f32,
+    /// Colour saturation multiplier.
+    pub saturation: f32,
+    /// Overall exposure multiplier.
+    pub exposure: f32,
+}
+
+impl WeatherParams {
+    pub fn preset(w: Weather) -> Self {
+        match w {
+            Weather::Clear => WeatherParams {
+                sun_dir: [0.4, 0.3, 0.85],
+                sun_color: [1.0, 0.97, 0.9],
+                ambient: [0.42, 0.45, 0.52],
+                sky_horizon: [0.62, 0.76, 0.95],
+                fog_color: [0.7, 0.8, 0.95],
+                fog_density: 0.002,
+                wetness: 0.0,
+                saturation: 1.0,
+                exposure: 1.0,
+            },
+            Weather::Overcast => WeatherParams {
+                sun_dir: [0.1, 0.2, 0.97],
+                sun_color: [0.25, 0.25, 0.27],
+                ambient: [0.62, 0.63, 0.66],
+                sky_horizon: [0.72, 0.73, 0.75],
+                fog_color: [0.7, 0.71, 0.73],
+                fog_density: 0.006,
+                wetness: 0.1,
+                saturation: 0.65,
+                exposure: 0.95,
+            },
+            Weather::Wet => WeatherParams {
+                sun_dir: [-0.3, 0.4, 0.86],
+                sun_color: [0.35, 0.36, 0.4],
+                ambient: [0.4, 0.42, 0.47],
+                sky_horizon: [0.5, 0.53, 0.58],
+                fog_color: [0.48, 0.5, 0.55],
+                fog_density: 0.012,
+                wetness: 1.0,
+                saturation: 0.75,
+                exposure: 0.85,
+            },
+            Weather::Sunset => WeatherParams {
+                sun_dir: [-0.9, 0.25, 0.12],
+                sun_color: [1.2, 0.62, 0.3],
+                ambient: [0.3, 0.24, 0.3],
+                sky_horizon: [0.98, 0.58, 0.32],
+                fog_color: [0.85, 0.55, 0.4],
+                fog_density: 0.004,
+                wetness: 0.0,
+                saturation: 1.1,
+                exposure: 0.95,
+            },
+            Weather::Fog => WeatherParams {
+                sun_dir: [0.2, 0.3, 0.93],
+                sun_color: [0.3, 0.3, 0.3],
+                ambient: [0.62, 0.62, 0.63],
+                sky_horizon: [0.8, 0.8, 0.81],
+                fog_color: [0.8, 0.8, 0.81],
+                fog_density: 0.045,
+                wetness: 0.3,
+                saturation: 0.7,
+                exposure: 1.0,
+            },
+        }
+    }
+}
