@@ -70,7 +70,10 @@ fn sim_render(mut config: Config, args: RenderArgs) -> Result<()> {
 }
 
 fn sim_bench(mut config: Config, args: BenchArgs) -> Result<()> {
-    anyhow::ensure!(args.envs >= 1 && args.steps >= 1, "--envs and --steps must be at least 1");
+    anyhow::ensure!(
+        args.envs >= 1 && args.steps >= 1,
+        "--envs and --steps must be at least 1"
+    );
     apply_world(&mut config, &args.world);
     let gpu = Gpu::new()?;
     let bar = progress_bar(args.steps as u64, "bench");
@@ -120,7 +123,10 @@ fn demo(mut config: Config, args: DemoArgs) -> Result<()> {
         for t in 0..steps {
             if t % every == 0 {
                 let (frame, _) = vstack(
-                    &[(env.rgb(0), IMAGE_SIZE), (&colorize(env.labels(0)), IMAGE_SIZE)],
+                    &[
+                        (env.rgb(0), IMAGE_SIZE),
+                        (&colorize(env.labels(0)), IMAGE_SIZE),
+                    ],
                     IMAGE_SIZE,
                     2,
                 );
@@ -149,10 +155,16 @@ fn demo(mut config: Config, args: DemoArgs) -> Result<()> {
         write_rgb_png(&path, width, IMAGE_SIZE * 2 + 2, &img)?;
     }
     bar.finish_and_clear();
-    println!("{:<11} {:>6} {:>8} {:>8} {:>9}", "track", "steps", "return", "crashed", "distance");
+    println!(
+        "{:<11} {:>6} {:>8} {:>8} {:>9}",
+        "track", "steps", "return", "crashed", "distance"
+    );
     for row in rows {
         println!("{row}");
     }
-    println!("picture strips (RGB above labels) in {}", args.out.display());
+    println!(
+        "picture strips (RGB above labels) in {}",
+        args.out.display()
+    );
     Ok(())
 }

@@ -3,6 +3,9 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    // Before any thread exists: Mesa's Vulkan loader complains on every start when
+    // XDG_RUNTIME_DIR is unset (headless machines, containers).
+    latentdrive::logging::ensure_runtime_dir();
     let cli = latentdrive::cli::Cli::parse();
     latentdrive::logging::init(cli.verbose);
     match latentdrive::run(cli) {

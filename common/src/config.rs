@@ -101,7 +101,12 @@ macro_rules! name_parsing {
                     .find(|v| v.name() == s)
                     .ok_or_else(|| {
                         let names: Vec<_> = <$ty>::ALL.iter().map(|v| v.name()).collect();
-                        format!("unknown {} `{}` (expected one of: {})", $what, s, names.join(", "))
+                        format!(
+                            "unknown {} `{}` (expected one of: {})",
+                            $what,
+                            s,
+                            names.join(", ")
+                        )
                     })
             }
         }
@@ -160,7 +165,10 @@ impl SimConfig {
 
     pub fn validate(&self) -> Result<(), ConfigError> {
         if !(self.dt > 0.0 && self.dt <= 0.5) {
-            return Err(invalid("sim.dt", format!("{} is not in (0, 0.5] s", self.dt)));
+            return Err(invalid(
+                "sim.dt",
+                format!("{} is not in (0, 0.5] s", self.dt),
+            ));
         }
         if self.max_episode_steps == 0 {
             return Err(invalid("sim.max_episode_steps", "must be at least 1"));
@@ -263,8 +271,16 @@ mod tests {
     #[test]
     fn names_parse() {
         assert_eq!("left-turn".parse::<TrackKind>(), Ok(TrackKind::LeftTurn));
-        assert!("loop".parse::<TrackKind>().unwrap_err().contains("right-turn"));
+        assert!(
+            "loop"
+                .parse::<TrackKind>()
+                .unwrap_err()
+                .contains("right-turn")
+        );
         assert_eq!("fog".parse::<Weather>(), Ok(Weather::Fog));
-        assert_eq!(SimConfig::evenly_spaced_actions(3, 0.4), vec![-0.4, 0.0, 0.4]);
+        assert_eq!(
+            SimConfig::evenly_spaced_actions(3, 0.4),
+            vec![-0.4, 0.0, 0.4]
+        );
     }
 }

@@ -49,8 +49,8 @@ pub fn write_rgb_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result
 
 /// Images of the same height side by side, with a `gap` of white pixels between.
 pub fn hstack(images: &[(&[u8], u32)], height: u32, gap: u32) -> (Vec<u8>, u32) {
-    let width: u32 = images.iter().map(|(_, w)| *w).sum::<u32>()
-        + gap * images.len().saturating_sub(1) as u32;
+    let width: u32 =
+        images.iter().map(|(_, w)| *w).sum::<u32>() + gap * images.len().saturating_sub(1) as u32;
     let mut out = vec![255u8; (width * height * 3) as usize];
     let mut x0 = 0;
     for (img, w) in images {

@@ -21,12 +21,20 @@ fn main() {
     let cfg = SimConfig::default();
     let drive = max_drive(&cfg);
     for kind in TrackKind::ALL {
-        time(&format!("track generate {kind}"), 20, |i| Track::generate(kind, i as u64, drive));
+        time(&format!("track generate {kind}"), 20, |i| {
+            Track::generate(kind, i as u64, drive)
+        });
     }
     let track = Track::generate(TrackKind::Curvy, 1, drive);
     time("mesh build (curvy)", 50, |_| Mesh::build(&track));
-    let scenario = Scenario { track: TrackKind::Curvy, weather: Weather::Clear, seed: 1 };
-    time("episode reset (track + rapier world)", 20, |_| Episode::new(&cfg, scenario));
+    let scenario = Scenario {
+        track: TrackKind::Curvy,
+        weather: Weather::Clear,
+        seed: 1,
+    };
+    time("episode reset (track + rapier world)", 20, |_| {
+        Episode::new(&cfg, scenario)
+    });
     let mut e = Episode::new(&cfg, scenario);
     time("episode step (physics + l, r)", 400, |_| e.step(&cfg, 1));
     let gpu = match Gpu::new() {
@@ -37,22 +45,39 @@ fn main() {
         }
     };
     for n in [1usize, 4, 16] {
-        let scenarios: Vec<Scenario> =
-            (0..n as u64).map(|s| Scenario { track: TrackKind::RightTurn, weather: Weather::Clear, seed: s }).collect();
+        let scenarios: Vec<Scenario> = (0..n as u64)
+            .map(|s| Scenario {
+                track: TrackKind::RightTurn,
+                weather: Weather::Clear,
+                seed: s,
+            })
+            .collect();
         let mut env = VecEnv::new(cfg.clone(), &scenarios, Some(gpu.clone())).unwrap();
         let actions = vec![1usize; n];
         let mut k = 0u64;
-        time(&format!("vec step + render, {n} envs (per vector step)"), 1600 / n, |_| {
-            k += 1;
-            let resets: Vec<_> = (0..n)
-                .filter(|&i| env.infos()[i].done())
-                .map(|i| (i, Scenario { seed: 100 + k, ..scenarios[i] }))
-                .collect();
-            if !resets.is_empty() {
-                env.reset(&resets).unwrap();
-            }
-            env.step(&actions).unwrap();
-        });
+        time(
+            &format!("vec step + render, {n} envs (per vector step)"),
+            1600 / n,
+            |_| {
+                k += 1;
+                let resets: Vec<_> = (0..n)
+                    .filter(|&i| env.infos()[i].done())
+                    .map(|i| {
+                        (
+                            i,
+                            Scenario {
+                                seed: 100 + k,
+                                ..scenarios[i]
+                            },
+                        )
+                    })
+                    .collect();
+                if !resets.is_empty() {
+                    env.reset(&resets).unwrap();
+                }
+                env.step(&actions).unwrap();
+            },
+        );
         println!("  triangles per view: {}", env.last_triangles() / n as u64);
     }
 }

@@ -106,7 +106,9 @@ impl VecEnv {
             .map(|&i| {
                 let e = &self.episodes[i];
                 View {
-                    mesh: self.meshes[i].as_ref().expect("meshes exist while rendering"),
+                    mesh: self.meshes[i]
+                        .as_ref()
+                        .expect("meshes exist while rendering"),
                     camera: e.camera(),
                     weather: WeatherParams::preset(e.scenario.weather),
                     dashed_centre: e.track.dashed_centre,
@@ -116,8 +118,7 @@ impl VecEnv {
         renderer.render(&views)?;
         for (k, &i) in envs.iter().enumerate() {
             self.rgb[i * RGB_BYTES..(i + 1) * RGB_BYTES].copy_from_slice(renderer.rgb(k));
-            self.labels[i * LABEL_BYTES..(i + 1) * LABEL_BYTES]
-                .copy_from_slice(renderer.labels(k));
+            self.labels[i * LABEL_BYTES..(i + 1) * LABEL_BYTES].copy_from_slice(renderer.labels(k));
         }
         Ok(())
     }
@@ -177,7 +178,9 @@ impl VecEnv {
 
     /// Latest RGB image of environment `i` (128×128×3), empty without rendering.
     pub fn rgb(&self, i: usize) -> &[u8] {
-        self.rgb.get(i * RGB_BYTES..(i + 1) * RGB_BYTES).unwrap_or(&[])
+        self.rgb
+            .get(i * RGB_BYTES..(i + 1) * RGB_BYTES)
+            .unwrap_or(&[])
     }
 
     /// Latest label image of environment `i` (128×128 class ids), empty without rendering.

@@ -123,7 +123,10 @@ mod tests {
         assert!((f.r - 0.5).abs() < 1e-4, "{f:?}");
         assert_eq!(f.l, 0.0);
         let f = at(&t, 50.0, ROAD_HALF_WIDTH, 0.0);
-        assert!((f.r - 0.5).abs() < 1e-4 && (f.l - 0.5).abs() < 1e-4, "{f:?}");
+        assert!(
+            (f.r - 0.5).abs() < 1e-4 && (f.l - 0.5).abs() < 1e-4,
+            "{f:?}"
+        );
         let f = at(&t, 50.0, -10.0, 0.0);
         assert_eq!((f.l, f.r), (0.0, 1.0));
     }
@@ -171,7 +174,13 @@ mod tests {
         for kind in [TrackKind::RightTurn, TrackKind::LeftTurn, TrackKind::Curvy] {
             let t = Track::generate(kind, 2, 300.0);
             for s in (40..140).step_by(9) {
-                for (d, yaw) in [(-1.75, 0.0), (0.0, 0.0), (-3.5, 0.0), (3.2, 0.3), (-2.6, -0.5)] {
+                for (d, yaw) in [
+                    (-1.75, 0.0),
+                    (0.0, 0.0),
+                    (-3.5, 0.0),
+                    (3.2, 0.3),
+                    (-2.6, -0.5),
+                ] {
                     let s = s as f32;
                     let (_, heading, _) = t.frame_at(s);
                     let pos = t.world(s, d);

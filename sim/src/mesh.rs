@@ -152,7 +152,12 @@ impl Builder {
     ) {
         let f = Vector2::new(yaw.cos(), yaw.sin()) * (length / 2.0);
         let n = Vector2::new(-yaw.sin(), yaw.cos()) * (width / 2.0);
-        let corners = [center + f + n, center - f + n, center - f - n, center + f - n];
+        let corners = [
+            center + f + n,
+            center - f + n,
+            center - f - n,
+            center + f - n,
+        ];
         let c = rgba(color);
         let mut bottom = [0u32; 4];
         let mut top = [0u32; 4];
@@ -163,7 +168,11 @@ impl Builder {
         for i in 0..4 {
             let j = (i + 1) % 4;
             let mid = (corners[i] + corners[j].coords) / 2.0 - center;
-            self.quad(chunk, [bottom[i], bottom[j], top[j], top[i]], Vector3::new(mid.x, mid.y, 0.0));
+            self.quad(
+                chunk,
+                [bottom[i], bottom[j], top[j], top[i]],
+                Vector3::new(mid.x, mid.y, 0.0),
+            );
         }
         // Tops above the camera (1.45 m) are never seen.
         if z1 < 3.0 {
@@ -172,16 +181,32 @@ impl Builder {
     }
 
     /// A tree crown: a hexagonal bipyramid.
-    fn crown(&mut self, chunk: usize, center: Point3<f32>, radius: f32, half_height: f32, color: [u8; 3]) {
+    fn crown(
+        &mut self,
+        chunk: usize,
+        center: Point3<f32>,
+        radius: f32,
+        half_height: f32,
+        color: [u8; 3],
+    ) {
         let m = meta(Class::Vegetation, Material::Plain);
         let c = rgba(color);
         let top = self.vertex([center.x, center.y, center.z + half_height], c, m, [0.0; 2]);
-        let bottom = self.vertex([center.x, center.y, center.z - half_height * 0.6], c, m, [0.0; 2]);
+        let bottom = self.vertex(
+            [center.x, center.y, center.z - half_height * 0.6],
+            c,
+            m,
+            [0.0; 2],
+        );
         let ring: Vec<u32> = (0..6)
             .map(|k| {
                 let a = k as f32 * std::f32::consts::TAU / 6.0 + 0.3;
                 self.vertex(
-                    [center.x + radius * a.cos(), center.y + radius * a.sin(), center.z],
+                    [
+                        center.x + radius * a.cos(),
+                        center.y + radius * a.sin(),
+                        center.z,
+                    ],
                     c,
                     m,
                     [0.0; 2],
@@ -226,7 +251,13 @@ impl Mesh {
                     hi[k] = hi[k].max(p[k]);
                 }
             }
-            let center = [0, 1, 2].map(|k| if tris.is_empty() { 0.0 } else { (lo[k] + hi[k]) / 2.0 });
+            let center = [0, 1, 2].map(|k| {
+                if tris.is_empty() {
+                    0.0
+                } else {
+                    (lo[k] + hi[k]) / 2.0
+                }
+            });
             let radius = if tris.is_empty() {
                 0.0
             } else {
@@ -394,7 +425,17 @@ fn props(b: &mut Builder, track: &Track) {
             ),
             PropKind::Tree => {
                 let trunk = meta(Class::Vegetation, Material::Plain);
-                b.cuboid(chunk, prop.pos, prop.yaw, 0.35, 0.35, 0.0, prop.height * 0.5, [85, 62, 40], trunk);
+                b.cuboid(
+                    chunk,
+                    prop.pos,
+                    prop.yaw,
+                    0.35,
+                    0.35,
+                    0.0,
+                    prop.height * 0.5,
+                    [85, 62, 40],
+                    trunk,
+                );
                 b.crown(
                     chunk,
                     Point3::new(prop.pos.x, prop.pos.y, prop.height * 0.62),
@@ -416,11 +457,31 @@ fn props(b: &mut Builder, track: &Track) {
             ),
             PropKind::StreetLight => {
                 let m = meta(Class::Pole, Material::Plain);
-                b.cuboid(chunk, prop.pos, prop.yaw, 0.18, 0.18, KERB_HEIGHT, prop.height, prop.color, m);
+                b.cuboid(
+                    chunk,
+                    prop.pos,
+                    prop.yaw,
+                    0.18,
+                    0.18,
+                    KERB_HEIGHT,
+                    prop.height,
+                    prop.color,
+                    m,
+                );
                 // Arm reaching over the road edge: the road is towards -d of the prop's side.
                 let to_road = -track.project(prop.pos, None).d.signum();
                 let arm = prop.pos + n * (to_road * 1.2);
-                b.cuboid(chunk, arm, prop.yaw, 0.15, 2.4, prop.height - 0.15, prop.height, prop.color, m);
+                b.cuboid(
+                    chunk,
+                    arm,
+                    prop.yaw,
+                    0.15,
+                    2.4,
+                    prop.height - 0.15,
+                    prop.height,
+                    prop.color,
+                    m,
+                );
             }
             PropKind::Sign => {
                 b.cuboid(
@@ -449,16 +510,66 @@ fn props(b: &mut Builder, track: &Track) {
             PropKind::Pedestrian => {
                 let m = meta(Class::Pedestrian, Material::Plain);
                 let h = prop.height;
-                b.cuboid(chunk, prop.pos, prop.yaw, 0.25, 0.38, KERB_HEIGHT, KERB_HEIGHT + h * 0.47, [45, 45, 55], m);
-                b.cuboid(chunk, prop.pos, prop.yaw, 0.28, 0.45, KERB_HEIGHT + h * 0.47, KERB_HEIGHT + h * 0.85, prop.color, m);
-                b.cuboid(chunk, prop.pos, prop.yaw, 0.2, 0.2, KERB_HEIGHT + h * 0.86, KERB_HEIGHT + h, [205, 170, 140], m);
+                b.cuboid(
+                    chunk,
+                    prop.pos,
+                    prop.yaw,
+                    0.25,
+                    0.38,
+                    KERB_HEIGHT,
+                    KERB_HEIGHT + h * 0.47,
+                    [45, 45, 55],
+                    m,
+                );
+                b.cuboid(
+                    chunk,
+                    prop.pos,
+                    prop.yaw,
+                    0.28,
+                    0.45,
+                    KERB_HEIGHT + h * 0.47,
+                    KERB_HEIGHT + h * 0.85,
+                    prop.color,
+                    m,
+                );
+                b.cuboid(
+                    chunk,
+                    prop.pos,
+                    prop.yaw,
+                    0.2,
+                    0.2,
+                    KERB_HEIGHT + h * 0.86,
+                    KERB_HEIGHT + h,
+                    [205, 170, 140],
+                    m,
+                );
             }
             PropKind::ParkedCar => {
                 let m = meta(Class::Vehicle, Material::Plain);
-                b.cuboid(chunk, prop.pos, prop.yaw, prop.length, prop.width, 0.2, 0.95, prop.color, m);
+                b.cuboid(
+                    chunk,
+                    prop.pos,
+                    prop.yaw,
+                    prop.length,
+                    prop.width,
+                    0.2,
+                    0.95,
+                    prop.color,
+                    m,
+                );
                 let cabin = prop.pos - f * 0.2;
                 let glass = prop.color.map(|c| c / 3 + 20);
-                b.cuboid(chunk, cabin, prop.yaw, 2.3, prop.width - 0.15, 0.95, prop.height, glass, m);
+                b.cuboid(
+                    chunk,
+                    cabin,
+                    prop.yaw,
+                    2.3,
+                    prop.width - 0.15,
+                    0.95,
+                    prop.height,
+                    glass,
+                    m,
+                );
             }
         }
     }
@@ -479,9 +590,13 @@ mod tests {
         for c in &m.chunks {
             assert_eq!(c.first_index, next);
             next += c.index_count();
-            for &i in &m.indices[c.first_index as usize..(c.first_index + c.index_count()) as usize] {
+            for &i in &m.indices[c.first_index as usize..(c.first_index + c.index_count()) as usize]
+            {
                 let p = m.vertices[i as usize].pos;
-                let d = ((p[0] - c.center[0]).powi(2) + (p[1] - c.center[1]).powi(2) + (p[2] - c.center[2]).powi(2)).sqrt();
+                let d = ((p[0] - c.center[0]).powi(2)
+                    + (p[1] - c.center[1]).powi(2)
+                    + (p[2] - c.center[2]).powi(2))
+                .sqrt();
                 assert!(d <= c.radius * 1.0001 + 1e-3);
             }
         }
@@ -516,7 +631,9 @@ mod tests {
                 continue; // drawn by the road shader
             }
             assert!(
-                m.vertices.iter().any(|v| v.meta & 0xff == class.id() as u32),
+                m.vertices
+                    .iter()
+                    .any(|v| v.meta & 0xff == class.id() as u32),
                 "{class:?}"
             );
         }

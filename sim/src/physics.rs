@@ -168,8 +168,7 @@ impl PhysicsWorld {
     pub fn step(&mut self, car: &CarParams, steer_angle: f32) -> bool {
         let dt = self.integration.dt;
         let v = self.speed();
-        let accel =
-            (car.speed_gain * (car.target_speed - v)).clamp(-car.max_accel, car.max_accel);
+        let accel = (car.speed_gain * (car.target_speed - v)).clamp(-car.max_accel, car.max_accel);
         let v = v + accel * dt;
         let yaw_rate = v * steer_angle.tan() / car.wheelbase;
         let body = &mut self.bodies[self.car];

@@ -191,7 +191,11 @@ fn sphere_visible(planes: &[Vector4<f32>; 6], c: &Chunk) -> bool {
 
 /// Index ranges a camera at `eye` must draw: the visible chunks (with their minor geometry
 /// when near), adjacent ranges merged, and the ground (chunk 0) last.
-fn visible_ranges(mesh: &GpuMesh, view_proj: &Matrix4<f32>, eye: [f32; 3]) -> Vec<std::ops::Range<u32>> {
+fn visible_ranges(
+    mesh: &GpuMesh,
+    view_proj: &Matrix4<f32>,
+    eye: [f32; 3],
+) -> Vec<std::ops::Range<u32>> {
     let planes = frustum_planes(view_proj);
     let mut ranges: Vec<std::ops::Range<u32>> = Vec::new();
     let order = (1..mesh.chunks.len()).chain(std::iter::once(0));
@@ -200,8 +204,13 @@ fn visible_ranges(mesh: &GpuMesh, view_proj: &Matrix4<f32>, eye: [f32; 3]) -> Ve
         if c.index_count() == 0 || (k > 0 && !sphere_visible(&planes, c)) {
             continue;
         }
-        let dist = ((c.center[0] - eye[0]).powi(2) + (c.center[1] - eye[1]).powi(2)).sqrt() - c.radius;
-        let count = if dist < MINOR_DISTANCE { c.index_count() } else { c.major_count };
+        let dist =
+            ((c.center[0] - eye[0]).powi(2) + (c.center[1] - eye[1]).powi(2)).sqrt() - c.radius;
+        let count = if dist < MINOR_DISTANCE {
+            c.index_count()
+        } else {
+            c.major_count
+        };
         let r = c.first_index..c.first_index + count;
         match ranges.last_mut() {
             Some(last) if last.end == r.start => last.end = r.end,
@@ -249,7 +258,9 @@ impl Renderer {
                 ty: wgpu::BindingType::Buffer {
                     ty: wgpu::BufferBindingType::Uniform,
                     has_dynamic_offset: true,
-                    min_binding_size: wgpu::BufferSize::new(std::mem::size_of::<ViewUniform>() as u64),
+                    min_binding_size: wgpu::BufferSize::new(
+                        std::mem::size_of::<ViewUniform>() as u64
+                    ),
                 },
                 count: None,
             }],
@@ -459,7 +470,9 @@ impl Renderer {
         );
         let mut encoder = gpu
             .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("frame"),
+            });
         let mut triangles = 0u64;
         for (i, view) in views.iter().enumerate() {
             let sky = view.weather.sky_horizon;

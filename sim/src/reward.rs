@@ -44,7 +44,11 @@ mod tests {
         assert_eq!(paper_reward(0.0, 0.0, true), -5.0);
         assert!((paper_reward(0.5, 0.0, false) - (1.0 - 6.0 * 0.25)).abs() < 1e-6);
         assert!((paper_reward(0.2, 0.1, false) - (1.0 - 6.0 * 0.04 - 24.0 * 0.01)).abs() < 1e-6);
-        assert_eq!(paper_reward(1.0, 0.4, false), -5.0, "clipped at the crash penalty");
+        assert_eq!(
+            paper_reward(1.0, 0.4, false),
+            -5.0,
+            "clipped at the crash penalty"
+        );
     }
 
     #[test]
@@ -57,8 +61,14 @@ mod tests {
             let rl = paper_reward(x, 0.0, false);
             let rr = paper_reward(0.0, x * 0.5, false);
             // Steepest slope: d/dl = 12 at l = 1, d/dr = 48·0.5 = 24 per unit r.
-            assert!((rl - prev_l).abs() <= 12.0 / n as f32 + 1e-5, "jump in l at {x}");
-            assert!((rr - prev_r).abs() <= 12.0 / n as f32 + 1e-5, "jump in r at {x}");
+            assert!(
+                (rl - prev_l).abs() <= 12.0 / n as f32 + 1e-5,
+                "jump in l at {x}"
+            );
+            assert!(
+                (rr - prev_r).abs() <= 12.0 / n as f32 + 1e-5,
+                "jump in r at {x}"
+            );
             assert!(rl <= prev_l && rr <= prev_r);
             prev_l = rl;
             prev_r = rr;

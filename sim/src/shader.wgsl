@@ -87,7 +87,7 @@ fn fs_main(in: VsOut) -> FsOut {
             cls = CLASS_ROAD_LINE;
             albedo = select(vec3<f32>(0.88, 0.88, 0.86), vec3<f32>(0.9, 0.72, 0.18), centre);
         } else {
-            albedo = albedo * (0.88 + 0.24 * hash2(in.world.xy * 2.5));
+            albedo = albedo * (0.92 + 0.16 * hash2(in.world.xy * 6.0));
         }
         albedo = albedo * (1.0 - 0.45 * wet);
         gloss = 0.6 * wet;

@@ -1,8 +1,8 @@
 //! What the `latentdrive sim` commands do: render a drive to PNG files, measure speed, and a
 //! pure-pursuit driver that shows the world can be driven.
 
-use crate::episode::{Episode, Scenario};
 use crate::env::{SimError, VecEnv};
+use crate::episode::{Episode, Scenario};
 use crate::render::{Gpu, IMAGE_SIZE};
 use crate::track::START_S;
 use latentdrive_common::classes::colorize;
@@ -67,7 +67,12 @@ fn create_dir(dir: &Path) -> Result<(), ToolError> {
 }
 
 /// Writes `rgb_NNN.png` and `labels_NNN.png` (colour-coded) of frame `k` of env `i`.
-pub fn write_frame(env: &VecEnv, i: usize, dir: &Path, k: usize) -> Result<[PathBuf; 2], ToolError> {
+pub fn write_frame(
+    env: &VecEnv,
+    i: usize,
+    dir: &Path,
+    k: usize,
+) -> Result<[PathBuf; 2], ToolError> {
     let rgb = dir.join(format!("rgb_{k:03}.png"));
     let labels = dir.join(format!("labels_{k:03}.png"));
     write_rgb_png(&rgb, IMAGE_SIZE, IMAGE_SIZE, env.rgb(i))?;
@@ -118,7 +123,11 @@ pub struct BenchReport {
     pub track: String,
 }
 
-fn timed_run(env: &mut VecEnv, steps: usize, mut progress: impl FnMut(usize)) -> Result<(f64, f64), SimError> {
+fn timed_run(
+    env: &mut VecEnv,
+    steps: usize,
+    mut progress: impl FnMut(usize),
+) -> Result<(f64, f64), SimError> {
     let n = env.len();
     let mut actions = vec![0usize; n];
     let n_actions = env.config().actions.len();
@@ -133,7 +142,13 @@ fn timed_run(env: &mut VecEnv, steps: usize, mut progress: impl FnMut(usize)) ->
             .filter(|(_, info)| info.done())
             .map(|(i, _)| {
                 next_seed += 1;
-                (i, Scenario { seed: next_seed, ..env.episode(i).scenario })
+                (
+                    i,
+                    Scenario {
+                        seed: next_seed,
+                        ..env.episode(i).scenario
+                    },
+                )
             })
             .collect();
         if !resets.is_empty() {
@@ -141,14 +156,17 @@ fn timed_run(env: &mut VecEnv, steps: usize, mut progress: impl FnMut(usize)) ->
         }
         for (i, a) in actions.iter_mut().enumerate() {
             // A fixed pseudo-random steering pattern, held for a few steps.
-            *a = ((t / 5 + i * 7) * 2654435761usize >> 7) % n_actions;
+            *a = (((t / 5 + i * 7).wrapping_mul(2_654_435_761)) >> 7) % n_actions;
         }
         env.step(&actions)?;
         triangles += env.last_triangles();
         progress(t + 1);
     }
     let secs = start.elapsed().as_secs_f64();
-    Ok(((steps * n) as f64 / secs, triangles as f64 / (steps * n) as f64))
+    Ok((
+        (steps * n) as f64 / secs,
+        triangles as f64 / (steps * n) as f64,
+    ))
 }
 
 /// Measures rendered and physics-only step rates over `steps` vector steps of `envs`
@@ -160,7 +178,9 @@ pub fn bench(
     gpu: Arc<Gpu>,
     mut progress: impl FnMut(usize),
 ) -> Result<BenchReport, ToolError> {
-    let scenarios: Vec<Scenario> = (0..envs as u64).map(|s| Scenario::from_config(cfg, s)).collect();
+    let scenarios: Vec<Scenario> = (0..envs as u64)
+        .map(|s| Scenario::from_config(cfg, s))
+        .collect();
     let adapter = gpu.adapter_name();
     let mut physics = VecEnv::new(cfg.clone(), &scenarios, None)?;
     // Physics is ~100× cheaper: time it over proportionally more steps.
@@ -178,4 +198,54 @@ pub fn bench(
         triangles_per_view: triangles,
         track: cfg.track.to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use latentdrive_common::config::{TrackKind, Weather};
+
+    #[test]
+    fn the_reference_driver_completes_every_track_with_three_actions() {
+        // The task is solvable with the paper's action set: a pure-pursuit driver restricted to
+        // {-0.4, 0, 0.4} survives 500 steps on every track kind, left turn included.
+        let cfg = SimConfig::default();
+        for track in TrackKind::ALL {
+            for seed in 0..4 {
+                let mut e = Episode::new(
+                    &cfg,
+                    Scenario {
+                        track,
+                        weather: Weather::Clear,
+                        seed,
+                    },
+                );
+                let mut in_lane = 0;
+                while !e.done() {
+                    let info = e.step(&cfg, pursuit_action(&e, &cfg, 5.0));
+                    if info.l == 0.0 && info.r == 0.0 {
+                        in_lane += 1;
+                    }
+                }
+                let info = e.info();
+                assert!(
+                    info.truncated && !info.crashed,
+                    "{track} seed {seed}: {info:?}"
+                );
+                assert_eq!(info.step, 500);
+                assert!(
+                    in_lane > 450,
+                    "{track} seed {seed}: {in_lane} steps in lane"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn straight_action_is_the_zero_one() {
+        let mut cfg = SimConfig::default();
+        assert_eq!(straight_action(&cfg), 1);
+        cfg.actions = SimConfig::evenly_spaced_actions(7, 0.6);
+        assert_eq!(straight_action(&cfg), 3);
+    }
 }

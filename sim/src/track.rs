@@ -167,7 +167,11 @@ impl Track {
             Err(i) => i.saturating_sub(1).min(self.points.len() - 2),
         };
         let seg = self.s[i + 1] - self.s[i];
-        let t = if seg > 0.0 { (s - self.s[i]) / seg } else { 0.0 };
+        let t = if seg > 0.0 {
+            (s - self.s[i]) / seg
+        } else {
+            0.0
+        };
         let p = self.points[i] + (self.points[i + 1] - self.points[i]) * t;
         let dir = self.points[i + 1] - self.points[i];
         let heading = dir.y.atan2(dir.x);
@@ -255,7 +259,9 @@ impl Track {
             .step_by(STEP)
             .chain(std::iter::once(last))
             .filter(|&i| (self.points[i] - p).norm() < clear + slack)
-            .all(|i| self.segment_distance(p, i.saturating_sub(STEP), (i + STEP).min(last - 1)) >= clear)
+            .all(|i| {
+                self.segment_distance(p, i.saturating_sub(STEP), (i + STEP).min(last - 1)) >= clear
+            })
     }
 
     /// Smallest distance from `p` to the centre line (all of it, not extended past its ends).
@@ -460,13 +466,13 @@ fn props(track: &Track, rng: &mut Rng) -> Vec<Prop> {
     let sidewalk_out = ROAD_HALF_WIDTH + SIDEWALK_WIDTH;
     let mut props = Vec::new();
     let place = |props: &mut Vec<Prop>,
-                     kind: PropKind,
-                     s: f32,
-                     d: f32,
-                     yaw_offset: f32,
-                     size: (f32, f32, f32),
-                     color: [u8; 3],
-                     clear: f32| {
+                 kind: PropKind,
+                 s: f32,
+                 d: f32,
+                 yaw_offset: f32,
+                 size: (f32, f32, f32),
+                 color: [u8; 3],
+                 clear: f32| {
         let (p, heading, n) = track.frame_at(s);
         let pos = p + n * d;
         let yaw = heading + yaw_offset;
@@ -544,7 +550,11 @@ fn props(track: &Track, rng: &mut Rng) -> Vec<Prop> {
                     PropKind::ParkedCar,
                     s + 2.3,
                     sign * rng.range(7.6, 8.4) as f32,
-                    if rng.chance(0.5) { 0.0 } else { std::f32::consts::PI },
+                    if rng.chance(0.5) {
+                        0.0
+                    } else {
+                        std::f32::consts::PI
+                    },
                     (4.5, 1.8, 1.5),
                     jitter(rng, color, 10.0),
                     6.2,
@@ -685,9 +695,16 @@ mod tests {
         let t = Track::generate(TrackKind::RightTurn, 8, 300.0);
         let mut rng = Rng::new(1);
         for _ in 0..3000 {
-            let p = Point2::new(rng.range(-50.0, 150.0) as f32, rng.range(-150.0, 50.0) as f32);
+            let p = Point2::new(
+                rng.range(-50.0, 150.0) as f32,
+                rng.range(-150.0, 50.0) as f32,
+            );
             let clear = rng.range(0.5, 15.0) as f32;
-            assert_eq!(t.is_clear(p, clear), t.distance_to_centre(p) >= clear, "{p} {clear}");
+            assert_eq!(
+                t.is_clear(p, clear),
+                t.distance_to_centre(p) >= clear,
+                "{p} {clear}"
+            );
         }
     }
 
