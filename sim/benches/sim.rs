@@ -8,7 +8,18 @@ use latentdrive_sim::track::Track;
 use latentdrive_sim::{Episode, Gpu, Scenario, VecEnv};
 use std::time::Instant;
 
+/// `cargo bench` passes `--bench`; under `cargo test` the bench runs once per item, as a smoke
+/// test.
+fn scale(n: usize) -> usize {
+    if std::env::args().any(|a| a == "--bench") {
+        n
+    } else {
+        1
+    }
+}
+
 fn time<R>(what: &str, n: usize, mut f: impl FnMut(usize) -> R) {
+    let n = scale(n);
     let start = Instant::now();
     for i in 0..n {
         std::hint::black_box(f(i));
