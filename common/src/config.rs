@@ -198,11 +198,126 @@ impl SimConfig {
     }
 }
 
+/// `[collect]`: recording the perception data set by random driving.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CollectConfig {
+    /// Episodes to record (spread evenly over every track kind and weather preset).
+    pub episodes: u32,
+    /// Record one frame in this many steps (consecutive frames are nearly identical).
+    pub frame_every: u32,
+    /// An episode of random driving stops after this many steps.
+    pub max_episode_steps: u32,
+    /// A random steering value is held for 1 to this many steps.
+    pub max_hold_steps: u32,
+    /// Environments driven and rendered together.
+    pub envs: usize,
+    /// Seed of the episode seeds and the random decisions.
+    pub seed: u64,
+}
+
+impl Default for CollectConfig {
+    fn default() -> Self {
+        CollectConfig {
+            episodes: 400,
+            frame_every: 3,
+            max_episode_steps: 150,
+            max_hold_steps: 12,
+            envs: 16,
+            seed: 1,
+        }
+    }
+}
+
+impl CollectConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.episodes == 0 {
+            return Err(invalid("collect.episodes", "must be at least 1"));
+        }
+        if self.frame_every == 0 || self.max_episode_steps == 0 || self.max_hold_steps == 0 {
+            return Err(invalid(
+                "collect.frame_every",
+                "frame_every, max_episode_steps and max_hold_steps must be at least 1",
+            ));
+        }
+        if self.envs == 0 || self.envs > 256 {
+            return Err(invalid("collect.envs", "must be between 1 and 256"));
+        }
+        Ok(())
+    }
+}
+
+/// `[perception]`: the encoder–decoder and its training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PerceptionConfig {
+    /// Channel widths: "full" (64,128,256,512,512), "slim" (32,…,256) or "tiny" (16,…,128).
+    pub preset: String,
+    /// Weather presets kept out of training, to measure generalization.
+    pub held_out_weather: Vec<Weather>,
+    /// Images per training step.
+    pub batch_size: usize,
+    /// Adam's learning rate.
+    pub learning_rate: f64,
+    /// Training steps.
+    pub train_steps: u64,
+    /// Save a checkpoint every this many steps.
+    pub checkpoint_every: u64,
+    /// Seed of the weight initialization and the batch order.
+    pub seed: u64,
+    /// CPU threads for the neural-network backend (0: all cores).
+    pub threads: usize,
+}
+
+impl Default for PerceptionConfig {
+    fn default() -> Self {
+        PerceptionConfig {
+            preset: "tiny".into(),
+            held_out_weather: vec![Weather::Sunset],
+            batch_size: 16,
+            learning_rate: 1e-3,
+            train_steps: 3000,
+            checkpoint_every: 250,
+            seed: 7,
+            threads: 0,
+        }
+    }
+}
+
+impl PerceptionConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if !["full", "slim", "tiny"].contains(&self.preset.as_str()) {
+            return Err(invalid(
+                "perception.preset",
+                format!("`{}` is not full, slim or tiny", self.preset),
+            ));
+        }
+        if self.held_out_weather.len() >= Weather::ALL.len() {
+            return Err(invalid(
+                "perception.held_out_weather",
+                "must leave a weather to train on",
+            ));
+        }
+        if self.batch_size == 0 {
+            return Err(invalid("perception.batch_size", "must be at least 1"));
+        }
+        if !(self.learning_rate > 0.0 && self.learning_rate < 1.0) {
+            return Err(invalid("perception.learning_rate", "must be in (0, 1)"));
+        }
+        if self.checkpoint_every == 0 {
+            return Err(invalid("perception.checkpoint_every", "must be at least 1"));
+        }
+        Ok(())
+    }
+}
+
 /// The whole configuration file.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     pub sim: SimConfig,
+    pub collect: CollectConfig,
+    pub perception: PerceptionConfig,
 }
 
 impl Config {
@@ -223,7 +338,9 @@ impl Config {
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
-        self.sim.validate()
+        self.sim.validate()?;
+        self.collect.validate()?;
+        self.perception.validate()
     }
 
     /// The configuration as TOML, for start-up logs and checkpoints.

@@ -1,2 +1,21 @@
-//! Perception: the encoder–decoder that turns a 128×128 RGB image into a 64-float semantic
-//! latent. Not built yet (issue 3); this crate holds the workspace's place for it.
+//! LatentDrive's perception: the data set of RGB and label images recorded by random driving,
+//! the encoder–decoder of the paper trained with a class-weighted cross-entropy, and the
+//! exported encoder that turns a camera image into the 64-float semantic latent.
+//!
+//! - [`dataset`]: the MCAP data set (Foxglove-readable), class statistics and loss weights.
+//! - [`collect`]: recording it from the simulator.
+//! - [`model`]: the architecture, layer by layer, and the loss.
+//! - [`train`], [`eval`]: training with checkpoints and resumption; IoU reports.
+//! - [`encoder`], [`store`]: the exported encoder (`encode(rgb, batch) -> [batch, 64]`) and
+//!   weight files.
+
+pub mod collect;
+pub mod dataset;
+pub mod encoder;
+pub mod eval;
+pub mod model;
+pub mod store;
+pub mod train;
+
+pub use encoder::LatentEncoder;
+pub use model::{LATENT, Preset, Widths};

@@ -155,15 +155,26 @@ impl VecEnv {
 
     /// Resets the given environments to new scenarios (one rendered frame for all of them).
     pub fn reset(&mut self, resets: &[(usize, Scenario)]) -> Result<(), SimError> {
-        for &(i, scenario) in resets {
+        let episodes = resets
+            .iter()
+            .map(|&(i, scenario)| (i, Episode::new(&self.cfg, scenario)))
+            .collect();
+        self.reset_episodes(episodes)
+    }
+
+    /// Replaces the given environments' episodes with ones the caller built (for example with
+    /// [`Episode::on_track`], to start mid-track), one rendered frame for all of them.
+    pub fn reset_episodes(&mut self, resets: Vec<(usize, Episode)>) -> Result<(), SimError> {
+        let mut envs = Vec::with_capacity(resets.len());
+        for (i, episode) in resets {
             if i >= self.len() {
                 return Err(SimError::NoSuchEnv(i));
             }
-            self.episodes[i] = Episode::new(&self.cfg, scenario);
-            self.infos[i] = *self.episodes[i].info();
+            self.infos[i] = *episode.info();
+            self.episodes[i] = episode;
             self.upload(i);
+            envs.push(i);
         }
-        let envs: Vec<usize> = resets.iter().map(|r| r.0).collect();
         self.render(&envs)
     }
 

@@ -1,0 +1,104 @@
+//! The exported encoder, as actors use it: `encode(batch of RGB) -> [batch, 64]`.
+
+use crate::model::{Encoder, LATENT, Widths};
+use crate::store::{Manifest, Naming, StoreError, load_weights};
+use burn::module::Module;
+use burn::prelude::*;
+use latentdrive_sim::{IMAGE_SIZE, LABEL_BYTES, RGB_BYTES};
+use std::path::Path;
+
+/// The neural-network device: burn's first enabled backend, GPUs before CPUs, unless
+/// `BURN_DEVICE` names one. A default build enables only flex (the fastest correct CPU backend
+/// measured here); the `wgpu` and `cuda` features add GPU backends.
+pub fn device() -> Device {
+    Device::default()
+}
+
+/// Sets the CPU backend's thread count (0: all cores). Takes effect once per process.
+pub fn set_threads(threads: usize) {
+    let mut b = rayon::ThreadPoolBuilder::new();
+    if threads > 0 {
+        b = b.num_threads(threads);
+    }
+    let _ = b.build_global();
+}
+
+/// `batch` HWC RGB images (`batch × 128×128×3` bytes) → `[batch, 3, 128, 128]` in [-1, 1].
+pub fn rgb_to_tensor(rgb: &[u8], batch: usize, device: &Device) -> Tensor<4> {
+    assert_eq!(rgb.len(), batch * RGB_BYTES, "expected {batch} RGB images");
+    let plane = LABEL_BYTES;
+    let mut out = vec![0f32; batch * 3 * plane];
+    for b in 0..batch {
+        let img = &rgb[b * RGB_BYTES..(b + 1) * RGB_BYTES];
+        let dst = &mut out[b * 3 * plane..(b + 1) * 3 * plane];
+        for (p, px) in img.chunks_exact(3).enumerate() {
+            dst[p] = px[0] as f32 / 127.5 - 1.0;
+            dst[plane + p] = px[1] as f32 / 127.5 - 1.0;
+            dst[2 * plane + p] = px[2] as f32 / 127.5 - 1.0;
+        }
+    }
+    let s = IMAGE_SIZE as usize;
+    Tensor::from_data(TensorData::new(out, [batch, 3, s, s]), device)
+}
+
+/// An encoder ready for inference.
+pub struct LatentEncoder {
+    encoder: Encoder,
+    device: Device,
+    pub manifest: Option<Manifest>,
+}
+
+impl LatentEncoder {
+    /// Loads `encoder.safetensors` (PyTorch naming) of a model folder.
+    pub fn load(dir: &Path) -> Result<LatentEncoder, StoreError> {
+        let manifest = Manifest::load(dir)?;
+        let device = device();
+        let mut encoder = Encoder::new(manifest.widths, &device);
+        load_weights(
+            &mut encoder,
+            &dir.join(&manifest.encoder_weights),
+            Naming::PyTorch,
+        )?;
+        Ok(LatentEncoder {
+            encoder: encoder.valid(),
+            device,
+            manifest: Some(manifest),
+        })
+    }
+
+    /// An encoder with freshly initialized weights (tests and benchmarks).
+    pub fn untrained(widths: Widths, seed: u64) -> LatentEncoder {
+        let device = device();
+        device.seed(seed);
+        LatentEncoder {
+            encoder: Encoder::new(widths, &device).valid(),
+            device,
+            manifest: None,
+        }
+    }
+
+    /// From an encoder (e.g. one being trained).
+    pub fn from_encoder(encoder: &Encoder) -> LatentEncoder {
+        let device = device();
+        LatentEncoder {
+            encoder: encoder.valid().to_device(&device),
+            device,
+            manifest: None,
+        }
+    }
+
+    /// `batch` HWC RGB images → `batch × 64` latents, row-major.
+    pub fn encode(&self, rgb: &[u8], batch: usize) -> Vec<f32> {
+        if batch == 0 {
+            return Vec::new();
+        }
+        let x = rgb_to_tensor(rgb, batch, &self.device);
+        let z = self.encoder.forward(x);
+        let out = z
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("latents are f32");
+        debug_assert_eq!(out.len(), batch * LATENT);
+        out
+    }
+}

@@ -1,0 +1,433 @@
+//! Training the encoder–decoder with the weighted per-pixel cross-entropy and Adam, with
+//! metrics, checkpoints, resumption and a picture of predictions on held-out frames.
+//!
+//! A model folder holds `model.safetensors` (encoder and decoder, burn naming),
+//! `encoder.safetensors` (the encoder alone, PyTorch naming), `manifest.json`, `metrics.csv`,
+//! `grid.png` and `checkpoint/` (weights, optimizer state, step) to resume from.
+
+use crate::dataset::{
+    Dataset, DatasetError, DatasetStats, Frame, class_weights, count_classes, read_dataset,
+};
+use crate::encoder::{device, rgb_to_tensor};
+use crate::eval::{SplitReport, confusion, predict};
+use crate::model::{Autoencoder, Preset, weighted_cross_entropy};
+use crate::store::{Manifest, Naming, StoreError, load_weights, save_weights, write_atomic};
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use burn::tensor::Bytes;
+use latentdrive_common::Rng;
+use latentdrive_common::classes::{NUM_CLASSES, colorize};
+use latentdrive_common::config::{PerceptionConfig, Weather};
+use latentdrive_common::image::{ImageError, hstack, vstack, write_rgb_png};
+use latentdrive_sim::{IMAGE_SIZE, LABEL_BYTES, RGB_BYTES};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Image(#[from] ImageError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// Frames by role: trained on, validated on (seen weather, held-out episodes), and of
+/// held-out weather.
+pub struct Split<'a> {
+    pub train: Vec<&'a Frame>,
+    pub val_seen: Vec<&'a Frame>,
+    pub held_out: Vec<&'a Frame>,
+}
+
+/// One episode in ten of the seen weather is kept for validation.
+pub fn split<'a>(frames: &'a [Frame], held_out: &[Weather]) -> Split<'a> {
+    let mut s = Split {
+        train: Vec::new(),
+        val_seen: Vec::new(),
+        held_out: Vec::new(),
+    };
+    for f in frames {
+        if held_out.contains(&f.info.weather) {
+            s.held_out.push(f);
+        } else if f.info.episode % 10 == 9 {
+            s.val_seen.push(f);
+        } else {
+            s.train.push(f);
+        }
+    }
+    s
+}
+
+/// Where training stands, for progress bars.
+#[derive(Clone, Copy, Debug)]
+pub struct TrainProgress {
+    pub step: u64,
+    pub steps: u64,
+    pub loss: f32,
+}
+
+/// What `perception train` reports at the end.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainReport {
+    pub steps: u64,
+    pub final_loss: f32,
+    pub seconds: f64,
+    pub seconds_per_step: f64,
+    pub val_seen: SplitReport,
+    pub val_held_out: SplitReport,
+}
+
+#[derive(Serialize, Deserialize)]
+struct CheckpointState {
+    step: u64,
+    config: PerceptionConfig,
+}
+
+/// A batch of frames as tensors: RGB `[B, 3, 128, 128]` and labels `[B, 128, 128]`.
+pub fn batch_tensors(frames: &[&Frame], device: &Device) -> (Tensor<4>, Tensor<3, Int>) {
+    let mut rgb = Vec::with_capacity(frames.len() * RGB_BYTES);
+    let mut labels = Vec::with_capacity(frames.len() * LABEL_BYTES);
+    for f in frames {
+        rgb.extend_from_slice(&f.rgb);
+        labels.extend(f.labels.iter().map(|&c| c as i64));
+    }
+    let s = IMAGE_SIZE as usize;
+    (
+        rgb_to_tensor(&rgb, frames.len(), device),
+        Tensor::from_data(TensorData::new(labels, [frames.len(), s, s]), device),
+    )
+}
+
+/// Loss weights of a data set: from its saved statistics, or counted over `train` frames.
+pub fn loss_weights(stats: Option<&DatasetStats>, train: &[&Frame]) -> [f64; NUM_CLASSES] {
+    if let Some(w) =
+        stats.and_then(|s| <[f64; NUM_CLASSES]>::try_from(s.class_weights.as_slice()).ok())
+    {
+        return w;
+    }
+    let mut counts = [0u64; NUM_CLASSES];
+    for f in train {
+        count_classes(&f.labels, &mut counts);
+    }
+    class_weights(&counts)
+}
+
+/// The training loop proper, on frames already in memory: `steps` Adam steps of batch
+/// `batch_size` drawn with `seed`, starting from `model` at step `start`.
+pub struct Trainer {
+    pub model: Autoencoder,
+    optimizer: ModuleOptimizer,
+    weights: Tensor<1>,
+    device: Device,
+    pub cfg: PerceptionConfig,
+    pub step: u64,
+}
+
+impl Trainer {
+    pub fn new(cfg: &PerceptionConfig, weights: [f64; NUM_CLASSES]) -> Result<Trainer, TrainError> {
+        let preset: Preset = cfg.preset.parse().map_err(TrainError::Invalid)?;
+        let device = device().autodiff();
+        device.seed(cfg.seed);
+        let model = Autoencoder::new(preset.widths(), &device);
+        let w: Vec<f32> = weights.iter().map(|&w| w as f32).collect();
+        Ok(Trainer {
+            model,
+            optimizer: AdamConfig::new().init(),
+            weights: Tensor::from_data(TensorData::new(w, [NUM_CLASSES]), &device),
+            device,
+            cfg: cfg.clone(),
+            step: 0,
+        })
+    }
+
+    /// The frames of step `step`: a function of the seed and the step alone, so that a resumed
+    /// run draws the same batches as an uninterrupted one.
+    pub fn batch<'a>(&self, frames: &[&'a Frame], step: u64) -> Vec<&'a Frame> {
+        let mut rng = Rng::stream(self.cfg.seed, 1 + step);
+        (0..self.cfg.batch_size)
+            .map(|_| frames[rng.below(frames.len() as u64) as usize])
+            .collect()
+    }
+
+    /// One update on `frames`; returns the loss before it.
+    pub fn step_on(&mut self, frames: &[&Frame]) -> f32 {
+        let (x, y) = batch_tensors(frames, &self.device);
+        let loss = weighted_cross_entropy(self.model.logits(x), y, self.weights.clone());
+        let value = loss.clone().into_scalar::<f32>();
+        let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+        self.model = self
+            .optimizer
+            .step(self.cfg.learning_rate, self.model.clone(), grads);
+        self.step += 1;
+        value
+    }
+
+    /// The model without autodiff, on the plain device, for evaluation.
+    pub fn inference_model(&self) -> Autoencoder {
+        self.model.valid()
+    }
+
+    fn save_checkpoint(&self, dir: &Path) -> Result<(), TrainError> {
+        let ck = dir.join("checkpoint");
+        std::fs::create_dir_all(&ck).map_err(|source| TrainError::Io {
+            path: ck.clone(),
+            source,
+        })?;
+        save_weights(&self.model, &ck.join("model.safetensors"), Naming::Burn)?;
+        let bytes = self.optimizer.into_bytes().map_err(|e| {
+            TrainError::Invalid(format!("cannot serialize the optimizer state: {e}"))
+        })?;
+        write_atomic(&ck.join("optimizer.bin"), &bytes[..])?;
+        // The state file is written last: it is what says the checkpoint is complete.
+        let state = CheckpointState {
+            step: self.step,
+            config: self.cfg.clone(),
+        };
+        write_atomic(
+            &ck.join("state.json"),
+            serde_json::to_string_pretty(&state)
+                .expect("state")
+                .as_bytes(),
+        )?;
+        Ok(())
+    }
+
+    /// Restores weights, optimizer state and step from `dir/checkpoint`, if one is complete.
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<bool, TrainError> {
+        let ck = dir.join("checkpoint");
+        let state_path = ck.join("state.json");
+        let Ok(text) = std::fs::read_to_string(&state_path) else {
+            return Ok(false);
+        };
+        let state: CheckpointState = serde_json::from_str(&text)
+            .map_err(|e| TrainError::Invalid(format!("{}: {e}", state_path.display())))?;
+        if state.config.preset != self.cfg.preset {
+            return Err(TrainError::Invalid(format!(
+                "{}: the checkpoint is a `{}` model, the configuration asks for `{}`",
+                state_path.display(),
+                state.config.preset,
+                self.cfg.preset
+            )));
+        }
+        load_weights(&mut self.model, &ck.join("model.safetensors"), Naming::Burn)?;
+        let opt_path = ck.join("optimizer.bin");
+        let bytes = std::fs::read(&opt_path).map_err(|source| TrainError::Io {
+            path: opt_path.clone(),
+            source,
+        })?;
+        let optimizer = AdamConfig::new()
+            .init()
+            .from_bytes(Bytes::from_bytes_vec(bytes))
+            .map_err(|e| TrainError::Invalid(format!("{}: {e}", opt_path.display())))?;
+        self.optimizer = optimizer;
+        self.step = state.step;
+        Ok(true)
+    }
+}
+
+/// A picture of `frames`: one row each, RGB | truth | prediction.
+pub fn prediction_grid(
+    model: &Autoencoder,
+    frames: &[&Frame],
+    path: &Path,
+) -> Result<(), TrainError> {
+    let device = device();
+    let model = model.clone().to_device(&device);
+    let mut rows = Vec::new();
+    for f in frames {
+        let pred = predict(&model, &f.rgb, 1, &device);
+        let truth = colorize(&f.labels);
+        let pred = colorize(&pred);
+        let (row, _) = hstack(
+            &[
+                (&f.rgb, IMAGE_SIZE),
+                (&truth, IMAGE_SIZE),
+                (&pred, IMAGE_SIZE),
+            ],
+            IMAGE_SIZE,
+            2,
+        );
+        rows.push(row);
+    }
+    let width = IMAGE_SIZE * 3 + 4;
+    let parts: Vec<(&[u8], u32)> = rows.iter().map(|r| (r.as_slice(), IMAGE_SIZE)).collect();
+    let (img, height) = vstack(&parts, width, 2);
+    write_rgb_png(path, width, height, &img)?;
+    Ok(())
+}
+
+fn every_nth<'a>(frames: &[&'a Frame], n: usize) -> Vec<&'a Frame> {
+    let step = (frames.len() / n.max(1)).max(1);
+    frames.iter().step_by(step).take(n).copied().collect()
+}
+
+/// Keeps the rows of a metrics CSV up to `step` (a resumed run rewrites what came after its
+/// checkpoint).
+fn truncate_metrics(path: &Path, step: u64) -> Result<(), TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: Vec<&str> = text
+        .lines()
+        .enumerate()
+        .filter(|(i, l)| {
+            *i == 0
+                || l.split(',')
+                    .next()
+                    .and_then(|s| s.parse::<u64>().ok())
+                    .is_some_and(|s| s <= step)
+        })
+        .map(|(_, l)| l)
+        .collect();
+    write_atomic(path, (kept.join("\n") + "\n").as_bytes())?;
+    Ok(())
+}
+
+/// `latentdrive perception train`: trains on `data` into `out`, resuming from its checkpoint
+/// when `resume` is set.
+pub fn train(
+    cfg: &PerceptionConfig,
+    data: &Path,
+    out: &Path,
+    resume: bool,
+    mut progress: impl FnMut(TrainProgress),
+) -> Result<TrainReport, TrainError> {
+    let Dataset { frames, stats } = read_dataset(data)?;
+    let held_out = stats
+        .as_ref()
+        .map_or(cfg.held_out_weather.clone(), |s| s.held_out_weather.clone());
+    let parts = split(&frames, &held_out);
+    if parts.train.is_empty() {
+        return Err(TrainError::Invalid(format!(
+            "{}: no frames of training weather",
+            data.display()
+        )));
+    }
+    std::fs::create_dir_all(out).map_err(|source| TrainError::Io {
+        path: out.to_path_buf(),
+        source,
+    })?;
+    let weights = loss_weights(stats.as_ref(), &parts.train);
+    let mut trainer = Trainer::new(cfg, weights)?;
+    let metrics_path = out.join("metrics.csv");
+    if resume && trainer.load_checkpoint(out)? {
+        tracing::info!(step = trainer.step, "resumed from checkpoint");
+        truncate_metrics(&metrics_path, trainer.step)?;
+    } else {
+        write_atomic(&metrics_path, b"step,loss,seconds,images_per_sec,val_seen_miou,val_held_out_miou,val_seen_pixel_acc\n")?;
+    }
+    let preset: Preset = cfg.preset.parse().map_err(TrainError::Invalid)?;
+    let manifest = Manifest::new(
+        &cfg.preset,
+        preset.widths(),
+        stats.clone(),
+        cfg.train_steps,
+        cfg.seed,
+    );
+    manifest.save(out)?;
+    let val_seen = every_nth(&parts.val_seen, 64);
+    let val_out = every_nth(&parts.held_out, 64);
+    let mut csv = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)
+        .map_err(|source| TrainError::Io {
+            path: metrics_path.clone(),
+            source,
+        })?;
+    let start = Instant::now();
+    let first_step = trainer.step;
+    let mut loss = f32::NAN;
+    let (mut window_loss, mut window_n, mut window_start) = (0.0f64, 0u32, Instant::now());
+    let plain = device();
+    while trainer.step < cfg.train_steps {
+        let batch = trainer.batch(&parts.train, trainer.step);
+        loss = trainer.step_on(&batch);
+        window_loss += loss as f64;
+        window_n += 1;
+        progress(TrainProgress {
+            step: trainer.step,
+            steps: cfg.train_steps,
+            loss,
+        });
+        let checkpoint =
+            trainer.step % cfg.checkpoint_every == 0 || trainer.step == cfg.train_steps;
+        if trainer.step % 10 == 0 || checkpoint {
+            let (mut seen_miou, mut out_miou, mut seen_acc) =
+                (String::new(), String::new(), String::new());
+            if checkpoint {
+                let model = trainer.inference_model().to_device(&plain);
+                let s = confusion(&model, &val_seen, 16, &plain).report(val_seen.len());
+                let o = confusion(&model, &val_out, 16, &plain).report(val_out.len());
+                seen_miou = format!("{:.4}", s.miou);
+                out_miou = format!("{:.4}", o.miou);
+                seen_acc = format!("{:.4}", s.pixel_acc);
+            }
+            let secs = window_start.elapsed().as_secs_f64();
+            let ips = window_n as f64 * cfg.batch_size as f64 / secs.max(1e-9);
+            writeln!(
+                csv,
+                "{},{:.6},{:.1},{:.2},{},{},{}",
+                trainer.step,
+                window_loss / window_n as f64,
+                start.elapsed().as_secs_f64(),
+                ips,
+                seen_miou,
+                out_miou,
+                seen_acc
+            )
+            .map_err(|source| TrainError::Io {
+                path: metrics_path.clone(),
+                source,
+            })?;
+            csv.flush().map_err(|source| TrainError::Io {
+                path: metrics_path.clone(),
+                source,
+            })?;
+            (window_loss, window_n, window_start) = (0.0, 0, Instant::now());
+        }
+        if checkpoint {
+            trainer.save_checkpoint(out)?;
+        }
+    }
+    let model = trainer.inference_model().to_device(&plain);
+    save_weights(&model, &out.join(&manifest.model_weights), Naming::Burn)?;
+    save_weights(
+        &model.encoder,
+        &out.join(&manifest.encoder_weights),
+        Naming::PyTorch,
+    )?;
+    let mut grid_frames = every_nth(&val_out, 4);
+    grid_frames.extend(every_nth(&val_seen, 4));
+    prediction_grid(&model, &grid_frames, &out.join("grid.png"))?;
+    let seconds = start.elapsed().as_secs_f64();
+    let steps_done = trainer.step - first_step;
+    Ok(TrainReport {
+        steps: trainer.step,
+        final_loss: loss,
+        seconds,
+        seconds_per_step: seconds / steps_done.max(1) as f64,
+        val_seen: confusion(&model, &val_seen, 16, &plain).report(val_seen.len()),
+        val_held_out: confusion(&model, &val_out, 16, &plain).report(val_out.len()),
+    })
+}
+
+/// Loads a trained model folder's encoder and decoder for inference.
+pub fn load_model(dir: &Path) -> Result<(Autoencoder, Manifest), StoreError> {
+    let manifest = Manifest::load(dir)?;
+    let device = device();
+    let mut model = Autoencoder::new(manifest.widths, &device);
+    load_weights(&mut model, &dir.join(&manifest.model_weights), Naming::Burn)?;
+    Ok((model.valid(), manifest))
+}

@@ -1,0 +1,174 @@
+//! The encoder–decoder's contracts: layer-by-layer shapes, it can learn, save → load is exact,
+//! and the exported encoder gives the trained encoder's latents.
+
+use burn::module::Module;
+use burn::prelude::*;
+use latentdrive_common::config::{PerceptionConfig, TrackKind, Weather};
+use latentdrive_perception::LatentEncoder;
+use latentdrive_perception::dataset::{Frame, FrameInfo};
+use latentdrive_perception::encoder::{device, rgb_to_tensor};
+use latentdrive_perception::model::{Autoencoder, Encoder, LATENT, Preset};
+use latentdrive_perception::store::{Manifest, Naming, load_weights, save_weights};
+use latentdrive_perception::train::{Trainer, loss_weights};
+use latentdrive_sim::{LABEL_BYTES, RGB_BYTES};
+
+fn temp_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("ld-perc-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn shapes_layer_by_layer() {
+    for preset in Preset::ALL {
+        let w = preset.widths().0;
+        let dev = device();
+        let model = Autoencoder::new(preset.widths(), &dev);
+        let x = Tensor::<4>::zeros([2, 3, 128, 128], &dev);
+        let enc: Vec<[usize; 4]> = model
+            .encoder
+            .stages(x.clone())
+            .iter()
+            .map(|t| t.dims())
+            .collect();
+        assert_eq!(
+            enc,
+            vec![
+                [2, w[0], 64, 64],
+                [2, w[1], 32, 32],
+                [2, w[2], 16, 16],
+                [2, w[3], 8, 8],
+                [2, w[4], 4, 4],
+                [2, LATENT, 1, 1],
+            ],
+            "{preset} encoder"
+        );
+        let z = model.encoder.forward(x);
+        assert_eq!(z.dims(), [2, LATENT]);
+        let dec: Vec<[usize; 4]> = model.decoder.stages(z).iter().map(|t| t.dims()).collect();
+        assert_eq!(
+            dec,
+            vec![
+                [2, w[4], 4, 4],
+                [2, w[3], 8, 8],
+                [2, w[2], 16, 16],
+                [2, w[1], 32, 32],
+                [2, w[0], 64, 64],
+                [2, 13, 128, 128],
+            ],
+            "{preset} decoder"
+        );
+    }
+}
+
+/// Four fixed, distinct frames: horizontal bands of classes with matching colours.
+fn frames() -> Vec<Frame> {
+    (0..4u8)
+        .map(|k| {
+            let mut rgb = vec![0u8; RGB_BYTES];
+            let mut labels = vec![0u8; LABEL_BYTES];
+            for row in 0..128usize {
+                for col in 0..128usize {
+                    let class = if row > 64 + k as usize * 8 {
+                        7
+                    } else if col < 20 + k as usize * 10 {
+                        1
+                    } else if row > 60 {
+                        8
+                    } else {
+                        0
+                    };
+                    labels[row * 128 + col] = class;
+                    let c = latentdrive_common::Class::from_id(class).unwrap().color();
+                    rgb[(row * 128 + col) * 3..(row * 128 + col) * 3 + 3].copy_from_slice(&c);
+                }
+            }
+            Frame {
+                info: FrameInfo {
+                    track: TrackKind::Straight,
+                    weather: Weather::Clear,
+                    seed: k as u64,
+                    episode: 0,
+                    step: 0,
+                },
+                rgb,
+                labels,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn training_on_four_frames_halves_the_loss() {
+    let frames = frames();
+    let refs: Vec<&Frame> = frames.iter().collect();
+    let cfg = PerceptionConfig {
+        preset: "tiny".into(),
+        batch_size: 4,
+        learning_rate: 2e-3,
+        ..PerceptionConfig::default()
+    };
+    let mut t = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+    let first = t.step_on(&refs);
+    let mut last = first;
+    for _ in 0..150 {
+        last = t.step_on(&refs);
+        if last < first * 0.25 {
+            break;
+        }
+    }
+    assert!(last < first * 0.5, "loss {first} → {last}");
+}
+
+#[test]
+fn save_then_load_gives_bit_identical_outputs() {
+    let dir = temp_dir("saveload");
+    let dev = device();
+    dev.seed(3);
+    let model = Autoencoder::new(Preset::Tiny.widths(), &dev).valid();
+    let f = frames();
+    let mut rgb = f[0].rgb.clone();
+    rgb.extend_from_slice(&f[1].rgb);
+    let x = rgb_to_tensor(&rgb, 2, &dev);
+    let before = model.logits(x.clone()).into_data();
+    save_weights(&model, &dir.join("model.safetensors"), Naming::Burn).unwrap();
+    dev.seed(99);
+    let mut other = Autoencoder::new(Preset::Tiny.widths(), &dev).valid();
+    assert_ne!(
+        other.logits(x.clone()).into_data(),
+        before,
+        "a fresh model differs"
+    );
+    load_weights(&mut other, &dir.join("model.safetensors"), Naming::Burn).unwrap();
+    assert_eq!(other.logits(x).into_data(), before);
+
+    // The exported encoder (PyTorch naming) gives the same latents as the model's encoder.
+    save_weights(
+        &model.encoder,
+        &dir.join("encoder.safetensors"),
+        Naming::PyTorch,
+    )
+    .unwrap();
+    Manifest::new("tiny", Preset::Tiny.widths(), None, 0, 3)
+        .save(&dir)
+        .unwrap();
+    let exported = LatentEncoder::load(&dir).unwrap();
+    let direct = LatentEncoder::from_encoder(&model.encoder);
+    assert_eq!(exported.encode(&rgb, 2), direct.encode(&rgb, 2));
+    // Batch 1 and batch N agree.
+    let batched = exported.encode(&rgb, 2);
+    let single = exported.encode(&f[1].rgb, 1);
+    assert_eq!(&batched[LATENT..], &single[..]);
+
+    // A wrong architecture is refused with the file's name.
+    let mut wrong = Encoder::new(Preset::Slim.widths(), &dev);
+    let err = load_weights(
+        &mut wrong,
+        &dir.join("encoder.safetensors"),
+        Naming::PyTorch,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("encoder.safetensors"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
