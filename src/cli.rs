@@ -28,6 +28,84 @@ pub enum Command {
     /// Drive every track with a pure-pursuit reference driver and write picture strips of the
     /// drives: a look at the whole world in one command.
     Demo(DemoArgs),
+    /// Record the perception data set: random driving over every track kind and weather,
+    /// RGB and label images into one MCAP file (Foxglove opens it).
+    Collect(CollectArgs),
+    /// The perception model: train, evaluate, measure.
+    #[command(subcommand)]
+    Perception(PerceptionCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct CollectArgs {
+    /// Episodes to record [default: the config's `collect.episodes`].
+    #[arg(long)]
+    pub episodes: Option<u32>,
+    /// Seed of the episodes and random decisions [default: the config's `collect.seed`].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Output file.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum PerceptionCommand {
+    /// Train the encoder–decoder on a data set (weighted per-pixel cross-entropy, Adam), with
+    /// metrics.csv, checkpoints, and grid.png (RGB | truth | prediction on held-out frames).
+    Train(TrainArgs),
+    /// Per-class IoU, mean IoU and pixel accuracy, for weather seen in training and held out.
+    Eval(EvalArgs),
+    /// Encoder speed (batch 1 and 16) and training-step time for each width preset.
+    Bench(PerceptionBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Data set recorded by `latentdrive collect`.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Model folder to write (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Width preset: full, slim, tiny [default: the config's `perception.preset`].
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// Training steps [default: the config's `perception.train_steps`].
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Continue from the folder's last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Print the final report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Model folder written by `perception train`.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Data set to evaluate on (recorded with another seed than the training one).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct PerceptionBenchArgs {
+    /// Presets to measure, comma-separated.
+    #[arg(long, default_value = "tiny,slim,full", value_delimiter = ',')]
+    pub presets: Vec<String>,
+    /// Repetition multiplier (more is steadier, slower).
+    #[arg(long, default_value_t = 1.0)]
+    pub scale: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Subcommand)]

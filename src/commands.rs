@@ -1,6 +1,10 @@
 //! The subcommands, each a thin layer over a crate's library.
 
-use crate::cli::{BenchArgs, Cli, Command, DemoArgs, RenderArgs, SimCommand, WorldArgs};
+use crate::cli::{
+    BenchArgs, Cli, CollectArgs, Command, DemoArgs, EvalArgs, PerceptionBenchArgs, PerceptionCommand,
+    RenderArgs, SimCommand, TrainArgs, WorldArgs,
+};
+use latentdrive_perception::Preset;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use latentdrive_common::classes::colorize;
@@ -16,6 +20,10 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sim(SimCommand::Render(args)) => sim_render(config, args),
         Command::Sim(SimCommand::Bench(args)) => sim_bench(config, args),
         Command::Demo(args) => demo(config, args),
+        Command::Collect(args) => collect(config, args),
+        Command::Perception(PerceptionCommand::Train(args)) => perception_train(config, args),
+        Command::Perception(PerceptionCommand::Eval(args)) => perception_eval(config, args),
+        Command::Perception(PerceptionCommand::Bench(args)) => perception_bench(config, args),
     }
 }
 
@@ -167,4 +175,137 @@ fn demo(mut config: Config, args: DemoArgs) -> Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+fn collect(mut config: Config, args: CollectArgs) -> Result<()> {
+    if let Some(e) = args.episodes {
+        config.collect.episodes = e;
+    }
+    if let Some(s) = args.seed {
+        config.collect.seed = s;
+    }
+    config.validate()?;
+    let gpu = Gpu::new()?;
+    let bar = progress_bar(config.collect.episodes as u64, "episodes");
+    let summary = latentdrive_perception::collect::collect(
+        &config.sim,
+        &config.collect,
+        &config.perception.held_out_weather,
+        &args.out,
+        gpu,
+        |done| bar.set_position(done),
+    )
+    .with_context(|| format!("collecting into {}", args.out.display()))?;
+    bar.finish_and_clear();
+    let s = &summary.stats;
+    println!(
+        "recorded {} frames ({} of training weather) from {} episodes, {} steps, into {}",
+        s.frames,
+        s.train_frames,
+        summary.episodes,
+        summary.steps,
+        args.out.display()
+    );
+    println!("class frequency / loss weight over the training split:");
+    for (k, class) in latentdrive_common::Class::ALL.iter().enumerate() {
+        println!("  {:>2} {:<13} {:>8.5} {:>8.5}", class.id(), class.name(), s.class_frequency[k], s.class_weights[k]);
+    }
+    Ok(())
+}
+
+fn perception_train(mut config: Config, args: TrainArgs) -> Result<()> {
+    if let Some(p) = args.preset {
+        config.perception.preset = p;
+    }
+    if let Some(s) = args.steps {
+        config.perception.train_steps = s;
+    }
+    config.validate()?;
+    latentdrive_perception::encoder::set_threads(config.perception.threads);
+    println!("configuration:\n{}", toml_section("perception", &config.perception));
+    let bar = progress_bar(config.perception.train_steps, "train");
+    let report = latentdrive_perception::train::train(&config.perception, &args.data, &args.out, args.resume, |p| {
+        bar.set_position(p.step);
+        if p.step % 10 == 0 {
+            bar.set_message(format!("loss {:.4}", p.loss));
+        }
+    })
+    .with_context(|| format!("training on {} into {}", args.data.display(), args.out.display()))?;
+    bar.finish_and_clear();
+    // The configuration goes with the model.
+    std::fs::write(args.out.join("config.toml"), config.to_toml())
+        .with_context(|| format!("writing {}", args.out.join("config.toml").display()))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "trained {} steps in {:.0} s ({:.2} s/step), final loss {:.4}; validation mIoU {:.3} (seen weather), {:.3} (held out); model in {}",
+            report.steps,
+            report.seconds,
+            report.seconds_per_step,
+            report.final_loss,
+            report.val_seen.miou,
+            report.val_held_out.miou,
+            args.out.display()
+        );
+    }
+    Ok(())
+}
+
+fn toml_section<T: serde::Serialize>(name: &str, value: &T) -> String {
+    let mut table = toml::Table::new();
+    if let Ok(toml::Value::Table(t)) = toml::Value::try_from(value) {
+        table.insert(name.to_string(), toml::Value::Table(t));
+    }
+    toml::to_string(&table).unwrap_or_default()
+}
+
+fn perception_eval(config: Config, args: EvalArgs) -> Result<()> {
+    latentdrive_perception::encoder::set_threads(config.perception.threads);
+    let (model, manifest) = latentdrive_perception::train::load_model(&args.model)?;
+    let data = latentdrive_perception::dataset::read_dataset(&args.data)?;
+    let held_out = manifest
+        .dataset
+        .as_ref()
+        .map_or(config.perception.held_out_weather.clone(), |s| s.held_out_weather.clone());
+    let device = latentdrive_perception::encoder::device();
+    let report = latentdrive_perception::eval::evaluate(&model, &data.frames, &held_out, &device);
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        for (name, split) in [("seen weather", &report.seen), ("held-out weather", &report.held_out)] {
+            println!("{name}: {} frames, mIoU {:.3}, pixel accuracy {:.3}", split.frames, split.miou, split.pixel_acc);
+            for (class, iou) in &split.iou {
+                println!("  {class:<13} {iou:.3}");
+            }
+        }
+    }
+    Ok(())
+}
+
+fn perception_bench(config: Config, args: PerceptionBenchArgs) -> Result<()> {
+    let presets = args
+        .presets
+        .iter()
+        .map(|p| p.parse::<Preset>().map_err(anyhow::Error::msg))
+        .collect::<Result<Vec<_>>>()?;
+    latentdrive_perception::encoder::set_threads(config.perception.threads);
+    let threads = rayon_threads();
+    let report = latentdrive_perception::bench::bench(&presets, threads, args.scale);
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!("{} threads", report.threads);
+        for (name, b) in &report.presets {
+            println!(
+                "{name:<5} encode {:.2} ms/image (batch 1), {:.2} ms/image (batch 16); train step {:.3} s (batch 16)",
+                b.encode_ms_per_image_batch1, b.encode_ms_per_image_batch16, b.train_step_seconds_batch16
+            );
+        }
+    }
+    Ok(())
+}
+
+fn rayon_threads() -> usize {
+    latentdrive_perception::encoder::threads()
 }

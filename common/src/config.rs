@@ -219,8 +219,8 @@ pub struct CollectConfig {
 impl Default for CollectConfig {
     fn default() -> Self {
         CollectConfig {
-            episodes: 400,
-            frame_every: 3,
+            episodes: 2000,
+            frame_every: 2,
             max_episode_steps: 150,
             max_hold_steps: 12,
             envs: 16,

@@ -5,6 +5,8 @@ pub mod classes;
 pub mod config;
 pub mod image;
 pub mod rng;
+pub mod transition;
+pub mod wire;
 
 pub use classes::Class;
 pub use rng::Rng;

@@ -1,1 +1,5 @@
-//! The DQN learner service. Not built yet (issue 4); this crate holds its place.
+//! The learner: the paper's DQN in burn (online and target networks, Adam, weight broadcasts
+//! every 256 updates, checkpoints), fed by the replay service.
+
+pub mod dqn;
+pub mod qnet;

@@ -23,6 +23,11 @@ pub fn set_threads(threads: usize) {
     let _ = b.build_global();
 }
 
+/// Threads of the CPU backend's pool.
+pub fn threads() -> usize {
+    rayon::current_num_threads()
+}
+
 /// `batch` HWC RGB images (`batch × 128×128×3` bytes) → `[batch, 3, 128, 128]` in [-1, 1].
 pub fn rgb_to_tensor(rgb: &[u8], batch: usize, device: &Device) -> Tensor<4> {
     assert_eq!(rgb.len(), batch * RGB_BYTES, "expected {batch} RGB images");
@@ -87,7 +92,12 @@ impl LatentEncoder {
         }
     }
 
-    /// `batch` HWC RGB images → `batch × 64` latents, row-major.
+    /// Threads of the CPU backend's pool.
+pub fn threads() -> usize {
+    rayon::current_num_threads()
+}
+
+/// `batch` HWC RGB images → `batch × 64` latents, row-major.
     pub fn encode(&self, rgb: &[u8], batch: usize) -> Vec<f32> {
         if batch == 0 {
             return Vec::new();

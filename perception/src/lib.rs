@@ -9,6 +9,7 @@
 //! - [`encoder`], [`store`]: the exported encoder (`encode(rgb, batch) -> [batch, 64]`) and
 //!   weight files.
 
+pub mod bench;
 pub mod collect;
 pub mod dataset;
 pub mod encoder;

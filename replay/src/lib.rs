@@ -1,1 +1,8 @@
-//! The replay-buffer service. Not built yet (issue 4); this crate holds its place.
+//! The replay-buffer service: a table with Reverb's semantics (capacity with oldest-first
+//! removal, uniform or prioritized sampling, a samples-per-insert rate limiter), made durable
+//! with a write-ahead log and snapshots, and served over zenoh.
+
+pub mod persist;
+pub mod rate_limiter;
+pub mod sum_tree;
+pub mod table;
