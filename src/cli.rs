@@ -34,6 +34,164 @@ pub enum Command {
     /// The perception model: train, evaluate, measure.
     #[command(subcommand)]
     Perception(PerceptionCommand),
+    /// The main job: replay service, learner and actors on this machine over an embedded zenoh
+    /// router, with a live progress line and a run folder.
+    Train(TrainCmdArgs),
+    /// The replay-buffer service alone (for other machines).
+    Replay(RoleArgs),
+    /// The learner alone (for other machines).
+    Learner(LearnerArgs),
+    /// An actor alone: N environments, the encoder, ε-greedy actions (run as many as you like).
+    Actor(ActorArgs),
+    /// Evaluate a policy greedily and print success rate, own-lane fraction, steering jerk and
+    /// return.
+    Eval(PolicyEvalArgs),
+    /// Benchmarks of the distributed loop's parts.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+/// Where a role joins the network and which run it belongs to.
+#[derive(Debug, Args, Clone, Default)]
+pub struct NetArgs {
+    /// Zenoh endpoint(s) to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Zenoh endpoint(s) to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Zenoh mode: peer, client or router [default: the config's `net.mode`; client when
+    /// --connect is given].
+    #[arg(long)]
+    pub mode: Option<String>,
+    /// Run name (the `<run>` of every key) [default: the config's `run.name`].
+    #[arg(long)]
+    pub run: Option<String>,
+    /// Run folder [default: the config's `run.dir`].
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct RoleArgs {
+    #[command(flatten)]
+    pub net: NetArgs,
+    /// This role's id (its status and liveliness keys end with it).
+    #[arg(long, default_value = "0")]
+    pub id: String,
+}
+
+#[derive(Debug, Args)]
+pub struct LearnerArgs {
+    #[command(flatten)]
+    pub net: NetArgs,
+    #[arg(long, default_value = "0")]
+    pub id: String,
+    /// Continue from the newest checkpoint in the run folder.
+    #[arg(long)]
+    pub resume: bool,
+    /// Stop after this many updates (0: run until stopped).
+    #[arg(long, default_value_t = 0)]
+    pub max_updates: u64,
+}
+
+#[derive(Debug, Args)]
+pub struct ActorArgs {
+    #[command(flatten)]
+    pub net: NetArgs,
+    /// This actor's id: transitions go to `transitions/<id>`; it also seeds its episodes.
+    #[arg(long, default_value_t = 0)]
+    pub id: u32,
+    /// How many actors the run has (for Ape-X's per-actor ε).
+    #[arg(long, default_value_t = 1)]
+    pub actors: usize,
+    /// Environments in this process [default: the config's `actor.envs`].
+    #[arg(long)]
+    pub envs: Option<usize>,
+    /// Stop after this many of this actor's environment steps (0: run until stopped).
+    #[arg(long, default_value_t = 0)]
+    pub max_steps: u64,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainCmdArgs {
+    #[command(flatten)]
+    pub net: NetArgs,
+    /// Actor processes [default: the config's `run.actors`].
+    #[arg(long)]
+    pub actors: Option<usize>,
+    /// Stop after this many environment steps, all actors together [default: the config's
+    /// `run.max_steps`].
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Run every role as a thread of this process instead of a child process.
+    #[arg(long)]
+    pub in_process: bool,
+    /// Resume: the learner from its newest checkpoint, the replay service from its snapshot.
+    #[arg(long)]
+    pub resume: bool,
+    /// After training, evaluate the final policy on this many episodes (0: skip).
+    #[arg(long, default_value_t = 0)]
+    pub eval_episodes: usize,
+}
+
+#[derive(Debug, Args)]
+pub struct PolicyEvalArgs {
+    /// A learner checkpoint folder, a run folder (its newest checkpoint) or a shipped policy
+    /// folder (models/policy-*).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    #[command(flatten)]
+    pub world: WorldArgs,
+    /// Episodes [default: the config's `eval.episodes`].
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    /// Record the episodes (RGB, labels, steering, reward, pose) to this MCAP file.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Ingest (transitions/s from K publishers) and batches of 512 served per second.
+    Replay(ReplayBenchArgs),
+    /// DQN updates per second at batch 512, on 1 and 2 threads.
+    Learner(JsonArgs),
+    /// Weight broadcast latency, publish → applied, to N subscribers.
+    Weights(WeightsBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct JsonArgs {
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ReplayBenchArgs {
+    /// Publisher processes.
+    #[arg(long, default_value_t = 4)]
+    pub publishers: usize,
+    /// Seconds per phase.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct WeightsBenchArgs {
+    /// Subscribing actors.
+    #[arg(long, default_value_t = 16)]
+    pub actors: usize,
+    /// Broadcasts timed.
+    #[arg(long, default_value_t = 200)]
+    pub broadcasts: usize,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

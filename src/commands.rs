@@ -1,17 +1,21 @@
 //! The subcommands, each a thin layer over a crate's library.
 
 use crate::cli::{
-    BenchArgs, Cli, CollectArgs, Command, DemoArgs, EvalArgs, PerceptionBenchArgs, PerceptionCommand,
-    RenderArgs, SimCommand, TrainArgs, WorldArgs,
+    ActorArgs, BenchArgs, BenchCommand, Cli, CollectArgs, Command, DemoArgs, EvalArgs, LearnerArgs,
+    NetArgs, PerceptionBenchArgs, PerceptionCommand, PolicyEvalArgs, RenderArgs, RoleArgs,
+    SimCommand, TrainArgs, TrainCmdArgs, WorldArgs,
 };
-use latentdrive_perception::Preset;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use latentdrive_common::classes::colorize;
+use latentdrive_common::config::NetMode;
 use latentdrive_common::config::{Config, TrackKind};
 use latentdrive_common::image::{hstack, vstack, write_rgb_png};
+use latentdrive_perception::Preset;
 use latentdrive_sim::tools::{self, pursuit_action};
 use latentdrive_sim::{Gpu, IMAGE_SIZE, Scenario, VecEnv};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
@@ -24,6 +28,14 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Perception(PerceptionCommand::Train(args)) => perception_train(config, args),
         Command::Perception(PerceptionCommand::Eval(args)) => perception_eval(config, args),
         Command::Perception(PerceptionCommand::Bench(args)) => perception_bench(config, args),
+        Command::Train(args) => train(config, args),
+        Command::Replay(args) => replay(config, args),
+        Command::Learner(args) => learner(config, args),
+        Command::Actor(args) => actor(config, args),
+        Command::Eval(args) => eval(config, args),
+        Command::Bench(BenchCommand::Learner(args)) => crate::bench::learner(args.json),
+        Command::Bench(BenchCommand::Replay(args)) => crate::bench::replay(config, args),
+        Command::Bench(BenchCommand::Weights(args)) => crate::bench::weights(config, args),
     }
 }
 
@@ -208,7 +220,13 @@ fn collect(mut config: Config, args: CollectArgs) -> Result<()> {
     );
     println!("class frequency / loss weight over the training split:");
     for (k, class) in latentdrive_common::Class::ALL.iter().enumerate() {
-        println!("  {:>2} {:<13} {:>8.5} {:>8.5}", class.id(), class.name(), s.class_frequency[k], s.class_weights[k]);
+        println!(
+            "  {:>2} {:<13} {:>8.5} {:>8.5}",
+            class.id(),
+            class.name(),
+            s.class_frequency[k],
+            s.class_weights[k]
+        );
     }
     Ok(())
 }
@@ -222,15 +240,30 @@ fn perception_train(mut config: Config, args: TrainArgs) -> Result<()> {
     }
     config.validate()?;
     latentdrive_perception::encoder::set_threads(config.perception.threads);
-    println!("configuration:\n{}", toml_section("perception", &config.perception));
+    println!(
+        "configuration:\n{}",
+        toml_section("perception", &config.perception)
+    );
     let bar = progress_bar(config.perception.train_steps, "train");
-    let report = latentdrive_perception::train::train(&config.perception, &args.data, &args.out, args.resume, |p| {
-        bar.set_position(p.step);
-        if p.step % 10 == 0 {
-            bar.set_message(format!("loss {:.4}", p.loss));
-        }
-    })
-    .with_context(|| format!("training on {} into {}", args.data.display(), args.out.display()))?;
+    let report = latentdrive_perception::train::train(
+        &config.perception,
+        &args.data,
+        &args.out,
+        args.resume,
+        |p| {
+            bar.set_position(p.step);
+            if p.step % 10 == 0 {
+                bar.set_message(format!("loss {:.4}", p.loss));
+            }
+        },
+    )
+    .with_context(|| {
+        format!(
+            "training on {} into {}",
+            args.data.display(),
+            args.out.display()
+        )
+    })?;
     bar.finish_and_clear();
     // The configuration goes with the model.
     std::fs::write(args.out.join("config.toml"), config.to_toml())
@@ -267,14 +300,22 @@ fn perception_eval(config: Config, args: EvalArgs) -> Result<()> {
     let held_out = manifest
         .dataset
         .as_ref()
-        .map_or(config.perception.held_out_weather.clone(), |s| s.held_out_weather.clone());
+        .map_or(config.perception.held_out_weather.clone(), |s| {
+            s.held_out_weather.clone()
+        });
     let device = latentdrive_perception::encoder::device();
     let report = latentdrive_perception::eval::evaluate(&model, &data.frames, &held_out, &device);
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
-        for (name, split) in [("seen weather", &report.seen), ("held-out weather", &report.held_out)] {
-            println!("{name}: {} frames, mIoU {:.3}, pixel accuracy {:.3}", split.frames, split.miou, split.pixel_acc);
+        for (name, split) in [
+            ("seen weather", &report.seen),
+            ("held-out weather", &report.held_out),
+        ] {
+            println!(
+                "{name}: {} frames, mIoU {:.3}, pixel accuracy {:.3}",
+                split.frames, split.miou, split.pixel_acc
+            );
             for (class, iou) in &split.iou {
                 println!("  {class:<13} {iou:.3}");
             }
@@ -299,7 +340,9 @@ fn perception_bench(config: Config, args: PerceptionBenchArgs) -> Result<()> {
         for (name, b) in &report.presets {
             println!(
                 "{name:<5} encode {:.2} ms/image (batch 1), {:.2} ms/image (batch 16); train step {:.3} s (batch 16)",
-                b.encode_ms_per_image_batch1, b.encode_ms_per_image_batch16, b.train_step_seconds_batch16
+                b.encode_ms_per_image_batch1,
+                b.encode_ms_per_image_batch16,
+                b.train_step_seconds_batch16
             );
         }
     }
@@ -308,4 +351,222 @@ fn perception_bench(config: Config, args: PerceptionBenchArgs) -> Result<()> {
 
 fn rayon_threads() -> usize {
     latentdrive_perception::encoder::threads()
+}
+
+/// A flag set by Ctrl-C or SIGTERM: every service stops cleanly (actors flush, the learner
+/// checkpoints, the replay service snapshots).
+pub fn shutdown_flag() -> Arc<AtomicBool> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let f = flag.clone();
+    if let Err(e) = ctrlc::set_handler(move || f.store(true, std::sync::atomic::Ordering::SeqCst)) {
+        tracing::warn!(error = %e, "no signal handler: stop with SIGKILL only");
+    }
+    flag
+}
+
+fn apply_net(config: &mut Config, net: &NetArgs) -> Result<()> {
+    if !net.connect.is_empty() {
+        config.net.connect = net.connect.clone();
+        config.net.mode = NetMode::Client;
+    }
+    if !net.listen.is_empty() {
+        config.net.listen = net.listen.clone();
+    }
+    if let Some(m) = &net.mode {
+        config.net.mode = match m.as_str() {
+            "peer" => NetMode::Peer,
+            "client" => NetMode::Client,
+            "router" => NetMode::Router,
+            other => {
+                anyhow::bail!("unknown zenoh mode `{other}` (expected peer, client or router)")
+            }
+        };
+    }
+    if let Some(r) = &net.run {
+        config.run.name = r.clone();
+    }
+    if let Some(d) = &net.run_dir {
+        config.run.dir = d.display().to_string();
+    }
+    config.validate()?;
+    Ok(())
+}
+
+fn print_start(role: &str, config: &Config) {
+    tracing::info!(role, run = %config.run.name, "starting");
+    eprintln!("configuration:\n{}", config.to_toml());
+}
+
+fn replay(mut config: Config, args: RoleArgs) -> Result<()> {
+    apply_net(&mut config, &args.net)?;
+    print_start("replay", &config);
+    let status = latentdrive_replay::service::run(&config, &args.id, shutdown_flag())?;
+    eprintln!(
+        "replay stopped: {} transitions held, {} accepted",
+        status.table.size, status.env_steps
+    );
+    Ok(())
+}
+
+fn learner(mut config: Config, args: LearnerArgs) -> Result<()> {
+    apply_net(&mut config, &args.net)?;
+    latentdrive_perception::encoder::set_threads(config.learner.threads);
+    print_start("learner", &config);
+    let status = latentdrive_learner::service::run(
+        &config,
+        &args.id,
+        args.resume,
+        args.max_updates,
+        shutdown_flag(),
+    )?;
+    eprintln!(
+        "learner stopped after {} updates (weights version {})",
+        status.updates, status.weights_version
+    );
+    Ok(())
+}
+
+fn actor(mut config: Config, args: ActorArgs) -> Result<()> {
+    apply_net(&mut config, &args.net)?;
+    if let Some(n) = args.envs {
+        config.actor.envs = n;
+        config.validate()?;
+    }
+    latentdrive_perception::encoder::set_threads(config.perception.threads);
+    print_start("actor", &config);
+    let status = latentdrive_actor::service::run(
+        &config,
+        args.id,
+        args.actors,
+        args.max_steps,
+        shutdown_flag(),
+    )?;
+    eprintln!(
+        "actor {} stopped after {} steps, {} episodes",
+        args.id, status.env_steps, status.episodes
+    );
+    Ok(())
+}
+
+fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
+    apply_net(&mut config, &args.net)?;
+    if let Some(k) = args.actors {
+        config.run.actors = k;
+    }
+    if let Some(n) = args.max_steps {
+        config.run.max_steps = n;
+    }
+    config.validate()?;
+    println!("configuration:\n{}", config.to_toml());
+    let opts = crate::train::TrainOptions {
+        in_process: args.in_process,
+        resume: args.resume,
+    };
+    let summary = crate::train::train(config.clone(), opts, shutdown_flag())?;
+    println!(
+        "trained: {} environment steps, {} episodes, {} updates in {:.0} s; success over the last 100 episodes {:.0}%",
+        summary.env_steps,
+        summary.episodes,
+        summary.updates,
+        summary.seconds,
+        summary.recent_success_rate * 100.0
+    );
+    if let Some(ck) = &summary.checkpoint {
+        println!("final checkpoint: {ck}");
+        if args.eval_episodes > 0 {
+            eval(
+                config,
+                PolicyEvalArgs {
+                    checkpoint: ck.into(),
+                    world: WorldArgs {
+                        track: None,
+                        weather: None,
+                    },
+                    episodes: Some(args.eval_episodes),
+                    json: false,
+                    record: None,
+                },
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// A policy folder's Q-network and the configuration it was trained with.
+fn load_policy(
+    path: &std::path::Path,
+    fallback: &Config,
+) -> Result<(latentdrive_learner::qnet::QPolicy, Config)> {
+    let mut dir = path.to_path_buf();
+    if !dir.join("online.safetensors").exists() {
+        // A run folder: its newest checkpoint.
+        let mut run_cfg = fallback.clone();
+        run_cfg.run.dir = path.display().to_string();
+        dir = latentdrive_learner::service::checkpoints(&run_cfg)
+            .pop()
+            .with_context(|| {
+                format!(
+                    "{}: no online.safetensors and no checkpoint under learner/checkpoints",
+                    path.display()
+                )
+            })?;
+    }
+    let cfg = match Config::load(&dir.join("config.toml")) {
+        Ok(c) => c,
+        Err(_) => fallback.clone(),
+    };
+    let weights = dir.join("online.safetensors");
+    let bytes =
+        std::fs::read(&weights).with_context(|| format!("reading {}", weights.display()))?;
+    let policy = latentdrive_learner::qnet::QPolicy::from_bytes(&bytes, cfg.sim.actions.len())
+        .with_context(|| format!("loading {}", weights.display()))?;
+    Ok((policy, cfg))
+}
+
+fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
+    let (policy, mut cfg) = load_policy(&args.checkpoint, &config)?;
+    // The policy's own action set and encoder; the command line picks track and weather.
+    cfg.eval = config.eval.clone();
+    let track = args.world.track.unwrap_or(config.sim.track);
+    let weather = args.world.weather.unwrap_or(config.sim.weather);
+    let episodes = args.episodes.unwrap_or(cfg.eval.episodes as usize);
+    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+    latentdrive_perception::encoder::set_threads(config.perception.threads);
+    let encoder_dir = std::path::Path::new(&cfg.actor.encoder);
+    let encoder = latentdrive_perception::LatentEncoder::load(encoder_dir).with_context(|| {
+        format!(
+            "loading the encoder the policy was trained with ({})",
+            encoder_dir.display()
+        )
+    })?;
+    let gpu = Gpu::new()?;
+    let bar = progress_bar(episodes as u64, "eval");
+    let report = latentdrive_actor::eval::evaluate(
+        &cfg,
+        &policy,
+        &encoder,
+        track,
+        weather,
+        episodes,
+        args.record.as_deref(),
+        gpu,
+        |k| bar.set_position(k as u64),
+    )?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} episodes on {} / {}: success {:.1}%, own lane {:.1}% of steps, mean |Δsteer| {:.3}, mean return {:.1}, crashes {:.1}%",
+            report.episodes,
+            report.track,
+            report.weather,
+            report.success_rate * 100.0,
+            report.own_lane_fraction * 100.0,
+            report.mean_abs_dsteer,
+            report.mean_return,
+            report.crash_rate * 100.0
+        );
+    }
+    Ok(())
 }

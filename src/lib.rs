@@ -1,7 +1,10 @@
 //! The `latentdrive` command line: one binary whose subcommands wire the crates together.
 
+pub mod bench;
 pub mod cli;
 pub mod commands;
 pub mod logging;
+pub mod plots;
+pub mod train;
 
 pub use commands::run;

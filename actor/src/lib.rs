@@ -1,2 +1,11 @@
-//! The actor service: vectorised environments, encoding, ε-greedy action selection and
-//! transition publishing over zenoh. Not built yet (issue 4); this crate holds its place.
+//! The actor service: vectorised environments, the semantic encoder, ε-greedy action
+//! selection over the newest Q-network weights, and transitions published over zenoh.
+//!
+//! - [`explore`]: the paper's linear ε decay and Ape-X's per-actor ε.
+//! - [`nstep`]: n-step returns.
+//! - [`service`]: the process's loop and its zenoh traffic.
+
+pub mod eval;
+pub mod explore;
+pub mod nstep;
+pub mod service;

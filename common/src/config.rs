@@ -311,11 +311,395 @@ impl PerceptionConfig {
     }
 }
 
+/// `[run]`: where a run lives and what it is called on the network.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Run name: the second element of every key expression (`latentdrive/<name>/…`).
+    pub name: String,
+    /// Run folder: config, metrics, plots, checkpoints, logs, replay snapshots.
+    pub dir: String,
+    /// Stop after this many environment steps, all actors together (0: no limit).
+    pub max_steps: u64,
+    /// Actor processes `latentdrive train` starts on this machine.
+    pub actors: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            name: "default".into(),
+            dir: "runs/default".into(),
+            max_steps: 150_000,
+            actors: 1,
+        }
+    }
+}
+
+/// Whether a run name is usable inside key expressions: 1–64 of `[A-Za-z0-9_-]`.
+pub fn valid_run_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 64
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+}
+
+impl RunConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if !valid_run_name(&self.name) {
+            return Err(invalid(
+                "run.name",
+                format!(
+                    "`{}` must be 1–64 characters of A–Z, a–z, 0–9, _ and -",
+                    self.name
+                ),
+            ));
+        }
+        if self.dir.is_empty() {
+            return Err(invalid("run.dir", "must not be empty"));
+        }
+        if self.actors > 64 {
+            return Err(invalid(
+                "run.actors",
+                "at most 64 actor processes on one machine",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Zenoh session mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NetMode {
+    Peer,
+    Client,
+    Router,
+}
+
+/// `[net]`: how a process joins the zenoh network.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetConfig {
+    /// "peer", "client" (through a router) or "router".
+    pub mode: NetMode,
+    /// Endpoints to connect to, e.g. ["tcp/10.0.0.5:7447"].
+    pub connect: Vec<String>,
+    /// Endpoints to listen on, e.g. ["tcp/0.0.0.0:7447"].
+    pub listen: Vec<String>,
+    /// UDP multicast scouting (off: explicit endpoints only; multicast does not cross docker
+    /// networks or most clouds).
+    pub multicast_scouting: bool,
+    /// Link lease, ms: a silent peer is declared dead (and its liveliness tokens dropped)
+    /// after this long.
+    pub lease_ms: u64,
+    /// Keep-alive messages per lease.
+    pub keep_alive: u32,
+    /// Zenoh user name and password for authenticated deployments (empty: none).
+    pub user: String,
+    pub password: String,
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        NetConfig {
+            mode: NetMode::Peer,
+            connect: Vec::new(),
+            listen: Vec::new(),
+            multicast_scouting: false,
+            lease_ms: 3000,
+            keep_alive: 4,
+            user: String::new(),
+            password: String::new(),
+        }
+    }
+}
+
+impl NetConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        for e in self.connect.iter().chain(&self.listen) {
+            let Some((proto, addr)) = e.split_once('/') else {
+                return Err(invalid(
+                    "net.connect",
+                    format!("`{e}` is not an endpoint like tcp/HOST:PORT"),
+                ));
+            };
+            if proto.is_empty() || addr.is_empty() {
+                return Err(invalid(
+                    "net.connect",
+                    format!("`{e}` is not an endpoint like tcp/HOST:PORT"),
+                ));
+            }
+        }
+        if self.lease_ms < 500 || self.lease_ms > 600_000 {
+            return Err(invalid("net.lease_ms", "must be between 500 and 600000"));
+        }
+        if self.keep_alive == 0 {
+            return Err(invalid("net.keep_alive", "must be at least 1"));
+        }
+        if self.user.is_empty() != self.password.is_empty() {
+            return Err(invalid("net.user", "user and password go together"));
+        }
+        Ok(())
+    }
+}
+
+/// `[replay]`: the replay table (Reverb semantics).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Transitions held; the oldest is removed first (the paper's 7500).
+    pub capacity: usize,
+    /// Transitions before the first sample (CleanRL's learning_starts).
+    pub min_size: usize,
+    /// Sampled transitions per inserted one: 512 keeps the paper's pace of one update of 512
+    /// per environment step (all actors together). 0 switches the rate limiter off.
+    pub samples_per_insert: f64,
+    /// How many inserts the learner may lead or lag that pace by.
+    pub rate_tolerance: f64,
+    /// Prioritized replay (sum tree) instead of uniform sampling.
+    pub prioritized: bool,
+    /// Prioritization exponent α.
+    pub alpha: f64,
+    /// Importance-sampling exponent β at the start; it anneals linearly to 1.
+    pub beta_start: f64,
+    /// Sampled batches over which β reaches 1.
+    pub beta_steps: u64,
+    /// Snapshot the table to the run folder this often, seconds (a write-ahead log covers
+    /// the time between).
+    pub snapshot_every_s: f64,
+    /// Seed of the sampling.
+    pub seed: u64,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        ReplayConfig {
+            capacity: 7500,
+            min_size: 1000,
+            samples_per_insert: 512.0,
+            rate_tolerance: 2000.0,
+            prioritized: false,
+            alpha: 0.6,
+            beta_start: 0.4,
+            beta_steps: 100_000,
+            snapshot_every_s: 10.0,
+            seed: 11,
+        }
+    }
+}
+
+impl ReplayConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.capacity == 0 {
+            return Err(invalid("replay.capacity", "must be at least 1"));
+        }
+        if self.min_size == 0 || self.min_size > self.capacity {
+            return Err(invalid(
+                "replay.min_size",
+                "must be between 1 and the capacity",
+            ));
+        }
+        if !(self.samples_per_insert >= 0.0 && self.samples_per_insert.is_finite()) {
+            return Err(invalid(
+                "replay.samples_per_insert",
+                "must be 0 (off) or positive",
+            ));
+        }
+        if !(self.rate_tolerance >= 1.0 && self.rate_tolerance.is_finite()) {
+            return Err(invalid("replay.rate_tolerance", "must be at least 1"));
+        }
+        if !(0.0..=1.0).contains(&self.alpha) || !(0.0..=1.0).contains(&self.beta_start) {
+            return Err(invalid(
+                "replay.alpha",
+                "alpha and beta_start must be in [0, 1]",
+            ));
+        }
+        if self.snapshot_every_s.is_nan() || self.snapshot_every_s <= 0.0 {
+            return Err(invalid("replay.snapshot_every_s", "must be positive"));
+        }
+        Ok(())
+    }
+}
+
+/// `[learner]`: the DQN.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Transitions per update (the paper's 512).
+    pub batch_size: usize,
+    /// Discount factor γ (the paper's 0.999).
+    pub gamma: f64,
+    /// Adam's learning rate.
+    pub learning_rate: f64,
+    /// Copy the online network into the target network every this many updates (256).
+    pub target_update_period: u64,
+    /// Broadcast the weights to the actors every this many updates (256).
+    pub weights_period: u64,
+    /// Double DQN targets (off in the paper).
+    pub double_dqn: bool,
+    /// Huber instead of ½·td² loss (off in the paper).
+    pub huber: bool,
+    /// Save a checkpoint every this many updates.
+    pub checkpoint_every: u64,
+    /// Sample requests kept in flight to the replay service.
+    pub requests_in_flight: usize,
+    /// Keep the replay table inside the learner's process instead of querying the service.
+    pub colocated_replay: bool,
+    /// CPU threads of the network backend (1 measured fastest for this MLP).
+    pub threads: usize,
+    /// Seed of the weight initialization.
+    pub seed: u64,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        LearnerConfig {
+            batch_size: 512,
+            gamma: 0.999,
+            learning_rate: 1e-3,
+            target_update_period: 256,
+            weights_period: 256,
+            double_dqn: false,
+            huber: false,
+            checkpoint_every: 5000,
+            requests_in_flight: 4,
+            colocated_replay: false,
+            threads: 1,
+            seed: 5,
+        }
+    }
+}
+
+impl LearnerConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.batch_size == 0 || self.batch_size > 16384 {
+            return Err(invalid("learner.batch_size", "must be between 1 and 16384"));
+        }
+        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err(invalid("learner.gamma", "must be in (0, 1]"));
+        }
+        if !(self.learning_rate > 0.0 && self.learning_rate < 1.0) {
+            return Err(invalid("learner.learning_rate", "must be in (0, 1)"));
+        }
+        if self.target_update_period == 0 || self.weights_period == 0 || self.checkpoint_every == 0
+        {
+            return Err(invalid(
+                "learner.target_update_period",
+                "target_update_period, weights_period and checkpoint_every must be at least 1",
+            ));
+        }
+        if self.requests_in_flight == 0 || self.requests_in_flight > 64 {
+            return Err(invalid(
+                "learner.requests_in_flight",
+                "must be between 1 and 64",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// `[actor]`: environments, encoder and exploration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// Environments per actor process (stepped and rendered together).
+    pub envs: usize,
+    /// Transitions per published message.
+    pub publish_batch: usize,
+    /// Model folder of the perception encoder.
+    pub encoder: String,
+    /// ε at the start (the paper's 0.9).
+    pub epsilon_start: f64,
+    /// ε at the end of the decay (the paper: below 0.05 after 10^5 steps).
+    pub epsilon_end: f64,
+    /// Environment steps, all actors together, over which ε falls linearly.
+    pub epsilon_decay_steps: u64,
+    /// Ape-X's constant per-actor ε_i = base^(1 + 7·i/(N−1)) instead of the decay.
+    pub per_actor_epsilon: bool,
+    /// Ape-X's base ε (0.4).
+    pub per_actor_epsilon_base: f64,
+    /// n of n-step returns (1: the paper's one-step targets).
+    pub n_step: usize,
+    /// Seed of episodes and exploration; each actor mixes in its id.
+    pub seed: u64,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        ActorConfig {
+            envs: 8,
+            publish_batch: 64,
+            encoder: "models/encoder-default".into(),
+            epsilon_start: 0.9,
+            epsilon_end: 0.05,
+            epsilon_decay_steps: 100_000,
+            per_actor_epsilon: false,
+            per_actor_epsilon_base: 0.4,
+            n_step: 1,
+            seed: 3,
+        }
+    }
+}
+
+impl ActorConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.envs == 0 || self.envs > 256 {
+            return Err(invalid("actor.envs", "must be between 1 and 256"));
+        }
+        if self.publish_batch == 0 || self.publish_batch > 4096 {
+            return Err(invalid("actor.publish_batch", "must be between 1 and 4096"));
+        }
+        for (key, v) in [
+            ("actor.epsilon_start", self.epsilon_start),
+            ("actor.epsilon_end", self.epsilon_end),
+            ("actor.per_actor_epsilon_base", self.per_actor_epsilon_base),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(invalid(key, "must be in [0, 1]"));
+            }
+        }
+        if self.n_step == 0 || self.n_step > 32 {
+            return Err(invalid("actor.n_step", "must be between 1 and 32"));
+        }
+        Ok(())
+    }
+}
+
+/// `[eval]`: greedy evaluation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Episodes per evaluation.
+    pub episodes: u32,
+    /// First track seed of the evaluation episodes (kept apart from training seeds).
+    pub seed: u64,
+    /// Environments evaluated together.
+    pub envs: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            episodes: 100,
+            seed: 1_000_000,
+            envs: 16,
+        }
+    }
+}
+
 /// The whole configuration file.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
+    pub run: RunConfig,
+    pub net: NetConfig,
     pub sim: SimConfig,
+    pub actor: ActorConfig,
+    pub replay: ReplayConfig,
+    pub learner: LearnerConfig,
+    pub eval: EvalConfig,
     pub collect: CollectConfig,
     pub perception: PerceptionConfig,
 }
@@ -338,7 +722,12 @@ impl Config {
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.run.validate()?;
+        self.net.validate()?;
         self.sim.validate()?;
+        self.actor.validate()?;
+        self.replay.validate()?;
+        self.learner.validate()?;
         self.collect.validate()?;
         self.perception.validate()
     }

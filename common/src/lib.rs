@@ -4,6 +4,9 @@
 pub mod classes;
 pub mod config;
 pub mod image;
+pub mod keys;
+pub mod messages;
+pub mod net;
 pub mod rng;
 pub mod transition;
 pub mod wire;

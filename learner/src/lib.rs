@@ -3,3 +3,4 @@
 
 pub mod dqn;
 pub mod qnet;
+pub mod service;

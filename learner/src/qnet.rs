@@ -1,1 +1,352 @@
-//! (being written)
+//! The paper's control model: an MLP from the 64-float latent to one Q-value per action, its
+//! weights files (safetensors), and [`QPolicy`], the inference-only copy that actors act with.
+//!
+//! Layers: 64 → 100 → 50 → 25 → 15 → 8 → `num_actions`, ReLU between layers and none on the
+//! output. Tensors are named `layers.{i}.weight` (`[d_in, d_out]`, burn's layout) and
+//! `layers.{i}.bias` (`[d_out]`), `i` = 0..6.
+
+use burn::module::{Param, ParamId};
+use burn::nn::{Linear, LinearConfig};
+use burn::prelude::*;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::activation::relu;
+use latentdrive_common::transition::LATENT_DIM;
+use safetensors::{Dtype, SafeTensors};
+use std::collections::BTreeMap;
+
+/// Widths of the hidden layers, input side first.
+pub const HIDDEN: [usize; 5] = [100, 50, 25, 15, 8];
+
+/// Largest action set: actions travel as `u8` indices.
+pub const MAX_ACTIONS: usize = 256;
+
+/// Why a weights buffer was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum QNetError {
+    /// The requested action count is outside `1..=MAX_ACTIONS`.
+    #[error("invalid action count {0} (expected 1..={MAX_ACTIONS})")]
+    ActionCount(usize),
+    /// Not a safetensors container (truncated, random bytes, bad header).
+    #[error("not a safetensors file: {0}")]
+    Format(String),
+    /// The file's tensors are not exactly those of the network.
+    #[error(
+        "not a Q-network with {num_actions} actions: missing {missing:?}, unexpected {unexpected:?}"
+    )]
+    Tensors {
+        num_actions: usize,
+        missing: Vec<String>,
+        unexpected: Vec<String>,
+    },
+    /// A tensor has the wrong shape (e.g. a 5-action network loaded as a 3-action one).
+    #[error("tensor `{name}` has shape {found:?}, expected {expected:?}")]
+    Shape {
+        name: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
+    /// A tensor is not stored as little-endian f32.
+    #[error("tensor `{name}` has dtype {found}, expected F32")]
+    Dtype { name: String, found: String },
+    /// A tensor holds NaN or infinity.
+    #[error("tensor `{name}` holds a non-finite value")]
+    NonFinite { name: String },
+    /// burn-store failed (serializing, or applying a file that passed the checks above).
+    #[error("weights store: {0}")]
+    Store(String),
+}
+
+/// The Q-network: an MLP from latent to Q-values.
+#[derive(Module, Debug)]
+pub struct QNetwork {
+    /// The six linear layers, input side first.
+    pub layers: Vec<Linear>,
+}
+
+/// `(d_in, d_out)` of each layer for `num_actions` outputs.
+fn layer_dims(num_actions: usize) -> Vec<(usize, usize)> {
+    let mut widths = vec![LATENT_DIM];
+    widths.extend(HIDDEN);
+    widths.push(num_actions);
+    widths.windows(2).map(|w| (w[0], w[1])).collect()
+}
+
+/// Every tensor the weights file of a `num_actions` network holds, with its shape.
+fn expected_tensors(num_actions: usize) -> BTreeMap<String, Vec<usize>> {
+    let mut out = BTreeMap::new();
+    for (i, (d_in, d_out)) in layer_dims(num_actions).into_iter().enumerate() {
+        out.insert(format!("layers.{i}.weight"), vec![d_in, d_out]);
+        out.insert(format!("layers.{i}.bias"), vec![d_out]);
+    }
+    out
+}
+
+/// A parameter with a fixed id. burn keys optimizer state by parameter id and ids are random
+/// by default; fixed ids let a network rebuilt from a checkpoint pick up its saved Adam moments.
+fn with_id<const D: usize>(param: Param<Tensor<D>>, id: u64) -> Param<Tensor<D>> {
+    let (_, value, mapper) = param.consume();
+    Param::from_mapped_value(ParamId::from(id), value, mapper)
+}
+
+impl QNetwork {
+    /// A freshly initialized network (burn's default Kaiming-uniform init, drawn from the
+    /// device's generator: seed it with `device.seed(..)` for reproducible weights).
+    ///
+    /// # Panics
+    ///
+    /// If `num_actions` is outside `1..=MAX_ACTIONS` (configurations are validated before).
+    pub fn new(num_actions: usize, device: &Device) -> QNetwork {
+        assert!(
+            (1..=MAX_ACTIONS).contains(&num_actions),
+            "invalid action count {num_actions}"
+        );
+        let layers = layer_dims(num_actions)
+            .into_iter()
+            .enumerate()
+            .map(|(i, (d_in, d_out))| {
+                let layer = LinearConfig::new(d_in, d_out).init(device);
+                let id = 2 * i as u64 + 1;
+                Linear {
+                    weight: with_id(layer.weight, id),
+                    bias: layer.bias.map(|b| with_id(b, id + 1)),
+                }
+            })
+            .collect();
+        QNetwork { layers }
+    }
+
+    /// Q-values `[batch, num_actions]` of latents `[batch, 64]`.
+    pub fn forward(&self, latents: Tensor<2>) -> Tensor<2> {
+        let last = self.layers.len() - 1;
+        let mut x = latents;
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(x);
+            if i < last {
+                x = relu(x);
+            }
+        }
+        x
+    }
+
+    /// The layer widths, e.g. `mlp 64-100-50-25-15-8-3 relu`.
+    pub fn architecture(&self) -> String {
+        let mut widths = vec![LATENT_DIM];
+        widths.extend(self.layers.iter().map(|l| l.weight.val().dims()[1]));
+        let widths: Vec<String> = widths.iter().map(usize::to_string).collect();
+        format!("mlp {} relu", widths.join("-"))
+    }
+
+    /// Size of the action set (width of the output layer).
+    pub fn num_actions(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.weight.val().dims()[1])
+    }
+
+    /// The weights as a safetensors file (burn naming). The same weights always give the same
+    /// bytes (one metadata entry, as burn's default ones come out in random order).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut store = SafetensorsStore::from_bytes(None)
+            .clear_metadata()
+            .metadata("architecture", self.architecture());
+        // Writing a module's own f32 tensors to memory cannot fail.
+        self.save_into(&mut store)
+            .expect("serializing Q-network weights");
+        store.get_bytes().expect("serialized Q-network weights")
+    }
+
+    /// A network from a weights file, on `device`. The file must hold exactly this
+    /// architecture for `num_actions` (no tensor missing or extra, every shape right, f32) and
+    /// only finite values; anything else is an error, never a panic.
+    pub fn from_bytes(
+        bytes: &[u8],
+        num_actions: usize,
+        device: &Device,
+    ) -> Result<QNetwork, QNetError> {
+        check_weights(bytes, num_actions)?;
+        let mut net = QNetwork::new(num_actions, device);
+        let mut store = SafetensorsStore::from_bytes(Some(bytes.to_vec())).allow_partial(false);
+        let result = net
+            .load_from(&mut store)
+            .map_err(|e| QNetError::Store(e.to_string()))?;
+        if !result.is_success() || !result.missing.is_empty() || !result.unused.is_empty() {
+            return Err(QNetError::Store(format!(
+                "does not fit: missing {:?}, unused {:?}, errors {:?}",
+                result.missing, result.unused, result.errors
+            )));
+        }
+        Ok(net)
+    }
+}
+
+/// Checks a weights file against the architecture before burn sees it (burn-store aborts the
+/// process if applying a tensor panics, so nothing questionable may reach it).
+fn check_weights(bytes: &[u8], num_actions: usize) -> Result<(), QNetError> {
+    if !(1..=MAX_ACTIONS).contains(&num_actions) {
+        return Err(QNetError::ActionCount(num_actions));
+    }
+    let file = SafeTensors::deserialize(bytes).map_err(|e| QNetError::Format(e.to_string()))?;
+    let expected = expected_tensors(num_actions);
+    let names = file.names();
+    let missing: Vec<String> = expected
+        .keys()
+        .filter(|k| !names.contains(&k.as_str()))
+        .cloned()
+        .collect();
+    let mut unexpected: Vec<String> = names
+        .iter()
+        .filter(|n| !expected.contains_key(**n))
+        .map(|n| n.to_string())
+        .collect();
+    unexpected.sort();
+    if !missing.is_empty() || !unexpected.is_empty() {
+        return Err(QNetError::Tensors {
+            num_actions,
+            missing,
+            unexpected,
+        });
+    }
+    for (name, shape) in &expected {
+        let view = file
+            .tensor(name)
+            .map_err(|e| QNetError::Format(e.to_string()))?;
+        if view.shape() != shape.as_slice() {
+            return Err(QNetError::Shape {
+                name: name.clone(),
+                expected: shape.clone(),
+                found: view.shape().to_vec(),
+            });
+        }
+        if view.dtype() != Dtype::F32 {
+            return Err(QNetError::Dtype {
+                name: name.clone(),
+                found: format!("{:?}", view.dtype()),
+            });
+        }
+        let finite = view
+            .data()
+            .chunks_exact(4)
+            .all(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite());
+        if !finite {
+            return Err(QNetError::NonFinite { name: name.clone() });
+        }
+    }
+    Ok(())
+}
+
+/// Index of the largest value; ties go to the lowest index, NaN never wins.
+pub fn argmax(values: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in values.iter().enumerate().skip(1) {
+        if v > values[best] || values[best].is_nan() && !v.is_nan() {
+            best = i;
+        }
+    }
+    best
+}
+
+/// An inference-only Q-network (plain device, no autodiff), for actors.
+#[derive(Clone, Debug)]
+pub struct QPolicy {
+    net: QNetwork,
+    device: Device,
+    num_actions: usize,
+}
+
+impl QPolicy {
+    /// The policy of a network (copied without autodiff onto the plain device).
+    pub fn new(net: &QNetwork) -> QPolicy {
+        let net = net.valid();
+        let device = net
+            .layers
+            .first()
+            .map_or_else(Device::default, |l| l.weight.val().device());
+        let num_actions = net.num_actions();
+        QPolicy {
+            net,
+            device,
+            num_actions,
+        }
+    }
+
+    /// A policy from a weights file (see [`QNetwork::from_bytes`]), on the default device.
+    pub fn from_bytes(bytes: &[u8], num_actions: usize) -> Result<QPolicy, QNetError> {
+        let device = Device::default();
+        let net = QNetwork::from_bytes(bytes, num_actions, &device)?;
+        Ok(QPolicy {
+            net,
+            device,
+            num_actions,
+        })
+    }
+
+    /// Size of the action set.
+    pub fn num_actions(&self) -> usize {
+        self.num_actions
+    }
+
+    /// Q-values of `batch` latents given row-major (`batch × 64` floats), returned row-major
+    /// (`batch × num_actions`).
+    ///
+    /// # Panics
+    ///
+    /// If `latents.len() != batch * 64`.
+    pub fn q_values(&self, latents: &[f32], batch: usize) -> Vec<f32> {
+        assert_eq!(
+            latents.len(),
+            batch * LATENT_DIM,
+            "q_values: {} floats for a batch of {batch} latents",
+            latents.len()
+        );
+        if batch == 0 {
+            return Vec::new();
+        }
+        let x = Tensor::<2>::from_data(
+            TensorData::new(latents.to_vec(), [batch, LATENT_DIM]),
+            &self.device,
+        );
+        self.net
+            .forward(x)
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("the network outputs f32")
+    }
+
+    /// The greedy action of each latent (argmax of its Q-values; ties go to the lowest index).
+    ///
+    /// # Panics
+    ///
+    /// If `latents.len() != batch * 64`.
+    pub fn greedy(&self, latents: &[f32], batch: usize) -> Vec<usize> {
+        self.q_values(latents, batch)
+            .chunks_exact(self.num_actions)
+            .map(argmax)
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn argmax_ties_go_to_lowest_index() {
+        assert_eq!(argmax(&[1.0, 3.0, 3.0]), 1);
+        assert_eq!(argmax(&[2.0, 2.0, 2.0]), 0);
+        assert_eq!(argmax(&[f32::NAN, 1.0, 0.0]), 1);
+        assert_eq!(argmax(&[0.0, f32::NAN, 1.0]), 2);
+    }
+
+    #[test]
+    fn file_names_match_the_module() {
+        let net = QNetwork::new(5, &Device::default());
+        let names: Vec<String> = net
+            .collect(None, None, false)
+            .into_iter()
+            .map(|t| t.name)
+            .collect();
+        let expected: Vec<String> = expected_tensors(5).into_keys().collect();
+        let mut sorted = names.clone();
+        sorted.sort();
+        assert_eq!(sorted, expected);
+        assert_eq!(net.num_actions(), 5);
+    }
+}

@@ -40,9 +40,17 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
     let rgb: Vec<u8> = (0..16 * RGB_BYTES).map(|i| (i * 7 % 251) as u8).collect();
     let frames: Vec<Frame> = (0..16)
         .map(|k| Frame {
-            info: FrameInfo { track: TrackKind::Straight, weather: Weather::Clear, seed: k, episode: 0, step: 0 },
+            info: FrameInfo {
+                track: TrackKind::Straight,
+                weather: Weather::Clear,
+                seed: k,
+                episode: 0,
+                step: 0,
+            },
             rgb: rgb[k as usize * RGB_BYTES..(k as usize + 1) * RGB_BYTES].to_vec(),
-            labels: (0..LABEL_BYTES).map(|i| (i / 1300 % NUM_CLASSES) as u8).collect(),
+            labels: (0..LABEL_BYTES)
+                .map(|i| (i / 1300 % NUM_CLASSES) as u8)
+                .collect(),
         })
         .collect();
     let refs: Vec<&Frame> = frames.iter().collect();
@@ -55,8 +63,13 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
         let b16 = per_call(reps(8), || {
             std::hint::black_box(enc.encode(&rgb, 16));
         });
-        let cfg = PerceptionConfig { preset: preset.name().into(), batch_size: 16, ..PerceptionConfig::default() };
-        let mut trainer = Trainer::new(&cfg, [1.0 / NUM_CLASSES as f64; NUM_CLASSES]).expect("preset is valid");
+        let cfg = PerceptionConfig {
+            preset: preset.name().into(),
+            batch_size: 16,
+            ..PerceptionConfig::default()
+        };
+        let mut trainer =
+            Trainer::new(&cfg, [1.0 / NUM_CLASSES as f64; NUM_CLASSES]).expect("preset is valid");
         let step = per_call(reps(3), || {
             trainer.step_on(&refs);
         });
@@ -70,5 +83,8 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
             },
         );
     }
-    PerceptionBench { threads, presets: out }
+    PerceptionBench {
+        threads,
+        presets: out,
+    }
 }

@@ -263,7 +263,17 @@ pub struct DatasetWriter {
 }
 
 impl DatasetWriter {
+    /// A data set file (`/camera/info` carries [`FrameInfo`]).
     pub fn create(path: &Path) -> Result<Self, DatasetError> {
+        Self::create_with_info(path, "latentdrive.FrameInfo", INFO_SCHEMA)
+    }
+
+    /// An image recording whose `/camera/info` messages follow `schema` (JSON Schema text).
+    pub fn create_with_info(
+        path: &Path,
+        schema_name: &str,
+        schema: &str,
+    ) -> Result<Self, DatasetError> {
         let io = |source| DatasetError::Io {
             path: path.to_path_buf(),
             source,
@@ -285,11 +295,7 @@ impl DatasetWriter {
             .add_schema("sensor_msgs/msg/Image", "ros2msg", IMAGE_SCHEMA.as_bytes())
             .map_err(mcap_err)?;
         let info_schema = writer
-            .add_schema(
-                "latentdrive.FrameInfo",
-                "jsonschema",
-                INFO_SCHEMA.as_bytes(),
-            )
+            .add_schema(schema_name, "jsonschema", schema.as_bytes())
             .map_err(mcap_err)?;
         let none = BTreeMap::new();
         let rgb = writer
@@ -325,6 +331,17 @@ impl DatasetWriter {
         rgb: &[u8],
         labels: &[u8],
     ) -> Result<(), DatasetError> {
+        let json = serde_json::to_vec(info).expect("frame info serializes");
+        self.write_json(&json, rgb, labels)
+    }
+
+    /// Appends one frame whose info message is `json`.
+    pub fn write_json(
+        &mut self,
+        json: &[u8],
+        rgb: &[u8],
+        labels: &[u8],
+    ) -> Result<(), DatasetError> {
         assert_eq!(rgb.len(), RGB_BYTES);
         assert_eq!(labels.len(), LABEL_BYTES);
         let t = self.sequence as u64 * FRAME_NS;
@@ -334,11 +351,10 @@ impl DatasetWriter {
             log_time: t,
             publish_time: t,
         };
-        let json = serde_json::to_vec(info).expect("frame info serializes");
         for (channel, data) in [
             (self.rgb, encode_image(t, "rgb8", 3, rgb)),
             (self.labels, encode_image(t, "mono8", 1, labels)),
-            (self.info, json),
+            (self.info, json.to_vec()),
         ] {
             let h = header(channel);
             self.writer
@@ -354,6 +370,12 @@ impl DatasetWriter {
     }
 
     /// Writes the statistics record and the summary, and closes the file.
+    /// Writes the summary and closes a recording that has no data-set statistics.
+    pub fn close(mut self) -> Result<(), DatasetError> {
+        self.writer.finish().map_err(|e| self.mcap_err(e))?;
+        Ok(())
+    }
+
     pub fn finish(mut self, stats: &DatasetStats) -> Result<(), DatasetError> {
         let mut metadata = BTreeMap::new();
         metadata.insert(

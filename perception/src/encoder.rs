@@ -93,11 +93,11 @@ impl LatentEncoder {
     }
 
     /// Threads of the CPU backend's pool.
-pub fn threads() -> usize {
-    rayon::current_num_threads()
-}
+    pub fn threads() -> usize {
+        rayon::current_num_threads()
+    }
 
-/// `batch` HWC RGB images → `batch × 64` latents, row-major.
+    /// `batch` HWC RGB images → `batch × 64` latents, row-major.
     pub fn encode(&self, rgb: &[u8], batch: usize) -> Vec<f32> {
         if batch == 0 {
             return Vec::new();

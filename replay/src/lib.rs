@@ -2,7 +2,9 @@
 //! removal, uniform or prioritized sampling, a samples-per-insert rate limiter), made durable
 //! with a write-ahead log and snapshots, and served over zenoh.
 
+pub mod ingest;
 pub mod persist;
 pub mod rate_limiter;
+pub mod service;
 pub mod sum_tree;
 pub mod table;

@@ -1,1 +1,826 @@
-//! (being written)
+//! Durability, so that a killed replay service loses no accepted batch: every accepted batch is
+//! appended to a write-ahead log before it enters the table, and from time to time the whole
+//! table is written as a snapshot, after which the log starts over.
+//!
+//! Files in the service's directory:
+//! - `snapshot.bin`: the [`Meta`] (JSON) and the table ([`Table::to_bytes`]), checksummed;
+//!   written to `snapshot.bin.tmp` and renamed over, so it is always a whole snapshot.
+//! - `wal.bin`: a header (magic, version, generation), then one record per accepted batch:
+//!   payload length (u32), CRC32 of the payload (u32), payload (actor u32, sequence u64,
+//!   count u32, the transitions). All numbers little-endian.
+//!
+//! Each snapshot bumps a generation number, stored in the snapshot and in the header of the log
+//! it starts. A log older than the snapshot holds batches the snapshot already has (the process
+//! died between writing the snapshot and emptying the log) and is not replayed.
+//!
+//! The log records data, not sampling: after a restart every accepted transition is back, while
+//! priorities updated and samples counted since the last snapshot revert to its values, and
+//! transitions replayed from the log get the largest priority of the snapshot.
+
+use crate::table::{ConfigError, Table, TableConfig};
+use latentdrive_common::transition::{LATENT_DIM, Transition};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, Read, Write};
+use std::path::{Path, PathBuf};
+
+/// Why state could not be saved or restored.
+#[derive(Debug, thiserror::Error)]
+pub enum PersistError {
+    /// A file operation failed.
+    #[error("{}: {error}", path.display())]
+    Io { path: PathBuf, error: io::Error },
+    /// A file's content could not be used; says which file.
+    #[error("{}: {error}", path.display())]
+    File {
+        path: PathBuf,
+        error: Box<PersistError>,
+    },
+    /// Truncated, corrupted or inconsistent bytes.
+    #[error("{0}")]
+    Corrupt(String),
+    /// Written by a newer (or older) format.
+    #[error("unsupported {what} format version {found} (this build reads version {supported})")]
+    UnsupportedVersion {
+        what: &'static str,
+        found: u32,
+        supported: u32,
+    },
+    /// The table configuration given to [`Durable::open`] is invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// A batch too large for one log record.
+    #[error("a batch of {0} transitions does not fit in one log record")]
+    BatchTooLarge(usize),
+}
+
+/// What the service has accepted, kept next to the table in each snapshot and rebuilt from the
+/// log on recovery.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Meta {
+    /// The sequence number of the last batch accepted from each actor.
+    pub last_sequence: BTreeMap<u32, u64>,
+    /// Batches accepted.
+    pub accepted_batches: u64,
+    /// Transitions accepted.
+    pub accepted_transitions: u64,
+}
+
+impl Meta {
+    /// Counts an accepted batch of `count` transitions, number `sequence` of `actor`.
+    pub fn record(&mut self, actor: u32, sequence: u64, count: usize) {
+        self.last_sequence.insert(actor, sequence);
+        self.accepted_batches += 1;
+        self.accepted_transitions += count as u64;
+    }
+}
+
+/// The write-ahead log and snapshots of one replay table, in one directory.
+#[derive(Debug)]
+pub struct Durable {
+    dir: PathBuf,
+    wal: File,
+    wal_len: u64,
+    generation: u64,
+}
+
+impl Durable {
+    /// Opens (creating if needed) the directory and recovers what was accepted: the snapshot if
+    /// there is one, then every batch of the log after it, inserted in order into the table (so
+    /// the capacity removes the oldest as it did before) and counted in the [`Meta`]. A record
+    /// cut short at the end of the log (the process died while writing it) is dropped and cut
+    /// off the file; any other damage is an error naming the file.
+    ///
+    /// A new table is built from `cfg` and `seed`. A restored table keeps its seed and takes
+    /// `cfg` (see [`Table::reconfigure`]).
+    pub fn open(
+        dir: &Path,
+        cfg: TableConfig,
+        seed: u64,
+    ) -> Result<(Durable, Table, Meta), PersistError> {
+        fs::create_dir_all(dir).map_err(io_error(dir))?;
+        let snapshot_path = dir.join(SNAPSHOT_FILE);
+        let (mut table, mut meta, generation) = match read_if_exists(&snapshot_path)? {
+            Some(bytes) => {
+                let (generation, meta, mut table) =
+                    decode_snapshot(&bytes).map_err(in_file(&snapshot_path))?;
+                table.reconfigure(cfg)?;
+                (table, meta, generation)
+            }
+            None => (Table::new(cfg, seed)?, Meta::default(), 0),
+        };
+        let wal_path = dir.join(WAL_FILE);
+        let mut wal = OpenOptions::new()
+            .read(true)
+            .append(true)
+            .create(true)
+            .open(&wal_path)
+            .map_err(io_error(&wal_path))?;
+        let mut log = Vec::new();
+        wal.read_to_end(&mut log).map_err(io_error(&wal_path))?;
+        let wal_len = match replay_wal(&log, generation, &mut table, &mut meta)
+            .map_err(in_file(&wal_path))?
+        {
+            Replay::Complete => log.len() as u64,
+            Replay::TornAt(end) => {
+                tracing::warn!(path = %wal_path.display(), kept = end, dropped = log.len() - end, "cut off a torn last record");
+                wal.set_len(end as u64).map_err(io_error(&wal_path))?;
+                end as u64
+            }
+            Replay::Restart => {
+                restart_wal(&mut wal, generation).map_err(io_error(&wal_path))?;
+                WAL_HEADER_LEN as u64
+            }
+        };
+        let durable = Durable {
+            dir: dir.to_path_buf(),
+            wal,
+            wal_len,
+            generation,
+        };
+        Ok((durable, table, meta))
+    }
+
+    /// Appends an accepted batch to the log and hands it to the operating system (no fsync: a
+    /// killed process keeps what the OS has). Call it before inserting the batch into the table.
+    /// On failure the log is cut back to its last whole record.
+    pub fn record_batch(
+        &mut self,
+        actor: u32,
+        sequence: u64,
+        batch: &[Transition],
+    ) -> Result<(), PersistError> {
+        let payload_len = u32::try_from(RECORD_FIXED_LEN + batch.len() * TRANSITION_BYTES)
+            .map_err(|_| PersistError::BatchTooLarge(batch.len()))?;
+        let mut payload = Vec::with_capacity(payload_len as usize);
+        payload.extend_from_slice(&actor.to_le_bytes());
+        payload.extend_from_slice(&sequence.to_le_bytes());
+        payload.extend_from_slice(&(batch.len() as u32).to_le_bytes());
+        for transition in batch {
+            put_transition(&mut payload, transition);
+        }
+        let mut record = Vec::with_capacity(RECORD_HEADER_LEN + payload.len());
+        record.extend_from_slice(&payload_len.to_le_bytes());
+        record.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+        record.extend_from_slice(&payload);
+        let path = self.dir.join(WAL_FILE);
+        if let Err(error) = self.wal.write_all(&record).and_then(|()| self.wal.flush()) {
+            // Best effort: a half-written record followed by whole ones would read as corrupt.
+            let _ = self.wal.set_len(self.wal_len);
+            return Err(PersistError::Io { path, error });
+        }
+        self.wal_len += record.len() as u64;
+        Ok(())
+    }
+
+    /// Writes a snapshot of `table` and `meta` atomically (temporary file, fsync, rename), then
+    /// starts the log over. `table` must hold every batch recorded so far.
+    pub fn snapshot(&mut self, table: &Table, meta: &Meta) -> Result<(), PersistError> {
+        let generation = self.generation + 1;
+        let tmp_path = self.dir.join(SNAPSHOT_TMP_FILE);
+        let mut tmp = File::create(&tmp_path).map_err(io_error(&tmp_path))?;
+        tmp.write_all(&encode_snapshot(generation, meta, table))
+            .map_err(io_error(&tmp_path))?;
+        tmp.sync_all().map_err(io_error(&tmp_path))?;
+        let snapshot_path = self.dir.join(SNAPSHOT_FILE);
+        fs::rename(&tmp_path, &snapshot_path).map_err(io_error(&snapshot_path))?;
+        self.generation = generation;
+        let wal_path = self.dir.join(WAL_FILE);
+        restart_wal(&mut self.wal, generation).map_err(io_error(&wal_path))?;
+        self.wal_len = WAL_HEADER_LEN as u64;
+        Ok(())
+    }
+
+    /// Size of the log in bytes (to decide when a snapshot is due).
+    pub fn wal_bytes(&self) -> u64 {
+        self.wal_len
+    }
+}
+
+const SNAPSHOT_FILE: &str = "snapshot.bin";
+const SNAPSHOT_TMP_FILE: &str = "snapshot.bin.tmp";
+const SNAPSHOT_MAGIC: &[u8; 8] = b"LDRSNAP\0";
+const SNAPSHOT_VERSION: u32 = 1;
+const WAL_FILE: &str = "wal.bin";
+const WAL_MAGIC: &[u8; 8] = b"LDRWAL\0\0";
+const WAL_VERSION: u32 = 1;
+/// Magic, version, generation.
+const WAL_HEADER_LEN: usize = 8 + 4 + 8;
+/// Payload length and CRC32.
+const RECORD_HEADER_LEN: usize = 4 + 4;
+/// Actor, sequence and count at the start of each payload.
+const RECORD_FIXED_LEN: usize = 4 + 8 + 4;
+
+/// Snapshot file: sealed `generation u64, meta length u32, meta JSON, table bytes`.
+fn encode_snapshot(generation: u64, meta: &Meta, table: &Table) -> Vec<u8> {
+    let meta = serde_json::to_vec(meta).expect("integers and a map with integer keys serialize");
+    let table = table.to_bytes();
+    let mut body = Vec::with_capacity(12 + meta.len() + table.len());
+    body.extend_from_slice(&generation.to_le_bytes());
+    body.extend_from_slice(&(meta.len() as u32).to_le_bytes());
+    body.extend_from_slice(&meta);
+    body.extend_from_slice(&table);
+    seal(SNAPSHOT_MAGIC, SNAPSHOT_VERSION, &body)
+}
+
+fn decode_snapshot(bytes: &[u8]) -> Result<(u64, Meta, Table), PersistError> {
+    let mut r = Reader::new(open_sealed(
+        bytes,
+        SNAPSHOT_MAGIC,
+        SNAPSHOT_VERSION,
+        "snapshot",
+    )?);
+    let generation = r.u64("generation")?;
+    let meta_len = r.u32("meta length")? as usize;
+    let meta = serde_json::from_slice(r.take(meta_len, "meta")?)
+        .map_err(|e| PersistError::Corrupt(format!("snapshot meta: {e}")))?;
+    let table = Table::from_bytes(r.take(r.remaining(), "table")?)?;
+    Ok((generation, meta, table))
+}
+
+/// How replaying a log ended.
+enum Replay {
+    /// Every record was replayed.
+    Complete,
+    /// The records before this offset were replayed; the rest is a torn last record.
+    TornAt(usize),
+    /// The log holds nothing to replay (missing, torn header, or older than the snapshot) and
+    /// must be started over.
+    Restart,
+}
+
+/// Replays the records of `log` that follow a snapshot of `generation` into `table` and `meta`.
+fn replay_wal(
+    log: &[u8],
+    generation: u64,
+    table: &mut Table,
+    meta: &mut Meta,
+) -> Result<Replay, PersistError> {
+    if log.len() < WAL_HEADER_LEN {
+        return Ok(Replay::Restart);
+    }
+    let mut r = Reader::new(log);
+    if r.take(WAL_MAGIC.len(), "magic")? != WAL_MAGIC {
+        return Err(PersistError::Corrupt(
+            "not a LatentDrive replay log (bad magic)".into(),
+        ));
+    }
+    let version = r.u32("version")?;
+    if version != WAL_VERSION {
+        return Err(PersistError::UnsupportedVersion {
+            what: "replay log",
+            found: version,
+            supported: WAL_VERSION,
+        });
+    }
+    let log_generation = r.u64("generation")?;
+    if log_generation < generation {
+        tracing::info!(
+            log_generation,
+            generation,
+            "the log predates the snapshot, which holds its batches"
+        );
+        return Ok(Replay::Restart);
+    }
+    if log_generation > generation {
+        return Err(PersistError::Corrupt(format!(
+            "log of generation {log_generation} is newer than the snapshot (generation {generation}): snapshot missing?"
+        )));
+    }
+    while r.remaining() > 0 {
+        let start = r.position();
+        if r.remaining() < RECORD_HEADER_LEN {
+            return Ok(Replay::TornAt(start));
+        }
+        let len = r.u32("record length")? as usize;
+        let crc = r.u32("record checksum")?;
+        // A payload is 16 bytes and whole transitions: a damaged length almost never fits that,
+        // so it is not mistaken for a torn tail.
+        if len < RECORD_FIXED_LEN || !(len - RECORD_FIXED_LEN).is_multiple_of(TRANSITION_BYTES) {
+            return Err(PersistError::Corrupt(format!(
+                "record at byte {start}: impossible length {len}"
+            )));
+        }
+        if r.remaining() < len {
+            return Ok(Replay::TornAt(start));
+        }
+        let payload = r.take(len, "record")?;
+        if crc32fast::hash(payload) != crc {
+            return Err(PersistError::Corrupt(format!(
+                "record at byte {start}: checksum mismatch"
+            )));
+        }
+        let mut p = Reader::new(payload);
+        let actor = p.u32("actor")?;
+        let sequence = p.u64("sequence")?;
+        let count = p.u32("count")? as usize;
+        if count * TRANSITION_BYTES != p.remaining() {
+            return Err(PersistError::Corrupt(format!(
+                "record at byte {start}: count {count} does not match its length"
+            )));
+        }
+        let batch = (0..count)
+            .map(|_| p.transition())
+            .collect::<Result<Vec<_>, _>>()?;
+        table.insert_batch(&batch);
+        meta.record(actor, sequence, count);
+    }
+    Ok(Replay::Complete)
+}
+
+/// Empties the log and writes the header of `generation`.
+fn restart_wal(wal: &mut File, generation: u64) -> io::Result<()> {
+    wal.set_len(0)?;
+    let mut header = Vec::with_capacity(WAL_HEADER_LEN);
+    header.extend_from_slice(WAL_MAGIC);
+    header.extend_from_slice(&WAL_VERSION.to_le_bytes());
+    header.extend_from_slice(&generation.to_le_bytes());
+    wal.write_all(&header)?;
+    wal.flush()
+}
+
+fn read_if_exists(path: &Path) -> Result<Option<Vec<u8>>, PersistError> {
+    match fs::read(path) {
+        Ok(bytes) => Ok(Some(bytes)),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
+        Err(error) => Err(PersistError::Io {
+            path: path.to_path_buf(),
+            error,
+        }),
+    }
+}
+
+fn io_error(path: &Path) -> impl FnOnce(io::Error) -> PersistError + '_ {
+    move |error| PersistError::Io {
+        path: path.to_path_buf(),
+        error,
+    }
+}
+
+fn in_file(path: &Path) -> impl FnOnce(PersistError) -> PersistError + '_ {
+    move |error| PersistError::File {
+        path: path.to_path_buf(),
+        error: Box::new(error),
+    }
+}
+
+/// Bytes of one transition in the binary formats: state, action, reward, next state, done,
+/// bootstrap steps, actor, episode, step, policy version.
+pub(crate) const TRANSITION_BYTES: usize =
+    LATENT_DIM * 4 + 1 + 4 + LATENT_DIM * 4 + 1 + 1 + 4 + 8 + 4 + 8;
+
+/// Appends `t` field by field, little-endian.
+pub(crate) fn put_transition(out: &mut Vec<u8>, t: &Transition) {
+    for x in &t.state {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+    out.push(t.action);
+    out.extend_from_slice(&t.reward.to_le_bytes());
+    for x in &t.next_state {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+    out.push(t.done as u8);
+    out.push(t.bootstrap_steps);
+    out.extend_from_slice(&t.actor.to_le_bytes());
+    out.extend_from_slice(&t.episode.to_le_bytes());
+    out.extend_from_slice(&t.step.to_le_bytes());
+    out.extend_from_slice(&t.policy_version.to_le_bytes());
+}
+
+/// `magic (8 bytes), version u32, CRC32 of the body u32, body`.
+pub(crate) fn seal(magic: &[u8; 8], version: u32, body: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(SEAL_LEN + body.len());
+    out.extend_from_slice(magic);
+    out.extend_from_slice(&version.to_le_bytes());
+    out.extend_from_slice(&crc32fast::hash(body).to_le_bytes());
+    out.extend_from_slice(body);
+    out
+}
+
+/// The body of bytes made by [`seal`] with this magic and version, once its checksum matches.
+pub(crate) fn open_sealed<'a>(
+    bytes: &'a [u8],
+    magic: &[u8; 8],
+    version: u32,
+    what: &'static str,
+) -> Result<&'a [u8], PersistError> {
+    let mut r = Reader::new(bytes);
+    if r.take(magic.len(), "magic")? != magic {
+        return Err(PersistError::Corrupt(format!(
+            "not a LatentDrive {what} (bad magic)"
+        )));
+    }
+    let found = r.u32("version")?;
+    if found != version {
+        return Err(PersistError::UnsupportedVersion {
+            what,
+            found,
+            supported: version,
+        });
+    }
+    let crc = r.u32("checksum")?;
+    let body = r.take(r.remaining(), "body")?;
+    if crc32fast::hash(body) != crc {
+        return Err(PersistError::Corrupt(format!("{what}: checksum mismatch")));
+    }
+    Ok(body)
+}
+
+const SEAL_LEN: usize = 8 + 4 + 4;
+
+/// Reads little-endian values from a byte slice; running out is an error.
+pub(crate) struct Reader<'a> {
+    bytes: &'a [u8],
+    position: usize,
+}
+
+impl<'a> Reader<'a> {
+    pub(crate) fn new(bytes: &'a [u8]) -> Self {
+        Reader { bytes, position: 0 }
+    }
+
+    pub(crate) fn position(&self) -> usize {
+        self.position
+    }
+
+    pub(crate) fn remaining(&self) -> usize {
+        self.bytes.len() - self.position
+    }
+
+    /// The next `n` bytes; `what` names them in the error.
+    pub(crate) fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], PersistError> {
+        if n > self.remaining() {
+            return Err(PersistError::Corrupt(format!(
+                "truncated: {what} needs {n} bytes at byte {}, {} left",
+                self.position,
+                self.remaining()
+            )));
+        }
+        let bytes = &self.bytes[self.position..self.position + n];
+        self.position += n;
+        Ok(bytes)
+    }
+
+    fn array<const N: usize>(&mut self, what: &str) -> Result<[u8; N], PersistError> {
+        let mut array = [0; N];
+        array.copy_from_slice(self.take(N, what)?);
+        Ok(array)
+    }
+
+    fn u8(&mut self, what: &str) -> Result<u8, PersistError> {
+        Ok(self.array::<1>(what)?[0])
+    }
+
+    pub(crate) fn bool(&mut self, what: &str) -> Result<bool, PersistError> {
+        match self.u8(what)? {
+            0 => Ok(false),
+            1 => Ok(true),
+            other => Err(PersistError::Corrupt(format!(
+                "{what}: {other} is not a boolean"
+            ))),
+        }
+    }
+
+    pub(crate) fn u32(&mut self, what: &str) -> Result<u32, PersistError> {
+        self.array(what).map(u32::from_le_bytes)
+    }
+
+    pub(crate) fn u64(&mut self, what: &str) -> Result<u64, PersistError> {
+        self.array(what).map(u64::from_le_bytes)
+    }
+
+    fn f32(&mut self, what: &str) -> Result<f32, PersistError> {
+        self.array(what).map(f32::from_le_bytes)
+    }
+
+    pub(crate) fn f64(&mut self, what: &str) -> Result<f64, PersistError> {
+        self.array(what).map(f64::from_le_bytes)
+    }
+
+    /// A transition written by [`put_transition`].
+    pub(crate) fn transition(&mut self) -> Result<Transition, PersistError> {
+        let mut t = Transition::zeroed();
+        for x in &mut t.state {
+            *x = self.f32("state")?;
+        }
+        t.action = self.u8("action")?;
+        t.reward = self.f32("reward")?;
+        for x in &mut t.next_state {
+            *x = self.f32("next state")?;
+        }
+        t.done = self.bool("done")?;
+        t.bootstrap_steps = self.u8("bootstrap steps")?;
+        t.actor = self.u32("actor")?;
+        t.episode = self.u64("episode")?;
+        t.step = self.u32("step")?;
+        t.policy_version = self.u64("policy version")?;
+        Ok(t)
+    }
+
+    /// Checks that everything was read.
+    pub(crate) fn finish(&self, what: &str) -> Result<(), PersistError> {
+        match self.remaining() {
+            0 => Ok(()),
+            n => Err(PersistError::Corrupt(format!(
+                "{what}: {n} unexpected bytes at the end"
+            ))),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A directory removed when dropped.
+    struct TempDir(PathBuf);
+
+    impl TempDir {
+        fn new(name: &str) -> TempDir {
+            let dir = std::env::temp_dir()
+                .join(format!("latentdrive-replay-{}-{name}", std::process::id()));
+            let _ = fs::remove_dir_all(&dir);
+            TempDir(dir)
+        }
+    }
+
+    impl Drop for TempDir {
+        fn drop(&mut self) {
+            let _ = fs::remove_dir_all(&self.0);
+        }
+    }
+
+    fn cfg(capacity: usize) -> TableConfig {
+        TableConfig {
+            capacity,
+            min_size: 0,
+            samples_per_insert: 0.0,
+            rate_tolerance: 0.0,
+            ..TableConfig::default()
+        }
+    }
+
+    /// Batch `sequence` of `actor`: `len` transitions with distinct contents.
+    fn batch(actor: u32, sequence: u64, len: usize) -> Vec<Transition> {
+        (0..len)
+            .map(|i| {
+                let mut t = Transition::zeroed();
+                t.actor = actor;
+                t.episode = sequence;
+                t.step = i as u32;
+                t.action = (i % 5) as u8;
+                t.reward = -(i as f32) * 0.25;
+                t.done = i % 3 == 0;
+                t.state[i % LATENT_DIM] = sequence as f32 + 0.5;
+                t.next_state[(i + 1) % LATENT_DIM] = actor as f32;
+                t.policy_version = sequence * 10;
+                t
+            })
+            .collect()
+    }
+
+    /// What a running service does with a batch: log it, insert it, count it.
+    fn accept(
+        durable: &mut Durable,
+        table: &mut Table,
+        meta: &mut Meta,
+        actor: u32,
+        sequence: u64,
+        len: usize,
+    ) {
+        let transitions = batch(actor, sequence, len);
+        durable.record_batch(actor, sequence, &transitions).unwrap();
+        table.insert_batch(&transitions);
+        meta.record(actor, sequence, len);
+    }
+
+    fn contents(table: &Table) -> Vec<(u64, f64, Transition)> {
+        table.items().map(|(k, p, t)| (k, p, t.clone())).collect()
+    }
+
+    #[test]
+    fn reopen_without_snapshot_replays_the_log() {
+        let dir = TempDir::new("wal-only");
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 1).unwrap();
+        assert!(table.is_empty());
+        assert_eq!(meta, Meta::default());
+        for sequence in 0..5 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 7);
+            accept(&mut durable, &mut table, &mut meta, 2, sequence, 3);
+        }
+        drop(durable);
+        let (_, recovered, recovered_meta) = Durable::open(&dir.0, cfg(100), 1).unwrap();
+        assert_eq!(contents(&recovered), contents(&table));
+        assert_eq!(recovered.stats(), table.stats());
+        assert_eq!(recovered_meta, meta);
+        assert_eq!(meta.last_sequence, BTreeMap::from([(1, 4), (2, 4)]));
+        assert_eq!((meta.accepted_batches, meta.accepted_transitions), (10, 50));
+    }
+
+    #[test]
+    fn snapshot_then_more_batches_recovers_everything() {
+        let dir = TempDir::new("snapshot");
+        let prioritized = TableConfig {
+            prioritized: true,
+            ..cfg(100)
+        };
+        let (mut durable, mut table, mut meta) =
+            Durable::open(&dir.0, prioritized.clone(), 2).unwrap();
+        for sequence in 0..4 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 5);
+        }
+        table.update_priorities(&[(3, 2.0), (7, 0.5)]);
+        durable.snapshot(&table, &meta).unwrap();
+        assert_eq!(durable.wal_bytes(), WAL_HEADER_LEN as u64);
+        for sequence in 4..7 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 5);
+        }
+        accept(&mut durable, &mut table, &mut meta, 9, 0, 2);
+        drop(durable);
+        let (mut durable, recovered, recovered_meta) =
+            Durable::open(&dir.0, prioritized.clone(), 2).unwrap();
+        assert_eq!(contents(&recovered), contents(&table));
+        assert_eq!(recovered_meta, meta);
+        // And once more, after another snapshot and nothing else.
+        durable.snapshot(&recovered, &recovered_meta).unwrap();
+        drop(durable);
+        let (_, again, again_meta) = Durable::open(&dir.0, prioritized, 2).unwrap();
+        assert_eq!(again, recovered);
+        assert_eq!(again_meta, meta);
+    }
+
+    #[test]
+    fn torn_last_record_is_dropped_and_cut_off() {
+        let dir = TempDir::new("torn");
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 3).unwrap();
+        for sequence in 0..3 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
+        }
+        let (whole_contents, whole_meta, whole_len) =
+            (contents(&table), meta.clone(), durable.wal_bytes());
+        accept(&mut durable, &mut table, &mut meta, 1, 3, 4);
+        drop(durable);
+        let wal_path = dir.0.join(WAL_FILE);
+        let record_len = RECORD_HEADER_LEN + RECORD_FIXED_LEN + 4 * TRANSITION_BYTES;
+        // Into the last payload, and into its header.
+        for cut in [3, 300, record_len - 2] {
+            let len = fs::metadata(&wal_path).unwrap().len();
+            OpenOptions::new()
+                .write(true)
+                .open(&wal_path)
+                .unwrap()
+                .set_len(len - cut as u64)
+                .unwrap();
+            let (mut durable, mut recovered, mut recovered_meta) =
+                Durable::open(&dir.0, cfg(100), 3).unwrap();
+            assert_eq!(contents(&recovered), whole_contents, "cut {cut}");
+            assert_eq!(recovered_meta, whole_meta, "cut {cut}");
+            assert_eq!(durable.wal_bytes(), whole_len);
+            assert_eq!(
+                fs::metadata(&wal_path).unwrap().len(),
+                whole_len,
+                "the torn record is cut off the file"
+            );
+            // The sender never got an answer for the torn batch and sends it again.
+            accept(&mut durable, &mut recovered, &mut recovered_meta, 1, 3, 4);
+        }
+        // Appending after a cut tail gives a log that reads back whole.
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 3).unwrap();
+        accept(&mut durable, &mut table, &mut meta, 2, 0, 6);
+        drop(durable);
+        let (_, recovered, recovered_meta) = Durable::open(&dir.0, cfg(100), 3).unwrap();
+        assert_eq!(contents(&recovered), contents(&table));
+        assert_eq!(recovered_meta.accepted_batches, 5);
+    }
+
+    #[test]
+    fn corrupt_middle_record_is_an_error_naming_the_file() {
+        let dir = TempDir::new("corrupt");
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 4).unwrap();
+        for sequence in 0..5 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
+        }
+        drop(durable);
+        let wal_path = dir.0.join(WAL_FILE);
+        let original = fs::read(&wal_path).unwrap();
+        let record_len = RECORD_HEADER_LEN + RECORD_FIXED_LEN + 4 * TRANSITION_BYTES;
+        // The middle byte, and the length and checksum fields of the second record.
+        for at in [
+            original.len() / 2,
+            WAL_HEADER_LEN + record_len,
+            WAL_HEADER_LEN + record_len + 5,
+        ] {
+            let mut log = original.clone();
+            log[at] ^= 0x40;
+            fs::write(&wal_path, &log).unwrap();
+            let message = Durable::open(&dir.0, cfg(100), 4).unwrap_err().to_string();
+            assert!(message.contains("wal.bin"), "byte {at}: {message}");
+            assert_eq!(
+                fs::read(&wal_path).unwrap(),
+                log,
+                "a corrupt log is left as it is"
+            );
+        }
+    }
+
+    #[test]
+    fn corrupt_snapshot_is_an_error_naming_the_file() {
+        let dir = TempDir::new("bad-snapshot");
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(10), 5).unwrap();
+        accept(&mut durable, &mut table, &mut meta, 1, 0, 4);
+        durable.snapshot(&table, &meta).unwrap();
+        drop(durable);
+        let path = dir.0.join(SNAPSHOT_FILE);
+        let mut bytes = fs::read(&path).unwrap();
+        let middle = bytes.len() / 2;
+        bytes[middle] ^= 1;
+        fs::write(&path, &bytes).unwrap();
+        let message = Durable::open(&dir.0, cfg(10), 5).unwrap_err().to_string();
+        assert!(message.contains("snapshot.bin"), "{message}");
+    }
+
+    #[test]
+    fn recovery_respects_the_capacity() {
+        let dir = TempDir::new("capacity");
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(10), 6).unwrap();
+        for sequence in 0..3 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
+        }
+        durable.snapshot(&table, &meta).unwrap();
+        for sequence in 3..6 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
+        }
+        drop(durable);
+        let (_, recovered, _) = Durable::open(&dir.0, cfg(10), 6).unwrap();
+        assert_eq!(recovered.len(), 10);
+        assert_eq!(
+            recovered.items().map(|(k, _, _)| k).collect::<Vec<_>>(),
+            (14..24).collect::<Vec<_>>()
+        );
+        assert_eq!(contents(&recovered), contents(&table));
+        assert_eq!(recovered.stats().evictions, 14);
+        // A smaller capacity on restart keeps the newest.
+        let (_, smaller, _) = Durable::open(&dir.0, cfg(4), 6).unwrap();
+        assert_eq!(
+            smaller.items().map(|(k, _, _)| k).collect::<Vec<_>>(),
+            vec![20, 21, 22, 23]
+        );
+    }
+
+    #[test]
+    fn log_older_than_the_snapshot_is_not_replayed_twice() {
+        let dir = TempDir::new("stale");
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 7).unwrap();
+        for sequence in 0..3 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
+        }
+        let wal_path = dir.0.join(WAL_FILE);
+        let log_before_snapshot = fs::read(&wal_path).unwrap();
+        durable.snapshot(&table, &meta).unwrap();
+        drop(durable);
+        // The process died after the rename, before the log was emptied.
+        fs::write(&wal_path, &log_before_snapshot).unwrap();
+        let (mut durable, mut recovered, mut recovered_meta) =
+            Durable::open(&dir.0, cfg(100), 7).unwrap();
+        assert_eq!(contents(&recovered), contents(&table));
+        assert_eq!(recovered_meta, meta);
+        // The log was started over for the snapshot's generation and takes new batches.
+        accept(&mut durable, &mut recovered, &mut recovered_meta, 1, 3, 4);
+        drop(durable);
+        let (_, again, _) = Durable::open(&dir.0, cfg(100), 7).unwrap();
+        assert_eq!(again.len(), 16);
+    }
+
+    #[test]
+    fn log_newer_than_the_snapshot_is_an_error() {
+        let dir = TempDir::new("missing-snapshot");
+        let (mut durable, table, meta) = Durable::open(&dir.0, cfg(10), 8).unwrap();
+        durable.snapshot(&table, &meta).unwrap();
+        drop(durable);
+        fs::remove_file(dir.0.join(SNAPSHOT_FILE)).unwrap();
+        let message = Durable::open(&dir.0, cfg(10), 8).unwrap_err().to_string();
+        assert!(
+            message.contains("wal.bin") && message.contains("newer"),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn transitions_round_trip_field_by_field() {
+        let mut t = batch(3, 9, 2).pop().unwrap();
+        t.bootstrap_steps = 3;
+        t.reward = f32::MIN_POSITIVE;
+        let mut bytes = Vec::new();
+        put_transition(&mut bytes, &t);
+        assert_eq!(bytes.len(), TRANSITION_BYTES);
+        let mut r = Reader::new(&bytes);
+        assert_eq!(r.transition().unwrap(), t);
+        r.finish("transition").unwrap();
+        assert!(
+            Reader::new(&bytes[..TRANSITION_BYTES - 1])
+                .transition()
+                .is_err()
+        );
+    }
+}

@@ -1,0 +1,388 @@
+//! What the replay service does with messages, without the network: decode and check
+//! transition batches, track each actor's sequence numbers (gaps, duplicates, restarts), log
+//! accepted batches before inserting them, hold back batches while the rate limiter says the
+//! actors are ahead, serve samples, apply priority updates.
+//!
+//! Sequence numbers carry an incarnation in their high 24 bits (the actor's start time), so a
+//! restarted actor is recognised and not mistaken for a duplicate.
+
+use crate::persist::{Durable, Meta, PersistError};
+use crate::table::{SampleError, Table, TableConfig};
+use latentdrive_common::config::ReplayConfig;
+use latentdrive_common::transition::{SampledTransition, Transition};
+use latentdrive_common::wire::{self, Limits, Message, WireStats};
+use serde::Serialize;
+use std::collections::{BTreeMap, VecDeque};
+use std::path::Path;
+
+/// Bits of a sequence number that count messages; the rest is the incarnation.
+pub const COUNTER_BITS: u32 = 40;
+
+/// One actor's delivery record.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ActorRecord {
+    pub last_sequence: u64,
+    pub incarnation: u64,
+    pub batches: u64,
+    pub transitions: u64,
+    /// Messages missing between consecutive ones (counted by sequence number).
+    pub gaps: u64,
+    /// Messages seen twice (dropped).
+    pub duplicates: u64,
+    pub restarts: u64,
+}
+
+/// The table and everything around it.
+pub struct Ingest {
+    pub table: Table,
+    durable: Option<Durable>,
+    meta: Meta,
+    pub actors: BTreeMap<u32, ActorRecord>,
+    pending: VecDeque<(u32, u64, Vec<Transition>)>,
+    pub wire: WireStats,
+    limits: Limits,
+}
+
+/// The table configuration of `[replay]`.
+pub fn table_config(cfg: &ReplayConfig) -> TableConfig {
+    TableConfig {
+        capacity: cfg.capacity,
+        prioritized: cfg.prioritized,
+        alpha: cfg.alpha,
+        beta_start: cfg.beta_start,
+        beta_steps: cfg.beta_steps,
+        min_size: cfg.min_size,
+        samples_per_insert: cfg.samples_per_insert,
+        rate_tolerance: cfg.rate_tolerance,
+        ..TableConfig::default()
+    }
+}
+
+/// What happened to a transition batch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Accepted {
+    Inserted(usize),
+    /// Held until the rate limiter lets inserts through.
+    Held(usize),
+    Duplicate,
+    Rejected,
+}
+
+impl Ingest {
+    /// A table kept in `dir` (recovered from it if it holds one), or in memory only.
+    pub fn open(
+        cfg: &ReplayConfig,
+        num_actions: u8,
+        dir: Option<&Path>,
+    ) -> Result<Ingest, PersistError> {
+        let tcfg = table_config(cfg);
+        let (durable, table, meta) = match dir {
+            Some(d) => {
+                let (durable, table, meta) = Durable::open(d, tcfg, cfg.seed)?;
+                (Some(durable), table, meta)
+            }
+            None => (None, Table::new(tcfg, cfg.seed)?, Meta::default()),
+        };
+        let actors = meta
+            .last_sequence
+            .iter()
+            .map(|(&actor, &seq)| {
+                (
+                    actor,
+                    ActorRecord {
+                        last_sequence: seq,
+                        incarnation: seq >> COUNTER_BITS,
+                        ..ActorRecord::default()
+                    },
+                )
+            })
+            .collect();
+        Ok(Ingest {
+            table,
+            durable,
+            meta,
+            actors,
+            pending: VecDeque::new(),
+            wire: WireStats::default(),
+            limits: Limits {
+                num_actions,
+                ..Limits::default()
+            },
+        })
+    }
+
+    /// Transitions accepted since the run began (survives restarts).
+    pub fn accepted_transitions(&self) -> u64 {
+        self.meta.accepted_transitions
+    }
+
+    pub fn pending_batches(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Whether actors should wait: batches are being held back.
+    pub fn insert_blocked(&self) -> bool {
+        !self.pending.is_empty() || !self.table.can_insert(1)
+    }
+
+    /// Handles one transition message.
+    pub fn on_transitions(&mut self, bytes: &[u8]) -> Result<Accepted, PersistError> {
+        let (header, batch) = match wire::decode(bytes, &self.limits) {
+            Ok((h, Message::Transitions(b))) => (h, b),
+            Ok((h, _)) => {
+                self.wire.reject(&wire::WireError::WrongKind {
+                    expected: wire::Kind::Transitions,
+                    found: h.kind,
+                });
+                return Ok(Accepted::Rejected);
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "rejected a transition message");
+                self.wire.reject(&e);
+                return Ok(Accepted::Rejected);
+            }
+        };
+        let actor = header.sender;
+        if batch.transitions.iter().any(|t| t.actor != actor) {
+            // Well-formed but claiming another actor's transitions.
+            self.wire.rejected += 1;
+            *self
+                .wire
+                .rejected_by_reason
+                .entry("actor_mismatch".into())
+                .or_default() += 1;
+            return Ok(Accepted::Rejected);
+        }
+        self.wire.accept();
+        let seq = header.sequence;
+        let rec = self.actors.entry(actor).or_default();
+        let (incarnation, counter) = (seq >> COUNTER_BITS, seq & ((1 << COUNTER_BITS) - 1));
+        let last_counter = rec.last_sequence & ((1 << COUNTER_BITS) - 1);
+        if rec.batches > 0 || rec.last_sequence > 0 {
+            if incarnation != rec.incarnation {
+                rec.restarts += 1;
+            } else if counter <= last_counter {
+                rec.duplicates += 1;
+                return Ok(Accepted::Duplicate);
+            } else {
+                rec.gaps += counter - last_counter - 1;
+            }
+        }
+        rec.incarnation = incarnation;
+        rec.last_sequence = seq;
+        rec.batches += 1;
+        rec.transitions += batch.transitions.len() as u64;
+        let n = batch.transitions.len();
+        if self.pending.is_empty() && self.table.can_insert(n) {
+            self.insert(actor, seq, batch.transitions)?;
+            Ok(Accepted::Inserted(n))
+        } else {
+            self.pending.push_back((actor, seq, batch.transitions));
+            Ok(Accepted::Held(n))
+        }
+    }
+
+    fn insert(
+        &mut self,
+        actor: u32,
+        seq: u64,
+        transitions: Vec<Transition>,
+    ) -> Result<(), PersistError> {
+        // Logged before it is applied: an accepted batch survives a crash.
+        if let Some(d) = &mut self.durable {
+            d.record_batch(actor, seq, &transitions)?;
+        }
+        self.table.insert_batch(&transitions);
+        self.meta.record(actor, seq, transitions.len());
+        Ok(())
+    }
+
+    /// Inserts held-back batches as far as the rate limiter allows; returns how many.
+    pub fn drain_pending(&mut self) -> Result<usize, PersistError> {
+        let mut n = 0;
+        while let Some((_, _, t)) = self.pending.front() {
+            if !self.table.can_insert(t.len()) {
+                break;
+            }
+            if let Some((actor, seq, t)) = self.pending.pop_front() {
+                self.insert(actor, seq, t)?;
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
+    pub fn sample(&mut self, n: usize) -> Result<Vec<SampledTransition>, SampleError> {
+        self.table.sample(n)
+    }
+
+    /// Handles a priority-update message; returns how many priorities were applied.
+    pub fn on_priorities(&mut self, bytes: &[u8]) -> usize {
+        match wire::decode(bytes, &self.limits) {
+            Ok((_, Message::Priorities(p))) => {
+                self.wire.accept();
+                let updates: Vec<(u64, f64)> =
+                    p.updates.iter().map(|&(k, v)| (k, v as f64)).collect();
+                self.table.update_priorities(&updates)
+            }
+            Ok((h, _)) => {
+                self.wire.reject(&wire::WireError::WrongKind {
+                    expected: wire::Kind::Priorities,
+                    found: h.kind,
+                });
+                0
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "rejected a priority message");
+                self.wire.reject(&e);
+                0
+            }
+        }
+    }
+
+    /// Writes a snapshot (when the table is durable).
+    pub fn snapshot(&mut self) -> Result<(), PersistError> {
+        if let Some(d) = &mut self.durable {
+            d.snapshot(&self.table, &self.meta)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use latentdrive_common::wire::encode_transitions;
+
+    fn batch(actor: u32, n: usize, tag: u32) -> Vec<Transition> {
+        (0..n)
+            .map(|i| {
+                let mut t = Transition::zeroed();
+                t.actor = actor;
+                t.step = tag * 1000 + i as u32;
+                t
+            })
+            .collect()
+    }
+
+    fn cfg(spi: f64) -> ReplayConfig {
+        ReplayConfig {
+            capacity: 100,
+            min_size: 10,
+            samples_per_insert: spi,
+            rate_tolerance: 20.0,
+            ..ReplayConfig::default()
+        }
+    }
+
+    #[test]
+    fn gaps_duplicates_and_restarts_are_told_apart() {
+        let mut ing = Ingest::open(&cfg(0.0), 3, None).unwrap();
+        let inc = 5u64 << COUNTER_BITS;
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(1, inc, &batch(1, 4, 0)))
+                .unwrap(),
+            Accepted::Inserted(4)
+        );
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(1, inc + 1, &batch(1, 4, 1)))
+                .unwrap(),
+            Accepted::Inserted(4)
+        );
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(1, inc + 1, &batch(1, 4, 1)))
+                .unwrap(),
+            Accepted::Duplicate
+        );
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(1, inc + 4, &batch(1, 4, 2)))
+                .unwrap(),
+            Accepted::Inserted(4)
+        );
+        // The actor restarts: a new incarnation begins at counter 0.
+        let inc2 = 6u64 << COUNTER_BITS;
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(1, inc2, &batch(1, 4, 3)))
+                .unwrap(),
+            Accepted::Inserted(4)
+        );
+        let r = &ing.actors[&1];
+        assert_eq!((r.gaps, r.duplicates, r.restarts, r.batches), (2, 1, 1, 4));
+        assert_eq!(ing.table.len(), 16);
+        assert_eq!(ing.accepted_transitions(), 16);
+        // Garbage and a batch claiming another actor's transitions are rejected, not inserted.
+        assert_eq!(ing.on_transitions(b"garbage").unwrap(), Accepted::Rejected);
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(2, 0, &batch(1, 2, 0)))
+                .unwrap(),
+            Accepted::Rejected
+        );
+        assert_eq!(ing.table.len(), 16);
+        assert_eq!(ing.wire.rejected, 2);
+    }
+
+    #[test]
+    fn batches_wait_while_the_rate_limiter_holds_inserts_back() {
+        // 1 sample per insert, min size 10, tolerance 20 inserts.
+        let mut ing = Ingest::open(&cfg(1.0), 3, None).unwrap();
+        let mut seq = 0;
+        let mut held = 0;
+        for _ in 0..10 {
+            match ing
+                .on_transitions(&encode_transitions(1, seq, &batch(1, 5, seq as u32)))
+                .unwrap()
+            {
+                Accepted::Held(_) => held += 1,
+                Accepted::Inserted(_) => {}
+                other => panic!("{other:?}"),
+            }
+            seq += 1;
+        }
+        // At most min_size + tolerance inserts before any sample: 30 of the 50.
+        assert_eq!(ing.table.len(), 30);
+        assert_eq!(held, 4);
+        assert!(ing.insert_blocked());
+        // Sampling releases them.
+        ing.sample(10).unwrap();
+        ing.sample(10).unwrap();
+        assert_eq!(ing.drain_pending().unwrap(), 4);
+        assert_eq!(ing.table.len(), 50);
+        assert_eq!(ing.pending_batches(), 0);
+    }
+
+    #[test]
+    fn a_durable_table_comes_back_after_a_crash() {
+        let dir = std::env::temp_dir().join(format!("ld-ingest-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        {
+            let mut ing = Ingest::open(&cfg(0.0), 3, Some(&dir)).unwrap();
+            for s in 0..5u64 {
+                ing.on_transitions(&encode_transitions(7, s, &batch(7, 3, s as u32)))
+                    .unwrap();
+            }
+            ing.snapshot().unwrap();
+            for s in 5..8u64 {
+                ing.on_transitions(&encode_transitions(7, s, &batch(7, 3, s as u32)))
+                    .unwrap();
+            }
+            // Dropped without a snapshot: the log holds the last three.
+        }
+        let mut ing = Ingest::open(&cfg(0.0), 3, Some(&dir)).unwrap();
+        assert_eq!(ing.table.len(), 24);
+        assert_eq!(ing.accepted_transitions(), 24);
+        assert_eq!(ing.actors[&7].last_sequence, 7);
+        // The actor's next message continues without a gap; a resend is a duplicate.
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(7, 7, &batch(7, 3, 7)))
+                .unwrap(),
+            Accepted::Duplicate
+        );
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(7, 8, &batch(7, 3, 8)))
+                .unwrap(),
+            Accepted::Inserted(3)
+        );
+        assert_eq!(ing.actors[&7].gaps, 0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
