@@ -1,17 +1,349 @@
-//! `latentdrive bench replay|learner|weights`.
+//! `latentdrive bench replay|learner|weights`: the distributed loop's parts, measured.
 
 use crate::cli::{ReplayBenchArgs, WeightsBenchArgs};
-use anyhow::Result;
-use latentdrive_common::config::Config;
+use anyhow::{Context, Result};
+use latentdrive_common::config::{Config, NetMode};
+use latentdrive_common::keys::Keys;
+use latentdrive_common::net;
+use latentdrive_common::transition::Transition;
+use latentdrive_common::wire::{self, Limits, Message, WeightsMsg};
+use latentdrive_learner::service::{RemoteReplay, SampleSource};
+use serde::Serialize;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, mpsc};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
 
-pub fn learner(_json: bool) -> Result<()> {
-    anyhow::bail!("not built yet")
+#[derive(Serialize)]
+struct LearnerRun {
+    threads: usize,
+    updates_per_sec: f64,
 }
 
-pub fn replay(_config: Config, _args: ReplayBenchArgs) -> Result<()> {
-    anyhow::bail!("not built yet")
+/// DQN updates/s at batch 512. The thread count of the network backend is fixed per process,
+/// so each count runs in a child process (`LATENTDRIVE_BENCH_THREADS`).
+pub fn learner(json: bool) -> Result<()> {
+    if let Ok(t) = std::env::var("LATENTDRIVE_BENCH_THREADS") {
+        let threads: usize = t.parse().context("LATENTDRIVE_BENCH_THREADS")?;
+        latentdrive_perception::encoder::set_threads(threads);
+        let ups = latentdrive_learner::dqn::bench_updates(512, 4.0);
+        println!(
+            "{}",
+            serde_json::to_string(&LearnerRun {
+                threads,
+                updates_per_sec: ups
+            })?
+        );
+        return Ok(());
+    }
+    let exe = std::env::current_exe()?;
+    let mut runs = Vec::new();
+    for threads in [1usize, 2] {
+        let out = std::process::Command::new(&exe)
+            .args(["bench", "learner", "--json"])
+            .env("LATENTDRIVE_BENCH_THREADS", threads.to_string())
+            .output()
+            .context("running the learner bench")?;
+        anyhow::ensure!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+        runs.push(LearnerRun {
+            threads,
+            updates_per_sec: v["updates_per_sec"].as_f64().unwrap_or(0.0),
+        });
+    }
+    let best = runs
+        .iter()
+        .max_by(|a, b| a.updates_per_sec.total_cmp(&b.updates_per_sec))
+        .context("no runs")?;
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"batch": 512, "updates_per_sec": best.updates_per_sec, "threads": best.threads, "runs": runs})
+        );
+    } else {
+        for r in &runs {
+            println!(
+                "batch 512, {} thread(s): {:.0} updates/s",
+                r.threads, r.updates_per_sec
+            );
+        }
+    }
+    Ok(())
 }
 
-pub fn weights(_config: Config, _args: WeightsBenchArgs) -> Result<()> {
-    anyhow::bail!("not built yet")
+fn bench_config(name: &str) -> Result<(Config, String)> {
+    let port = net::free_loopback_port()?;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut cfg = Config::default();
+    cfg.run.name = name.into();
+    cfg.run.dir = std::env::temp_dir()
+        .join(format!("latentdrive-bench-{name}-{}", std::process::id()))
+        .display()
+        .to_string();
+    cfg.net.mode = NetMode::Peer;
+    Ok((cfg, endpoint))
+}
+
+fn peer(cfg: &Config, listen: Option<&str>, connect: Option<&str>) -> Result<zenoh::Session> {
+    let mut n = cfg.net.clone();
+    n.listen = listen.map(|e| vec![e.to_string()]).unwrap_or_default();
+    n.connect = connect.map(|e| vec![e.to_string()]).unwrap_or_default();
+    Ok(net::open(&n)?)
+}
+
+fn transitions(actor: u32, n: usize) -> Vec<Transition> {
+    (0..n)
+        .map(|i| {
+            let mut t = Transition::zeroed();
+            t.actor = actor;
+            t.step = i as u32;
+            t.state[i % 64] = 1.0;
+            t
+        })
+        .collect()
+}
+
+/// Ingest from K publishers, then batches of 512 served (remote, several requests in flight;
+/// and co-located, the same table in-process).
+pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
+    let (mut cfg, endpoint) = bench_config("bench-replay")?;
+    cfg.replay.samples_per_insert = 0.0;
+    cfg.replay.snapshot_every_s = 3600.0;
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut replay_cfg = cfg.clone();
+    replay_cfg.net.listen = vec![endpoint.clone()];
+    let s2 = stop.clone();
+    let replay = std::thread::spawn(move || latentdrive_replay::service::run(&replay_cfg, "0", s2));
+    let keys = Keys::new(&cfg.run.name).context("run name")?;
+    let observer = peer(&cfg, None, Some(&endpoint))?;
+    let accepted = Arc::new(AtomicU64::new(0));
+    let acc = accepted.clone();
+    let _st = observer
+        .declare_subscriber(keys.status(latentdrive_common::keys::Role::Replay, "0"))
+        .callback(move |s| {
+            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes()) {
+                acc.store(v["env_steps"].as_u64().unwrap_or(0), Ordering::SeqCst);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    std::thread::sleep(Duration::from_secs(2));
+
+    // Ingest.
+    let batch = 64;
+    let t0 = Instant::now();
+    let sent = Arc::new(AtomicU64::new(0));
+    let mut pubs = Vec::new();
+    for k in 0..args.publishers {
+        let session = peer(&cfg, None, Some(&endpoint))?;
+        let key = keys.transitions(k as u32);
+        let sent = sent.clone();
+        let seconds = args.seconds;
+        pubs.push(std::thread::spawn(move || -> Result<()> {
+            let publisher = session
+                .declare_publisher(key)
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .wait()
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let data = transitions(k as u32, batch);
+            let start = Instant::now();
+            let mut seq = 0u64;
+            while start.elapsed().as_secs_f64() < seconds {
+                publisher
+                    .put(wire::encode_transitions(k as u32, seq, &data))
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                seq += 1;
+                sent.fetch_add(batch as u64, Ordering::SeqCst);
+            }
+            Ok(())
+        }));
+    }
+    for p in pubs {
+        p.join()
+            .map_err(|_| anyhow::anyhow!("publisher panicked"))??;
+    }
+    let total = sent.load(Ordering::SeqCst);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while accepted.load(Ordering::SeqCst) < total && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let ingest_secs = t0.elapsed().as_secs_f64() - 1.0; // status arrives up to 1 s late
+    let got = accepted.load(Ordering::SeqCst);
+    let ingest = got as f64 / ingest_secs.max(1e-3);
+
+    // Remote sampling.
+    let learner_session = peer(&cfg, None, Some(&endpoint))?;
+    let mut remote = RemoteReplay::new(
+        &learner_session,
+        &keys,
+        512,
+        cfg.learner.requests_in_flight,
+        3,
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let t1 = Instant::now();
+    let mut served = 0u64;
+    let mut lat = Vec::new();
+    while t1.elapsed().as_secs_f64() < args.seconds {
+        let t = Instant::now();
+        if remote
+            .next_batch()
+            .map_err(|e| anyhow::anyhow!("{e}"))?
+            .is_some()
+        {
+            served += 1;
+            lat.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let batches_per_sec = served as f64 / t1.elapsed().as_secs_f64();
+    stop.store(true, Ordering::SeqCst);
+    let _ = replay.join();
+
+    // Co-located: the same table, sampled in this process.
+    let mut ingest_table = latentdrive_replay::ingest::Ingest::open(&cfg.replay, 3, None)?;
+    for (k, chunk) in transitions(0, 7500).chunks(64).enumerate() {
+        ingest_table.on_transitions(&wire::encode_transitions(0, k as u64, chunk))?;
+    }
+    let t2 = Instant::now();
+    let mut local = 0u64;
+    while t2.elapsed().as_secs_f64() < args.seconds.min(2.0) {
+        if ingest_table.sample(512).is_ok() {
+            local += 1;
+        }
+    }
+    let colocated = local as f64 / t2.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(&cfg.run.dir);
+    lat.sort_by(f64::total_cmp);
+    let p = |q: f64| {
+        lat.get(((lat.len() as f64 * q) as usize).min(lat.len().saturating_sub(1)))
+            .copied()
+            .unwrap_or(0.0)
+    };
+    let report = serde_json::json!({
+        "ingest_transitions_per_sec": ingest,
+        "batches_per_sec": batches_per_sec,
+        "colocated_batches_per_sec": colocated,
+        "publishers": args.publishers,
+        "transitions_sent": total,
+        "transitions_accepted": got,
+        "requests_in_flight": cfg.learner.requests_in_flight,
+        "next_batch_wait_ms_p50": p(0.5),
+        "next_batch_wait_ms_p90": p(0.9),
+    });
+    if args.json {
+        println!("{report}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
+}
+
+/// Weight broadcast latency: the learner publishes; N actors decode and build their policy;
+/// publish → applied, per broadcast and actor.
+pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
+    let (cfg, endpoint) = bench_config("bench-weights")?;
+    let keys = Keys::new(&cfg.run.name).context("run name")?;
+    let learner = peer(&cfg, Some(&endpoint), None)?;
+    let sent_at: Arc<Mutex<std::collections::HashMap<u64, Instant>>> = Arc::default();
+    let (tx, rx) = mpsc::channel::<(u64, Instant)>();
+    let mut subs = Vec::new();
+    for _ in 0..args.actors {
+        let s = peer(&cfg, None, Some(&endpoint))?;
+        let tx = tx.clone();
+        let limits = Limits::default();
+        let sub = s
+            .declare_subscriber(keys.weights())
+            .callback(move |sample| {
+                if let Ok((_, Message::Weights(w))) =
+                    wire::decode(&sample.payload().to_bytes(), &limits)
+                    && latentdrive_learner::qnet::QPolicy::from_bytes(
+                        &w.safetensors,
+                        w.num_actions as usize,
+                    )
+                    .is_ok()
+                {
+                    let _ = tx.send((w.version, Instant::now()));
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        subs.push((s, sub));
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    let dqn = latentdrive_learner::dqn::Dqn::new(latentdrive_learner::dqn::DqnConfig::default())?;
+    let publisher = learner
+        .declare_publisher(keys.weights())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let payload = dqn.online_bytes();
+    let mut latencies = Vec::new();
+    for v in 1..=args.broadcasts as u64 {
+        let bytes = wire::encode(
+            0,
+            v,
+            &Message::Weights(WeightsMsg {
+                version: v,
+                updates: v * 256,
+                num_actions: 3,
+                safetensors: payload.clone(),
+            }),
+        );
+        sent_at
+            .lock()
+            .map_err(|_| anyhow::anyhow!("poisoned"))?
+            .insert(v, Instant::now());
+        publisher
+            .put(bytes)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        std::thread::sleep(Duration::from_millis(20));
+        while let Ok((ver, at)) = rx.try_recv() {
+            if let Some(t) = sent_at
+                .lock()
+                .map_err(|_| anyhow::anyhow!("poisoned"))?
+                .get(&ver)
+            {
+                latencies.push(at.duration_since(*t).as_secs_f64() * 1e3);
+            }
+        }
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    while let Ok((ver, at)) = rx.try_recv() {
+        if let Some(t) = sent_at
+            .lock()
+            .map_err(|_| anyhow::anyhow!("poisoned"))?
+            .get(&ver)
+        {
+            latencies.push(at.duration_since(*t).as_secs_f64() * 1e3);
+        }
+    }
+    latencies.sort_by(f64::total_cmp);
+    let q = |p: f64| {
+        latencies
+            .get(((latencies.len() as f64 * p) as usize).min(latencies.len().saturating_sub(1)))
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    let report = serde_json::json!({
+        "actors": args.actors,
+        "broadcasts": args.broadcasts,
+        "deliveries": latencies.len(),
+        "expected_deliveries": args.actors * args.broadcasts,
+        "weights_bytes": payload.len(),
+        "latency_ms_p50": q(0.5),
+        "latency_ms_p99": q(0.99),
+        "latency_ms_max": latencies.last().copied().unwrap_or(f64::NAN),
+    });
+    if args.json {
+        println!("{report}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
 }

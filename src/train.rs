@@ -232,6 +232,9 @@ pub fn train(
     }
     let started = Instant::now();
     let mut last_plot = Instant::now();
+    // Without a terminal (logs, CI, docker) the bar is hidden: print the line now and then.
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut last_line = Instant::now();
     let mut recent: VecDeque<bool> = VecDeque::new();
     let (mut env_steps, mut updates, mut episodes) = (0u64, 0u64, 0u64);
     loop {
@@ -301,6 +304,14 @@ pub fn train(
             )
         };
         bar.set_position(env_steps);
+        if !tty && last_line.elapsed() >= Duration::from_secs(10) {
+            last_line = Instant::now();
+            println!(
+                "[{:>5.0} s] {env_steps}/{} steps {line}",
+                started.elapsed().as_secs_f64(),
+                cfg.run.max_steps
+            );
+        }
         bar.set_message(line);
         supervise(&mut workers, &exe, &shutdown, opts.resume)?;
         if last_plot.elapsed() >= Duration::from_secs(30) {

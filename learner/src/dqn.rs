@@ -187,9 +187,7 @@ impl Dqn {
         let b = self.tensors(batch)?;
 
         // TD targets, without gradient: y = r + γ^n · (1 − done) · max_a' Q_target(s', a').
-        let td_target = self
-            .td_target(b.rewards, b.next_states, b.discounts)
-            .autodiff();
+        let td_target = self.td_target(&b).autodiff();
 
         // Q(s, a) of the online network and the weighted loss.
         let old_val = self
@@ -214,7 +212,7 @@ impl Dqn {
 
         // Update the target network.
         self.updates += 1;
-        if self.updates % self.cfg.target_update_period == 0 {
+        if self.updates.is_multiple_of(self.cfg.target_update_period) {
             self.target = self.online.valid();
         }
         Ok(stats)
@@ -222,30 +220,21 @@ impl Dqn {
 
     /// `y = r + discount · V_target(s')`, V being the target network's max over actions, or with
     /// Double DQN its value of the online network's greedy action.
-    fn td_target(
-        &self,
-        rewards: Tensor<1>,
-        next_states: Tensor<2>,
-        discounts: Tensor<1>,
-    ) -> Tensor<1> {
-        let target_q = self.target.forward(next_states.clone());
+    fn td_target(&self, b: &BatchTensors) -> Tensor<1> {
+        let target_q = self.target.forward(b.next_states.clone());
         let next_value = if self.cfg.double_dqn {
-            let greedy = self.online.valid().forward(next_states).argmax(1);
+            let greedy = self.online.valid().forward(b.next_states.clone()).argmax(1);
             target_q.gather(1, greedy)
         } else {
             target_q.max_dim(1)
         };
-        rewards + discounts * next_value.squeeze_dim::<1>(1)
+        b.rewards.clone() + b.discounts.clone() * next_value.squeeze_dim::<1>(1)
     }
 
     /// The TD targets `y_i` that [`update`](Self::update) would regress `batch` onto now.
     pub fn td_targets(&self, batch: &[SampledTransition]) -> Result<Vec<f32>, DqnError> {
         let b = self.tensors(batch)?;
-        Ok(to_vec(self.td_target(
-            b.rewards,
-            b.next_states,
-            b.discounts,
-        )))
+        Ok(to_vec(self.td_target(&b)))
     }
 
     /// Checks a batch and turns it into tensors.
@@ -387,7 +376,7 @@ impl Dqn {
             });
         }
         if state.config != cfg {
-            tracing::info!(saved = ?state.config, now = ?cfg, "resuming with changed DQN hyperparameters");
+            tracing::info!(saved = ?state.config, now = ?cfg, "DQN hyperparameters changed");
         }
         let device = Device::default().autodiff();
         let plain = device.clone().inner();

@@ -60,7 +60,7 @@ pub enum QNetError {
 #[derive(Module, Debug)]
 pub struct QNetwork {
     /// The six linear layers, input side first.
-    pub layers: Vec<Linear>,
+    layers: Vec<Linear>,
 }
 
 /// `(d_in, d_out)` of each layer for `num_actions` outputs.

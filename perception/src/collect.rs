@@ -152,8 +152,8 @@ pub fn collect(
             .collect();
         // Finished environments keep stepping their last episode (its frames are not
         // recorded) until all are done: one VecEnv step moves every environment.
-        for i in 0..n {
-            if !active[i] && env.infos()[i].done() {
+        for (i, &on) in active.iter().enumerate() {
+            if !on && env.infos()[i].done() {
                 let s = env.episode(i).scenario;
                 env.reset_episodes(vec![(i, start_episode(&cfg, s, &mut rng))])?;
             }

@@ -46,13 +46,13 @@ impl Confusion {
         let total: u64 = m.iter().flatten().sum();
         let correct: u64 = (0..NUM_CLASSES).map(|c| m[c][c]).sum();
         let mut iou = BTreeMap::new();
-        for c in 0..NUM_CLASSES {
-            let truth: u64 = m[c].iter().sum();
+        for (c, row) in m.iter().enumerate() {
+            let truth: u64 = row.iter().sum();
             if truth == 0 {
                 continue;
             }
             let predicted: u64 = (0..NUM_CLASSES).map(|t| m[t][c]).sum();
-            let tp = m[c][c];
+            let tp = row[c];
             let union = truth + predicted - tp;
             iou.insert(Class::ALL[c].name().to_string(), tp as f64 / union as f64);
         }

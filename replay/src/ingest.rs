@@ -325,9 +325,8 @@ mod tests {
     fn batches_wait_while_the_rate_limiter_holds_inserts_back() {
         // 1 sample per insert, min size 10, tolerance 20 inserts.
         let mut ing = Ingest::open(&cfg(1.0), 3, None).unwrap();
-        let mut seq = 0;
         let mut held = 0;
-        for _ in 0..10 {
+        for seq in 0..10u64 {
             match ing
                 .on_transitions(&encode_transitions(1, seq, &batch(1, 5, seq as u32)))
                 .unwrap()
@@ -336,7 +335,6 @@ mod tests {
                 Accepted::Inserted(_) => {}
                 other => panic!("{other:?}"),
             }
-            seq += 1;
         }
         // At most min_size + tolerance inserts before any sample: 30 of the 50.
         assert_eq!(ing.table.len(), 30);

@@ -124,7 +124,8 @@ impl Durable {
         {
             Replay::Complete => log.len() as u64,
             Replay::TornAt(end) => {
-                tracing::warn!(path = %wal_path.display(), kept = end, dropped = log.len() - end, "cut off a torn last record");
+                let dropped = log.len() - end;
+                tracing::warn!(path = %wal_path.display(), dropped, "cut off a torn last record");
                 wal.set_len(end as u64).map_err(io_error(&wal_path))?;
                 end as u64
             }
@@ -175,7 +176,8 @@ impl Durable {
     }
 
     /// Writes a snapshot of `table` and `meta` atomically (temporary file, fsync, rename), then
-    /// starts the log over. `table` must hold every batch recorded so far.
+    /// starts the log over. `table` must hold every batch recorded so far. After an error the
+    /// log may not be fit to append to: reopen the directory.
     pub fn snapshot(&mut self, table: &Table, meta: &Meta) -> Result<(), PersistError> {
         let generation = self.generation + 1;
         let tmp_path = self.dir.join(SNAPSHOT_TMP_FILE);
