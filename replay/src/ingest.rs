@@ -30,6 +30,8 @@ pub struct ActorRecord {
     /// Messages seen twice (dropped).
     pub duplicates: u64,
     pub restarts: u64,
+    /// Newest weights version that chose an action in this actor's transitions.
+    pub max_policy_version: u64,
 }
 
 /// The table and everything around it.
@@ -172,6 +174,11 @@ impl Ingest {
         rec.last_sequence = seq;
         rec.batches += 1;
         rec.transitions += batch.transitions.len() as u64;
+        rec.max_policy_version = batch
+            .transitions
+            .iter()
+            .map(|t| t.policy_version)
+            .fold(rec.max_policy_version, u64::max);
         let n = batch.transitions.len();
         if self.pending.is_empty() && self.table.can_insert(n) {
             self.insert(actor, seq, batch.transitions)?;
