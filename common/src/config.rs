@@ -267,6 +267,9 @@ pub struct PerceptionConfig {
     pub seed: u64,
     /// CPU threads for the neural-network backend (0: all cores).
     pub threads: usize,
+    /// Random photometric changes of training images (colour cast, brightness, contrast,
+    /// desaturation, haze) so that the latent ignores weather-like changes.
+    pub augment: bool,
 }
 
 impl Default for PerceptionConfig {
@@ -280,6 +283,7 @@ impl Default for PerceptionConfig {
             checkpoint_every: 250,
             seed: 7,
             threads: 0,
+            augment: true,
         }
     }
 }
@@ -541,6 +545,8 @@ pub struct LearnerConfig {
     pub double_dqn: bool,
     /// Huber instead of ½·td² loss (off in the paper).
     pub huber: bool,
+    /// Clip each parameter's gradient to this L2 norm before Adam (0: off).
+    pub max_grad_norm: f64,
     /// Save a checkpoint every this many updates.
     pub checkpoint_every: u64,
     /// Sample requests kept in flight to the replay service.
@@ -558,11 +564,12 @@ impl Default for LearnerConfig {
         LearnerConfig {
             batch_size: 512,
             gamma: 0.999,
-            learning_rate: 1e-3,
+            learning_rate: 1e-4,
             target_update_period: 256,
             weights_period: 256,
             double_dqn: false,
             huber: false,
+            max_grad_norm: 10.0,
             checkpoint_every: 5000,
             requests_in_flight: 4,
             colocated_replay: false,

@@ -37,6 +37,8 @@ pub struct DqnConfig {
     pub huber_delta: f64,
     /// Seed of the weight initialization.
     pub seed: u64,
+    /// Clip each parameter's gradient to this L2 norm before Adam (0: no clipping).
+    pub max_grad_norm: f64,
 }
 
 impl Default for DqnConfig {
@@ -50,6 +52,7 @@ impl Default for DqnConfig {
             huber: false,
             huber_delta: 1.0,
             seed: 0,
+            max_grad_norm: 0.0,
         }
     }
 }
@@ -161,11 +164,12 @@ impl Dqn {
         device.seed(cfg.seed);
         let online = QNetwork::new(cfg.num_actions, &device);
         let target = online.valid();
+        let optimizer = adam(&cfg);
         Ok(Dqn {
             cfg,
             online,
             target,
-            optimizer: AdamConfig::new().init(),
+            optimizer,
             device,
             updates: 0,
         })
@@ -384,7 +388,7 @@ impl Dqn {
         let target = load_net(&dir.join(TARGET_FILE), cfg.num_actions, &plain)?.valid();
         let optimizer_path = dir.join(OPTIMIZER_FILE);
         let bytes = read(&optimizer_path)?;
-        let optimizer = load_optimizer(bytes).map_err(|reason| DqnError::File {
+        let optimizer = load_optimizer(&cfg, bytes).map_err(|reason| DqnError::File {
             path: optimizer_path,
             reason,
         })?;
@@ -449,15 +453,22 @@ fn load_net(path: &Path, num_actions: usize, device: &Device) -> Result<QNetwork
     })
 }
 
+/// The configured Adam (with gradient clipping when `max_grad_norm` is set).
+fn adam(cfg: &DqnConfig) -> ModuleOptimizer {
+    let clip = (cfg.max_grad_norm > 0.0)
+        .then(|| burn::grad_clipping::GradientClippingConfig::Norm(cfg.max_grad_norm as f32));
+    AdamConfig::new().with_grad_clipping(clip).init()
+}
+
 /// Adam from its serialized state. burn panics on some malformed records (a tensor without a
 /// parameter id) rather than returning an error; that panic is turned into an error here.
-fn load_optimizer(bytes: Vec<u8>) -> Result<ModuleOptimizer, String> {
-    std::panic::catch_unwind(move || {
-        AdamConfig::new()
-            .init()
+fn load_optimizer(cfg: &DqnConfig, bytes: Vec<u8>) -> Result<ModuleOptimizer, String> {
+    let fresh = adam(cfg);
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
+        fresh
             .from_bytes(Bytes::from_bytes_vec(bytes))
             .map_err(|e| format!("invalid optimizer state: {e}"))
-    })
+    }))
     .unwrap_or_else(|_| Err("invalid optimizer state".into()))
 }
 

@@ -272,6 +272,7 @@ pub fn dqn_config(cfg: &Config) -> DqnConfig {
         double_dqn: cfg.learner.double_dqn,
         huber: cfg.learner.huber,
         seed: cfg.learner.seed,
+        max_grad_norm: cfg.learner.max_grad_norm,
         ..DqnConfig::default()
     }
 }

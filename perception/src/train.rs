@@ -96,11 +96,16 @@ struct CheckpointState {
 }
 
 /// A batch of frames as tensors: RGB `[B, 3, 128, 128]` and labels `[B, 128, 128]`.
-pub fn batch_tensors(frames: &[&Frame], device: &Device) -> (Tensor<4>, Tensor<3, Int>) {
+/// With `augment`, each image gets a random photometric change first (see [`augment`]).
+pub fn batch_tensors(frames: &[&Frame], device: &Device, mut augment_rng: Option<&mut Rng>) -> (Tensor<4>, Tensor<3, Int>) {
     let mut rgb = Vec::with_capacity(frames.len() * RGB_BYTES);
     let mut labels = Vec::with_capacity(frames.len() * LABEL_BYTES);
     for f in frames {
+        let at = rgb.len();
         rgb.extend_from_slice(&f.rgb);
+        if let Some(rng) = augment_rng.as_deref_mut() {
+            augment(&mut rgb[at..], rng);
+        }
         labels.extend(f.labels.iter().map(|&c| c as i64));
     }
     let s = IMAGE_SIZE as usize;
@@ -108,6 +113,31 @@ pub fn batch_tensors(frames: &[&Frame], device: &Device) -> (Tensor<4>, Tensor<3
         rgb_to_tensor(&rgb, frames.len(), device),
         Tensor::from_data(TensorData::new(labels, [frames.len(), s, s]), device),
     )
+}
+
+/// A random photometric change of one RGB image, the kind weather makes: per-channel gain
+/// (colour cast), brightness, contrast, desaturation and a haze towards a random grey. The
+/// labels stay as they are, which teaches the encoder that such changes carry no meaning.
+pub fn augment(rgb: &mut [u8], rng: &mut Rng) {
+    let gain = [rng.range(0.75, 1.25), rng.range(0.75, 1.25), rng.range(0.75, 1.25)];
+    let brightness = rng.range(-0.12, 0.12);
+    let contrast = rng.range(0.7, 1.3);
+    let desaturate = rng.range(0.0, 0.5);
+    let haze = if rng.chance(0.3) { rng.range(0.0, 0.45) } else { 0.0 };
+    let haze_level = rng.range(0.55, 0.9);
+    for px in rgb.chunks_exact_mut(3) {
+        let mut c = [0f64; 3];
+        for k in 0..3 {
+            let v = px[k] as f64 / 255.0 * gain[k];
+            c[k] = (v - 0.5) * contrast + 0.5 + brightness;
+        }
+        let grey = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2];
+        for (k, v) in c.iter().enumerate() {
+            let v = v + (grey - v) * desaturate;
+            let v = v + (haze_level - v) * haze;
+            px[k] = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        }
+    }
 }
 
 /// Loss weights of a data set: from its saved statistics, or counted over `train` frames.
@@ -163,7 +193,8 @@ impl Trainer {
 
     /// One update on `frames`; returns the loss before it.
     pub fn step_on(&mut self, frames: &[&Frame]) -> f32 {
-        let (x, y) = batch_tensors(frames, &self.device);
+        let mut rng = Rng::stream(self.cfg.seed ^ 0xA06, self.step);
+        let (x, y) = batch_tensors(frames, &self.device, self.cfg.augment.then_some(&mut rng));
         let loss = weighted_cross_entropy(self.model.logits(x), y, self.weights.clone());
         let value = loss.clone().into_scalar::<f32>();
         let grads = GradientsParams::from_grads(loss.backward(), &self.model);

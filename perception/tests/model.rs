@@ -107,6 +107,7 @@ fn training_on_four_frames_halves_the_loss() {
         preset: "tiny".into(),
         batch_size: 4,
         learning_rate: 2e-3,
+        augment: false,
         ..PerceptionConfig::default()
     };
     let mut t = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
@@ -171,4 +172,21 @@ fn save_then_load_gives_bit_identical_outputs() {
     .unwrap_err();
     assert!(err.to_string().contains("encoder.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn augmentation_changes_colours_deterministically() {
+    use latentdrive_common::Rng;
+    use latentdrive_perception::train::augment;
+    let f = frames();
+    let mut a = f[0].rgb.clone();
+    let mut b = f[0].rgb.clone();
+    augment(&mut a, &mut Rng::new(5));
+    augment(&mut b, &mut Rng::new(5));
+    assert_eq!(a, b, "same seed, same change");
+    let mad: f64 = a.iter().zip(&f[0].rgb).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / a.len() as f64;
+    assert!(mad > 2.0, "augmentation changed little: {mad}");
+    let mut c = f[0].rgb.clone();
+    augment(&mut c, &mut Rng::new(6));
+    assert_ne!(a, c);
 }
