@@ -107,3 +107,52 @@ fn help_explains_the_commands() {
         "{text}"
     );
 }
+
+#[test]
+fn eval_of_the_shipped_policy_prints_the_documented_json_and_records_mcap() {
+    let dir = temp_dir("eval");
+    std::fs::create_dir_all(&dir).unwrap();
+    let record = dir.join("drive.mcap");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let output = bin()
+        .current_dir(root)
+        .args([
+            "eval",
+            "--checkpoint",
+            "models/policy-paper-right-turn",
+            "--track",
+            "right-turn",
+        ])
+        .args([
+            "--weather",
+            "clear",
+            "--episodes",
+            "2",
+            "--json",
+            "--record",
+        ])
+        .arg(&record)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(v["episodes"], 2);
+    for key in [
+        "success_rate",
+        "own_lane_fraction",
+        "mean_abs_dsteer",
+        "mean_return",
+    ] {
+        let x = v[key].as_f64().unwrap_or(f64::NAN);
+        assert!(x.is_finite(), "{key}: {v}");
+    }
+    assert!((0.0..=1.0).contains(&v["success_rate"].as_f64().unwrap()));
+    let bytes = std::fs::read(&record).unwrap();
+    assert_eq!(&bytes[..8], b"\x89MCAP0\r\n", "an MCAP file");
+    assert!(bytes.len() > 100_000, "frames were recorded");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,173 +1,19 @@
 //! The distributed loop as separate processes on loopback: a zenoh router in this test
-//! process, the replay service, the learner and two actors as `latentdrive` child processes.
+//! process, the replay service, the learner and actors as `latentdrive` child processes.
 //! Every wait has a deadline; every child is killed when the test ends, pass or fail.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
-use zenoh::Wait;
+mod support;
 
-/// Children that are killed when dropped.
-struct Procs(Vec<(String, Child)>);
-
-impl Drop for Procs {
-    fn drop(&mut self) {
-        for (_, c) in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-impl Procs {
-    fn spawn(&mut self, name: &str, config: &Path, args: &[&str], log: &Path) {
-        let out = std::fs::File::create(log.join(format!("{name}.log"))).unwrap();
-        let child = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
-            .arg("--config")
-            .arg(config)
-            .args(args)
-            .stdin(Stdio::null())
-            .stdout(out.try_clone().unwrap())
-            .stderr(out)
-            .spawn()
-            .unwrap();
-        self.0.push((name.to_string(), child));
-    }
-
-    fn get(&mut self, name: &str) -> &mut Child {
-        &mut self.0.iter_mut().find(|(n, _)| n == name).unwrap().1
-    }
-
-    fn terminate(&mut self, name: &str, patience: Duration) {
-        let child = self.get(name);
-        let _ = Command::new("kill")
-            .arg("-TERM")
-            .arg(child.id().to_string())
-            .status();
-        let deadline = Instant::now() + patience;
-        while Instant::now() < deadline {
-            if child.try_wait().unwrap().is_some() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        panic!("{name} did not stop within {patience:?} of SIGTERM");
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn repo_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-type Statuses = Arc<Mutex<BTreeMap<String, serde_json::Value>>>;
-
-fn wait_for(what: &str, timeout: Duration, logs: &Path, mut cond: impl FnMut() -> bool) {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if cond() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let mut tails = String::new();
-    for entry in std::fs::read_dir(logs).unwrap().flatten() {
-        let text = std::fs::read_to_string(entry.path()).unwrap_or_default();
-        let tail: String = text
-            .lines()
-            .rev()
-            .take(8)
-            .collect::<Vec<_>>()
-            .into_iter()
-            .rev()
-            .collect::<Vec<_>>()
-            .join("\n");
-        tails.push_str(&format!("--- {}\n{tail}\n", entry.path().display()));
-    }
-    panic!("timed out waiting for {what}\n{tails}");
-}
-
-fn status(s: &Statuses, key: &str) -> Option<serde_json::Value> {
-    s.lock().unwrap().get(key).cloned()
-}
+use std::time::Duration;
+use support::*;
 
 #[test]
 fn replay_learner_and_two_actors_as_processes() {
-    let dir = std::env::temp_dir().join(format!("latentdrive-system-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (dir, config, run) = setup("system", &endpoint, "");
     let logs = dir.join("logs");
-    std::fs::create_dir_all(&logs).unwrap();
-    let port = free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let run = format!("sys{}", std::process::id());
-    let encoder = repo_root().join("models/encoder-default");
-    let config = dir.join("config.toml");
-    std::fs::write(
-        &config,
-        format!(
-            r#"
-[run]
-name = "{run}"
-dir = "{}"
-[net]
-mode = "client"
-connect = ["{endpoint}"]
-lease_ms = 2000
-[actor]
-envs = 2
-publish_batch = 16
-encoder = "{}"
-[replay]
-capacity = 1000
-min_size = 200
-samples_per_insert = 0.0
-snapshot_every_s = 2.0
-[learner]
-batch_size = 64
-checkpoint_every = 1000
-"#,
-            dir.display(),
-            encoder.display()
-        ),
-    )
-    .unwrap();
-
-    // The router (and observer) lives in the test process.
-    let mut router_cfg = zenoh::Config::default();
-    router_cfg.insert_json5("mode", r#""router""#).unwrap();
-    router_cfg
-        .insert_json5("listen/endpoints", &format!(r#"["{endpoint}"]"#))
-        .unwrap();
-    router_cfg
-        .insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    let session = zenoh::open(router_cfg).wait().unwrap();
-    let statuses: Statuses = Arc::default();
-    let s2 = statuses.clone();
-    let prefix = format!("latentdrive/{run}/");
-    let _sub = session
-        .declare_subscriber(format!("latentdrive/{run}/status/**"))
-        .callback(move |s| {
-            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes()) {
-                let k = s
-                    .key_expr()
-                    .as_str()
-                    .trim_start_matches(&prefix)
-                    .to_string();
-                s2.lock().unwrap().insert(k, v);
-            }
-        })
-        .wait()
-        .unwrap();
+    let router = Router::start(&endpoint, &run, Statuses::default());
+    let statuses = router.statuses.clone();
 
     let mut procs = Procs(Vec::new());
     procs.spawn("replay", &config, &["replay"], &logs);
@@ -190,16 +36,10 @@ checkpoint_every = 1000
         "the learner to pass 600 updates",
         Duration::from_secs(150),
         &logs,
-        || {
-            status(&statuses, "status/learner/0")
-                .is_some_and(|l| l["updates"].as_u64().unwrap_or(0) > 600)
-        },
+        || num(&status(&statuses, "status/learner/0"), &["updates"]) > 600,
     );
-    let l = status(&statuses, "status/learner/0").unwrap();
-    let (updates, version) = (
-        l["updates"].as_u64().unwrap(),
-        l["weights_version"].as_u64().unwrap(),
-    );
+    let l = status(&statuses, "status/learner/0");
+    let (updates, version) = (num(&l, &["updates"]), num(&l, &["weights_version"]));
     assert_eq!(
         version,
         updates / 256,
@@ -212,56 +52,29 @@ checkpoint_every = 1000
         Duration::from_secs(60),
         &logs,
         || {
-            status(&statuses, "status/replay/0").is_some_and(|r| {
-                (0..2).all(|a| {
-                    r["actors"][a.to_string()]["max_policy_version"]
-                        .as_u64()
-                        .unwrap_or(0)
-                        >= 1
-                })
-            })
+            let r = status(&statuses, "status/replay/0");
+            (0..2).all(|a| num(&r, &["actors", &a.to_string(), "max_policy_version"]) >= 1)
         },
     );
 
     // Kill one actor: the other and the learner go on, and its liveliness token goes away.
-    let before = status(&statuses, "status/actor/1").unwrap()["env_steps"]
-        .as_u64()
-        .unwrap();
-    let updates_before = status(&statuses, "status/learner/0").unwrap()["updates"]
-        .as_u64()
-        .unwrap();
+    let before = num(&status(&statuses, "status/actor/1"), &["env_steps"]);
+    let updates_before = num(&status(&statuses, "status/learner/0"), &["updates"]);
     procs.get("actor0").kill().unwrap();
     let _ = procs.get("actor0").wait();
     wait_for(
         "actor 0's liveliness token to disappear",
         Duration::from_secs(15),
         &logs,
-        || {
-            let replies = session
-                .liveliness()
-                .get(format!("latentdrive/{run}/alive/actor/*"))
-                .timeout(Duration::from_secs(2))
-                .wait()
-                .unwrap();
-            let mut n = 0;
-            while let Ok(Some(r)) = replies.recv_timeout(Duration::from_secs(2)) {
-                if r.result().is_ok() {
-                    n += 1;
-                }
-            }
-            n == 1
-        },
+        || router.tokens(&format!("latentdrive/{run}/alive/actor/*")) == 1,
     );
     wait_for(
         "actor 1 and the learner to go on",
         Duration::from_secs(60),
         &logs,
         || {
-            let a = status(&statuses, "status/actor/1")
-                .map_or(0, |a| a["env_steps"].as_u64().unwrap_or(0));
-            let u = status(&statuses, "status/learner/0")
-                .map_or(0, |l| l["updates"].as_u64().unwrap_or(0));
-            a > before + 40 && u > updates_before + 256
+            num(&status(&statuses, "status/actor/1"), &["env_steps"]) > before + 40
+                && num(&status(&statuses, "status/learner/0"), &["updates"]) > updates_before + 256
         },
     );
 
@@ -272,11 +85,13 @@ checkpoint_every = 1000
         Duration::from_secs(20),
         &logs,
         || {
-            let sent = status(&statuses, "status/actor/1")
-                .map_or(0, |a| a["transitions_sent"].as_u64().unwrap_or(0));
-            let got = status(&statuses, "status/replay/0")
-                .map_or(0, |r| r["actors"]["1"]["transitions"].as_u64().unwrap_or(0));
-            sent > 0 && sent == got
+            let sent = num(&status(&statuses, "status/actor/1"), &["transitions_sent"]);
+            sent > 0
+                && sent
+                    == num(
+                        &status(&statuses, "status/replay/0"),
+                        &["actors", "1", "transitions"],
+                    )
         },
     );
     let r = status(&statuses, "status/replay/0").unwrap();
@@ -306,6 +121,81 @@ checkpoint_every = 1000
             .is_some()
     );
     assert!(dir.join("replay/snapshot.bin").exists());
+    drop(procs);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn killed_replay_service_and_router_come_back_without_losing_accepted_data() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (dir, config, run) = setup("restart", &endpoint, "");
+    let logs = dir.join("logs");
+    let statuses = Statuses::default();
+    let mut router = Some(Router::start(&endpoint, &run, statuses.clone()));
+
+    let mut procs = Procs(Vec::new());
+    procs.spawn("replay", &config, &["replay"], &logs);
+    procs.spawn("learner", &config, &["learner"], &logs);
+    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+    wait_for(
+        "500 accepted transitions",
+        Duration::from_secs(150),
+        &logs,
+        || num(&status(&statuses, "status/replay/0"), &["env_steps"]) >= 500,
+    );
+
+    // SIGKILL: no final snapshot; the write-ahead log must carry everything accepted.
+    std::thread::sleep(Duration::from_millis(500));
+    let accepted = num(&status(&statuses, "status/replay/0"), &["env_steps"]);
+    procs.get("replay").kill().unwrap();
+    let _ = procs.get("replay").wait();
+    statuses.lock().unwrap().remove("status/replay/0");
+    std::thread::sleep(Duration::from_secs(2));
+    procs.spawn("replay-again", &config, &["replay"], &logs);
+    wait_for(
+        "the restarted replay service to report",
+        Duration::from_secs(30),
+        &logs,
+        || status(&statuses, "status/replay/0").is_some(),
+    );
+    let recovered = num(&status(&statuses, "status/replay/0"), &["env_steps"]);
+    assert!(
+        recovered >= accepted,
+        "accepted {accepted} before the kill, {recovered} after the restart"
+    );
+    wait_for(
+        "the actor to deliver to the new replay service and the learner to sample from it",
+        Duration::from_secs(60),
+        &logs,
+        || {
+            num(&status(&statuses, "status/replay/0"), &["env_steps"]) > recovered + 200
+                && num(&status(&statuses, "status/replay/0"), &["batches_served"]) > 50
+        },
+    );
+
+    // The router goes away and comes back on the same port: every client reconnects.
+    drop(router.take());
+    statuses.lock().unwrap().clear();
+    std::thread::sleep(Duration::from_secs(3));
+    let router = Router::start(&endpoint, &run, statuses.clone());
+    wait_for(
+        "every role to report through the new router",
+        Duration::from_secs(60),
+        &logs,
+        || {
+            ["status/replay/0", "status/learner/0", "status/actor/0"]
+                .iter()
+                .all(|k| status(&statuses, k).is_some())
+        },
+    );
+    let steps = num(&status(&statuses, "status/replay/0"), &["env_steps"]);
+    wait_for(
+        "transitions to flow again after the router's return",
+        Duration::from_secs(60),
+        &logs,
+        || num(&status(&statuses, "status/replay/0"), &["env_steps"]) > steps + 100,
+    );
+    assert_eq!(router.tokens(&format!("latentdrive/{run}/alive/**")), 3);
     drop(procs);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -279,7 +279,7 @@ impl Default for PerceptionConfig {
             held_out_weather: vec![Weather::Sunset],
             batch_size: 16,
             learning_rate: 1e-3,
-            train_steps: 3000,
+            train_steps: 6000,
             checkpoint_every: 250,
             seed: 7,
             threads: 0,

@@ -97,7 +97,11 @@ struct CheckpointState {
 
 /// A batch of frames as tensors: RGB `[B, 3, 128, 128]` and labels `[B, 128, 128]`.
 /// With `augment`, each image gets a random photometric change first (see [`augment`]).
-pub fn batch_tensors(frames: &[&Frame], device: &Device, mut augment_rng: Option<&mut Rng>) -> (Tensor<4>, Tensor<3, Int>) {
+pub fn batch_tensors(
+    frames: &[&Frame],
+    device: &Device,
+    mut augment_rng: Option<&mut Rng>,
+) -> (Tensor<4>, Tensor<3, Int>) {
     let mut rgb = Vec::with_capacity(frames.len() * RGB_BYTES);
     let mut labels = Vec::with_capacity(frames.len() * LABEL_BYTES);
     for f in frames {
@@ -119,11 +123,19 @@ pub fn batch_tensors(frames: &[&Frame], device: &Device, mut augment_rng: Option
 /// (colour cast), brightness, contrast, desaturation and a haze towards a random grey. The
 /// labels stay as they are, which teaches the encoder that such changes carry no meaning.
 pub fn augment(rgb: &mut [u8], rng: &mut Rng) {
-    let gain = [rng.range(0.75, 1.25), rng.range(0.75, 1.25), rng.range(0.75, 1.25)];
+    let gain = [
+        rng.range(0.6, 1.4),
+        rng.range(0.6, 1.4),
+        rng.range(0.6, 1.4),
+    ];
     let brightness = rng.range(-0.12, 0.12);
     let contrast = rng.range(0.7, 1.3);
     let desaturate = rng.range(0.0, 0.5);
-    let haze = if rng.chance(0.3) { rng.range(0.0, 0.45) } else { 0.0 };
+    let haze = if rng.chance(0.3) {
+        rng.range(0.0, 0.45)
+    } else {
+        0.0
+    };
     let haze_level = rng.range(0.55, 0.9);
     for px in rgb.chunks_exact_mut(3) {
         let mut c = [0f64; 3];

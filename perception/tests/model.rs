@@ -184,7 +184,12 @@ fn augmentation_changes_colours_deterministically() {
     augment(&mut a, &mut Rng::new(5));
     augment(&mut b, &mut Rng::new(5));
     assert_eq!(a, b, "same seed, same change");
-    let mad: f64 = a.iter().zip(&f[0].rgb).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / a.len() as f64;
+    let mad: f64 = a
+        .iter()
+        .zip(&f[0].rgb)
+        .map(|(x, y)| (*x as f64 - *y as f64).abs())
+        .sum::<f64>()
+        / a.len() as f64;
     assert!(mad > 2.0, "augmentation changed little: {mad}");
     let mut c = f[0].rgb.clone();
     augment(&mut c, &mut Rng::new(6));

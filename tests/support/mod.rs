@@ -1,0 +1,213 @@
+//! Helpers of the system tests: child processes that die with the test, deadlines that
+//! print the children's logs, a router in the test process that collects status messages.
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// Children that are killed when dropped.
+pub struct Procs(pub Vec<(String, Child)>);
+
+impl Drop for Procs {
+    fn drop(&mut self) {
+        for (_, c) in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Procs {
+    pub fn spawn(&mut self, name: &str, config: &Path, args: &[&str], log: &Path) {
+        let out = std::fs::File::create(log.join(format!("{name}.log"))).unwrap();
+        let child = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
+            .arg("--config")
+            .arg(config)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(out.try_clone().unwrap())
+            .stderr(out)
+            .spawn()
+            .unwrap();
+        self.0.push((name.to_string(), child));
+    }
+
+    pub fn get(&mut self, name: &str) -> &mut Child {
+        &mut self.0.iter_mut().find(|(n, _)| n == name).unwrap().1
+    }
+
+    pub fn terminate(&mut self, name: &str, patience: Duration) {
+        let child = self.get(name);
+        let _ = Command::new("kill")
+            .arg("-TERM")
+            .arg(child.id().to_string())
+            .status();
+        let deadline = Instant::now() + patience;
+        while Instant::now() < deadline {
+            if child.try_wait().unwrap().is_some() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        panic!("{name} did not stop within {patience:?} of SIGTERM");
+    }
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+pub fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub type Statuses = Arc<Mutex<BTreeMap<String, serde_json::Value>>>;
+
+pub fn wait_for(what: &str, timeout: Duration, logs: &Path, mut cond: impl FnMut() -> bool) {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if cond() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let mut tails = String::new();
+    for entry in std::fs::read_dir(logs).unwrap().flatten() {
+        let text = std::fs::read_to_string(entry.path()).unwrap_or_default();
+        let tail: String = text
+            .lines()
+            .rev()
+            .take(8)
+            .collect::<Vec<_>>()
+            .into_iter()
+            .rev()
+            .collect::<Vec<_>>()
+            .join("\n");
+        tails.push_str(&format!("--- {}\n{tail}\n", entry.path().display()));
+    }
+    panic!("timed out waiting for {what}\n{tails}");
+}
+
+pub fn status(s: &Statuses, key: &str) -> Option<serde_json::Value> {
+    s.lock().unwrap().get(key).cloned()
+}
+
+/// A zenoh router on `endpoint` in this process, collecting every status of `run` (keys
+/// relative to `latentdrive/<run>/`).
+pub struct Router {
+    pub session: zenoh::Session,
+    pub statuses: Statuses,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Router {
+    pub fn start(endpoint: &str, run: &str, statuses: Statuses) -> Router {
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", r#""router""#).unwrap();
+        c.insert_json5("listen/endpoints", &format!(r#"["{endpoint}"]"#))
+            .unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        let session = zenoh::open(c).wait().unwrap();
+        let s2 = statuses.clone();
+        let prefix = format!("latentdrive/{run}/");
+        let sub = session
+            .declare_subscriber(format!("latentdrive/{run}/status/**"))
+            .callback(move |s| {
+                if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes())
+                {
+                    let k = s
+                        .key_expr()
+                        .as_str()
+                        .trim_start_matches(&prefix)
+                        .to_string();
+                    s2.lock().unwrap().insert(k, v);
+                }
+            })
+            .wait()
+            .unwrap();
+        Router {
+            session,
+            statuses,
+            _sub: sub,
+        }
+    }
+
+    /// How many liveliness tokens match `key`.
+    pub fn tokens(&self, key: &str) -> usize {
+        let replies = self
+            .session
+            .liveliness()
+            .get(key)
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .unwrap();
+        let mut n = 0;
+        while let Ok(Some(r)) = replies.recv_timeout(Duration::from_secs(2)) {
+            if r.result().is_ok() {
+                n += 1;
+            }
+        }
+        n
+    }
+}
+
+/// A run folder with a config for the roles, connecting to `endpoint`.
+pub fn setup(name: &str, endpoint: &str, extra: &str) -> (PathBuf, PathBuf, String) {
+    let dir = std::env::temp_dir().join(format!("latentdrive-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("logs")).unwrap();
+    let run = format!("{name}{}", std::process::id());
+    let encoder = repo_root().join("models/encoder-default");
+    let config = dir.join("config.toml");
+    std::fs::write(
+        &config,
+        format!(
+            r#"
+[run]
+name = "{run}"
+dir = "{}"
+[net]
+mode = "client"
+connect = ["{endpoint}"]
+lease_ms = 2000
+[actor]
+envs = 2
+publish_batch = 16
+encoder = "{}"
+[replay]
+capacity = 1000
+min_size = 200
+samples_per_insert = 0.0
+snapshot_every_s = 2.0
+[learner]
+batch_size = 64
+checkpoint_every = 1000
+{extra}
+"#,
+            dir.display(),
+            encoder.display()
+        ),
+    )
+    .unwrap();
+    (dir, config, run)
+}
+
+pub fn num(v: &Option<serde_json::Value>, path: &[&str]) -> u64 {
+    let mut x = match v {
+        Some(v) => v,
+        None => return 0,
+    };
+    for p in path {
+        x = &x[*p];
+    }
+    x.as_u64().unwrap_or(0)
+}
