@@ -7,5 +7,6 @@
 
 pub mod eval;
 pub mod explore;
+pub mod novelty;
 pub mod nstep;
 pub mod service;

@@ -286,6 +286,13 @@ pub fn run(
         .per_actor_epsilon
         .then(|| ape_x_epsilon(cfg.actor.per_actor_epsilon_base, id as usize, actors.max(1)));
     let mut rng = Rng::stream(cfg.actor.seed, 0xAC70_0000 + id as u64);
+    let mut novelty = (cfg.actor.novelty_bonus > 0.0).then(|| {
+        crate::novelty::Novelty::new(
+            cfg.actor.novelty_bonus as f32,
+            cfg.actor.novelty_bits,
+            cfg.actor.seed,
+        )
+    });
     let mut policy: Option<QPolicy> = None;
     let mut version = 0u64;
     let mut sequence = sequence_base();
@@ -368,10 +375,11 @@ pub fn run(
         for i in 0..n {
             let info = &infos[i];
             stats[i].add(info);
+            let bonus = novelty.as_mut().map_or(0.0, |n| n.visit(&next[i]));
             let t = Transition {
                 state: latents[i],
                 action: actions[i] as u8,
-                reward: info.reward,
+                reward: info.reward + bonus,
                 next_state: next[i],
                 done: info.terminated,
                 bootstrap_steps: 1,

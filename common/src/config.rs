@@ -120,6 +120,17 @@ macro_rules! name_parsing {
 name_parsing!(TrackKind, "track");
 name_parsing!(Weather, "weather");
 
+/// The reward function.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardKind {
+    /// The paper's: 1 in lane, 1 − 6l² − 24r² otherwise, −5 on a crash.
+    Paper,
+    /// The paper's, minus a penalty that grows continuously as the car nears a barrier, so
+    /// that the step before an impact is worth nearly as little as the impact.
+    BarrierAware,
+}
+
 /// `[sim]`: the driving world.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -138,6 +149,10 @@ pub struct SimConfig {
     pub max_steer_deg: f32,
     /// The discrete action set: normalized steering values in [-1, 1], positive steers right.
     pub actions: Vec<f32>,
+    /// Reward function.
+    pub reward: RewardKind,
+    /// Barrier-aware reward: distance from a barrier, metres, below which the penalty starts.
+    pub barrier_margin: f32,
 }
 
 impl Default for SimConfig {
@@ -150,6 +165,8 @@ impl Default for SimConfig {
             target_speed: 6.0,
             max_steer_deg: 35.0,
             actions: vec![-0.4, 0.0, 0.4],
+            reward: RewardKind::Paper,
+            barrier_margin: 2.0,
         }
     }
 }
@@ -193,6 +210,9 @@ impl SimConfig {
         }
         if self.actions.windows(2).any(|w| w[0] >= w[1]) {
             return Err(invalid("sim.actions", "values must be strictly increasing"));
+        }
+        if !(self.barrier_margin > 0.0 && self.barrier_margin <= 10.0) {
+            return Err(invalid("sim.barrier_margin", "must be in (0, 10] m"));
         }
         Ok(())
     }
@@ -629,6 +649,11 @@ pub struct ActorConfig {
     pub per_actor_epsilon_base: f64,
     /// n of n-step returns (1: the paper's one-step targets).
     pub n_step: usize,
+    /// Count-based novelty bonus β: a transition into a state whose latent hash was visited
+    /// n times earns β/√n on top of its reward (0: off).
+    pub novelty_bonus: f64,
+    /// Bits of the SimHash of the latent that novelty counts visits of.
+    pub novelty_bits: usize,
     /// Seed of episodes and exploration; each actor mixes in its id.
     pub seed: u64,
 }
@@ -645,6 +670,8 @@ impl Default for ActorConfig {
             per_actor_epsilon: false,
             per_actor_epsilon_base: 0.4,
             n_step: 1,
+            novelty_bonus: 0.0,
+            novelty_bits: 16,
             seed: 3,
         }
     }
@@ -669,6 +696,15 @@ impl ActorConfig {
         }
         if self.n_step == 0 || self.n_step > 32 {
             return Err(invalid("actor.n_step", "must be between 1 and 32"));
+        }
+        if !(self.novelty_bonus >= 0.0 && self.novelty_bonus.is_finite()) {
+            return Err(invalid(
+                "actor.novelty_bonus",
+                "must be 0 (off) or positive",
+            ));
+        }
+        if self.novelty_bits == 0 || self.novelty_bits > 64 {
+            return Err(invalid("actor.novelty_bits", "must be between 1 and 64"));
         }
         Ok(())
     }

@@ -2,11 +2,11 @@
 //! function of this explicit state, the configuration and the action, with a fixed `dt`: the
 //! same scenario and actions give the same trajectory, bit for bit.
 
-use crate::geometry::{LaneFractions, lane_fractions};
+use crate::geometry::{LaneFractions, barrier_gap, lane_fractions};
 use crate::physics::{CarParams, PhysicsWorld, Pose};
-use crate::reward::{paper_reward, terminates};
+use crate::reward::{barrier_aware_reward, paper_reward, terminates};
 use crate::track::{LANE_WIDTH, START_S, Track};
-use latentdrive_common::config::{SimConfig, TrackKind, Weather};
+use latentdrive_common::config::{RewardKind, SimConfig, TrackKind, Weather};
 use std::sync::Arc;
 
 /// What an episode is set in: the track layout, the weather and the seed that builds the track.
@@ -51,6 +51,8 @@ pub struct StepInfo {
     pub lateral_offset: f32,
     /// Speed along the heading, m/s.
     pub speed: f32,
+    /// Distance from the footprint to the nearest barrier face, metres (infinite if none).
+    pub barrier_gap: f32,
     pub pose: Pose,
 }
 
@@ -147,6 +149,7 @@ impl Episode {
                 distance: 0.0,
                 lateral_offset: 0.0,
                 speed: 0.0,
+                barrier_gap: f32::INFINITY,
                 pose,
             },
         };
@@ -186,10 +189,17 @@ impl Episode {
             lane_fractions(&self.track, pos, pose.yaw, self.car.footprint, self.hint);
         let terminated = terminates(r, crashed);
         let end_of_road = centre.s >= self.track.length() - 1.0;
+        let gap = barrier_gap(&self.track, pos, pose.yaw, self.car.footprint, self.hint);
+        let reward = match cfg.reward {
+            RewardKind::Paper => paper_reward(l, r, crashed),
+            RewardKind::BarrierAware => {
+                barrier_aware_reward(l, r, crashed, gap, cfg.barrier_margin)
+            }
+        };
         StepInfo {
             step: self.steps,
             steer,
-            reward: paper_reward(l, r, crashed),
+            reward,
             terminated,
             truncated: !terminated && (self.steps >= cfg.max_episode_steps || end_of_road),
             crashed,
@@ -198,6 +208,7 @@ impl Episode {
             distance: centre.s - START_S,
             lateral_offset: centre.d - OWN_LANE_D,
             speed: self.world.speed(),
+            barrier_gap: gap.unwrap_or(f32::INFINITY),
             pose,
         }
     }
@@ -284,6 +295,53 @@ mod tests {
             assert!(last.crashed && last.terminated, "seed {seed}: {last:?}");
             assert_eq!(last.reward, CRASH_REWARD);
             assert!(last.step < 200);
+        }
+    }
+
+    #[test]
+    fn barrier_aware_reward_has_no_jump_driving_straight_into_a_barrier() {
+        // The bound: the penalty's slope is 12/margin = 6 per metre of gap, and driving
+        // straight out of the bend closes the gap by at most ~0.3 m per step (6 m/s · 0.1 s ·
+        // sin of the heading error), so consecutive rewards differ by less than 2.5 — against
+        // the paper's jump of 6 from 1 to −5 at impact.
+        let mut c = cfg();
+        for seed in 0..5 {
+            let mut rewards = Vec::new();
+            let mut paper = Vec::new();
+            for kind in [RewardKind::BarrierAware, RewardKind::Paper] {
+                c.reward = kind;
+                let mut e = Episode::new(&c, scenario(TrackKind::LeftTurn, seed));
+                let mut rs = vec![];
+                while !e.done() {
+                    let s = e.step(&c, 1);
+                    rs.push((s.reward, s.barrier_gap));
+                }
+                assert!(
+                    e.info().crashed,
+                    "seed {seed}: drove straight into the barrier"
+                );
+                if kind == RewardKind::Paper {
+                    paper = rs;
+                } else {
+                    rewards = rs;
+                }
+            }
+            let worst = rewards
+                .windows(2)
+                .map(|w| (w[1].0 - w[0].0).abs())
+                .fold(0.0, f32::max);
+            assert!(worst < 2.5, "seed {seed}: jump {worst} in {rewards:?}");
+            let paper_jump = (paper[paper.len() - 1].0 - paper[paper.len() - 2].0).abs();
+            assert!(
+                paper_jump >= 5.9,
+                "the paper's reward jumps at impact: {paper_jump}"
+            );
+            // Where no barrier is near, both rewards agree.
+            for (a, p) in rewards.iter().zip(&paper) {
+                if a.1 >= c.barrier_margin {
+                    assert_eq!(a.0, p.0);
+                }
+            }
         }
     }
 

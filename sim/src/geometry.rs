@@ -70,6 +70,47 @@ pub fn lane_fractions(
     }
 }
 
+/// Distance between the footprint and the nearest barrier face (rails: fences, guard rails,
+/// walls), metres; negative when they overlap; `None` when no rail runs beside the car.
+pub fn barrier_gap(
+    track: &Track,
+    pos: Point2<f32>,
+    yaw: f32,
+    footprint: Footprint,
+    hint: usize,
+) -> Option<f32> {
+    let forward = Vector2::new(yaw.cos(), yaw.sin()) * (footprint.length / 2.0);
+    let left = Vector2::new(-yaw.sin(), yaw.cos()) * (footprint.width / 2.0);
+    let window = (footprint.length.hypot(footprint.width) / crate::track::SAMPLE_SPACING as f32)
+        .ceil() as usize
+        + 2;
+    let corners = [
+        pos + forward + left,
+        pos + forward - left,
+        pos - forward + left,
+        pos - forward - left,
+    ]
+    .map(|c| track.project_near(c, hint, window));
+    let (s_lo, s_hi) = corners
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
+            (lo.min(p.s), hi.max(p.s))
+        });
+    track
+        .rails
+        .iter()
+        .filter(|rail| rail.s1 >= s_lo && rail.s0 <= s_hi)
+        .map(|rail| {
+            let sign = rail.side.sign();
+            let reach = corners
+                .iter()
+                .map(|p| sign * p.d)
+                .fold(f32::NEG_INFINITY, f32::max);
+            rail.d_inner - reach
+        })
+        .reduce(f32::min)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -193,6 +234,19 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn barrier_gap_measures_to_the_rail_face() {
+        let t = Track::generate(TrackKind::LeftTurn, 1, 300.0);
+        // Guard rails at |d| = 3.55; a car centred at d = -1.75 (half width 0.9) is 0.9 m off.
+        let p = t.world(30.0, -1.75);
+        let (_, h, _) = t.frame_at(30.0);
+        let g = barrier_gap(&t, p, h, CAR, t.project(p, None).index).unwrap();
+        assert!((g - 0.9).abs() < 1e-3, "{g}");
+        let p = t.world(30.0, 2.0);
+        let g = barrier_gap(&t, p, h, CAR, t.project(p, None).index).unwrap();
+        assert!((g - (3.55 - 2.9)).abs() < 1e-3, "{g}");
     }
 
     #[test]

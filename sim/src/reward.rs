@@ -25,6 +25,22 @@ pub fn paper_reward(l: f32, r: f32, crashed: bool) -> f32 {
     (1.0 + alpha * l + beta * r).max(CRASH_REWARD)
 }
 
+/// The barrier-aware reward: the paper's reward minus `6·(1 − gap/margin)²` while the car is
+/// within `margin` metres of a barrier (`gap` = distance between the footprint and the nearest
+/// barrier face, `None` when there is none), clipped at the crash value. At contact the
+/// penalty is 6, so the reward is already the crash value −5: there is no jump at impact.
+/// Far from barriers it equals [`paper_reward`].
+pub fn barrier_aware_reward(l: f32, r: f32, crashed: bool, gap: Option<f32>, margin: f32) -> f32 {
+    let base = paper_reward(l, r, crashed);
+    match gap {
+        Some(g) if !crashed && g < margin => {
+            let closeness = (1.0 - g.max(0.0) / margin).clamp(0.0, 1.0);
+            (base - 6.0 * closeness * closeness).max(CRASH_REWARD)
+        }
+        _ => base,
+    }
+}
+
 /// Whether the episode ends (terminates) at this step: a crash, or half the car off the road.
 /// The paper says "r > 0.5"; at exactly 0.5 its reward already equals the crash penalty, so the
 /// episode ends there too (which makes "half off the road ends the episode" hold exactly).
@@ -72,6 +88,45 @@ mod tests {
             assert!(rl <= prev_l && rr <= prev_r);
             prev_l = rl;
             prev_r = rr;
+        }
+    }
+
+    #[test]
+    fn barrier_aware_reward_is_the_papers_far_away_and_the_crash_value_at_contact() {
+        for (l, r) in [(0.0, 0.0), (0.3, 0.0), (0.0, 0.2)] {
+            assert_eq!(
+                barrier_aware_reward(l, r, false, None, 2.0),
+                paper_reward(l, r, false)
+            );
+            assert_eq!(
+                barrier_aware_reward(l, r, false, Some(2.0), 2.0),
+                paper_reward(l, r, false)
+            );
+            assert_eq!(
+                barrier_aware_reward(l, r, false, Some(7.0), 2.0),
+                paper_reward(l, r, false)
+            );
+        }
+        assert_eq!(
+            barrier_aware_reward(0.0, 0.0, false, Some(0.0), 2.0),
+            CRASH_REWARD
+        );
+        assert_eq!(
+            barrier_aware_reward(0.0, 0.0, false, Some(1.0), 2.0),
+            1.0 - 6.0 * 0.25
+        );
+        assert_eq!(
+            barrier_aware_reward(0.0, 0.0, true, Some(1.0), 2.0),
+            CRASH_REWARD
+        );
+        // Its slope is at most 12/margin per metre of gap.
+        let mut prev = barrier_aware_reward(0.0, 0.0, false, Some(2.0), 2.0);
+        for k in 1..=2000 {
+            let g = 2.0 - k as f32 * 0.001;
+            let now = barrier_aware_reward(0.0, 0.0, false, Some(g), 2.0);
+            assert!((now - prev).abs() <= 12.0 / 2.0 * 0.001 + 1e-5);
+            assert!(now <= prev);
+            prev = now;
         }
     }
 
