@@ -49,6 +49,16 @@ pub enum Command {
     /// Benchmarks of the distributed loop's parts.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Run a plan of configurations × tracks × seeds (train, then evaluate), and write a results
+    /// table and learning curves. Run the same command again to continue a stopped plan.
+    Experiment(ExperimentArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ExperimentArgs {
+    /// The plan (TOML; see config/plans/).
+    #[arg(long)]
+    pub plan: PathBuf,
 }
 
 /// Where a role joins the network and which run it belongs to.

@@ -1,9 +1,9 @@
 //! The subcommands, each a thin layer over a crate's library.
 
 use crate::cli::{
-    ActorArgs, BenchArgs, BenchCommand, Cli, CollectArgs, Command, DemoArgs, EvalArgs, LearnerArgs,
-    NetArgs, PerceptionBenchArgs, PerceptionCommand, PolicyEvalArgs, RenderArgs, RoleArgs,
-    SimCommand, TrainArgs, TrainCmdArgs, WorldArgs,
+    ActorArgs, BenchArgs, BenchCommand, Cli, CollectArgs, Command, DemoArgs, EvalArgs,
+    ExperimentArgs, LearnerArgs, NetArgs, PerceptionBenchArgs, PerceptionCommand, PolicyEvalArgs,
+    RenderArgs, RoleArgs, SimCommand, TrainArgs, TrainCmdArgs, WorldArgs,
 };
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -36,6 +36,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Learner(args)) => crate::bench::learner(args.json),
         Command::Bench(BenchCommand::Replay(args)) => crate::bench::replay(config, args),
         Command::Bench(BenchCommand::Weights(args)) => crate::bench::weights(config, args),
+        Command::Experiment(args) => experiment(config, args),
     }
 }
 
@@ -523,13 +524,19 @@ fn load_policy(
     Ok((policy, cfg))
 }
 
-fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
-    let (policy, mut cfg) = load_policy(&args.checkpoint, &config)?;
-    // The policy's own action set and encoder; the command line picks track and weather.
+/// Greedy evaluation of a policy folder (checkpoint, run folder or shipped policy) with the
+/// encoder and action set it was trained with.
+pub fn evaluate_checkpoint(
+    config: &Config,
+    checkpoint: &std::path::Path,
+    track: latentdrive_common::config::TrackKind,
+    weather: latentdrive_common::config::Weather,
+    episodes: usize,
+    record: Option<&std::path::Path>,
+) -> Result<latentdrive_actor::eval::EvalReport> {
+    let (policy, mut cfg) = load_policy(checkpoint, config)?;
+    // The policy's own action set, reward and encoder; the caller picks track and weather.
     cfg.eval = config.eval.clone();
-    let track = args.world.track.unwrap_or(config.sim.track);
-    let weather = args.world.weather.unwrap_or(config.sim.weather);
-    let episodes = args.episodes.unwrap_or(cfg.eval.episodes as usize);
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     latentdrive_perception::encoder::set_threads(config.perception.threads);
     let encoder_dir = std::path::Path::new(&cfg.actor.encoder);
@@ -548,11 +555,26 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
         track,
         weather,
         episodes,
-        args.record.as_deref(),
+        record,
         gpu,
         |k| bar.set_position(k as u64),
     )?;
     bar.finish_and_clear();
+    Ok(report)
+}
+
+fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
+    let track = args.world.track.unwrap_or(config.sim.track);
+    let weather = args.world.weather.unwrap_or(config.sim.weather);
+    let episodes = args.episodes.unwrap_or(config.eval.episodes as usize);
+    let report = evaluate_checkpoint(
+        &config,
+        &args.checkpoint,
+        track,
+        weather,
+        episodes,
+        args.record.as_deref(),
+    )?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
@@ -567,6 +589,20 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
             report.mean_return,
             report.crash_rate * 100.0
         );
+    }
+    Ok(())
+}
+
+fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {
+    let plan = crate::experiment::load_plan(&args.plan)?;
+    let results = crate::experiment::run(&config, &plan, shutdown_flag())?;
+    println!(
+        "{} runs; results in {}/results.md and results.csv",
+        results.len(),
+        plan.dir
+    );
+    if let Ok(md) = std::fs::read_to_string(std::path::Path::new(&plan.dir).join("results.md")) {
+        println!("{md}");
     }
     Ok(())
 }

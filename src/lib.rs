@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod cli;
 pub mod commands;
+pub mod experiment;
 pub mod logging;
 pub mod plots;
 pub mod train;

@@ -9,7 +9,7 @@ use latentdrive_learner::qnet::QPolicy;
 use latentdrive_perception::LatentEncoder;
 use latentdrive_perception::dataset::{DatasetError, DatasetWriter};
 use latentdrive_sim::{Gpu, Scenario, SimError, VecEnv};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -22,7 +22,7 @@ pub enum EvalError {
 }
 
 /// `latentdrive eval`'s JSON.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct EvalReport {
     pub episodes: usize,
     pub success_rate: f64,

@@ -1,0 +1,397 @@
+//! `latentdrive experiment --plan FILE`: named configurations × training tracks × seeds, each a
+//! `train` followed by greedy evaluations on the named tracks and weathers; one results table
+//! (CSV and Markdown) and learning curves with the seeds' spread. A killed experiment resumes
+//! where it stopped: finished runs are skipped, an unfinished one resumes from its checkpoint.
+
+use crate::plots::{Series, line_chart, moving_average};
+use crate::train::{TrainOptions, train};
+use anyhow::{Context, Result};
+use latentdrive_common::config::{Config, TrackKind, Weather};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+/// An experiment plan (TOML).
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plan {
+    /// Where runs and results go.
+    pub dir: String,
+    /// Seeds of every configuration.
+    pub seeds: Vec<u64>,
+    /// Tracks a policy is trained on (one policy per configuration, track and seed).
+    pub tracks: Vec<TrackKind>,
+    /// Tracks every policy is evaluated on [default: its training track].
+    #[serde(default)]
+    pub eval_tracks: Vec<TrackKind>,
+    /// Weathers of the evaluations [default: clear].
+    #[serde(default = "default_weathers")]
+    pub eval_weathers: Vec<Weather>,
+    /// Greedy episodes per evaluation.
+    #[serde(default = "default_episodes")]
+    pub eval_episodes: usize,
+    /// Environment steps of each training run.
+    pub max_steps: u64,
+    /// The configurations.
+    #[serde(rename = "config")]
+    pub configs: Vec<PlanConfig>,
+}
+
+fn default_weathers() -> Vec<Weather> {
+    vec![Weather::Clear]
+}
+
+fn default_episodes() -> usize {
+    50
+}
+
+/// One named configuration: overrides of the base configuration, as a TOML table.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanConfig {
+    pub name: String,
+    #[serde(default)]
+    pub overrides: toml::Table,
+}
+
+/// What one run produced.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+pub struct RunResult {
+    pub config: String,
+    pub track: String,
+    pub seed: u64,
+    pub env_steps: u64,
+    pub seconds: f64,
+    /// Environment steps at which training success (mean of 100 episodes) first reached 90 %.
+    pub steps_to_90: Option<u64>,
+    pub seconds_to_90: Option<f64>,
+    pub evals: Vec<latentdrive_actor::eval::EvalReport>,
+    pub checkpoint: String,
+}
+
+fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+/// The configuration of one run: `base` with the plan's overrides, its track, seeds and folder.
+pub fn run_config(
+    base: &Config,
+    plan: &Plan,
+    pc: &PlanConfig,
+    track: TrackKind,
+    seed: u64,
+) -> Result<Config> {
+    let mut table: toml::Table = toml::from_str(&base.to_toml()).context("base configuration")?;
+    merge(&mut table, &pc.overrides);
+    let text = toml::to_string(&table)?;
+    let mut cfg =
+        Config::from_toml(&text).with_context(|| format!("configuration `{}`", pc.name))?;
+    let slug: String = pc
+        .name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+        .collect();
+    cfg.run.name = format!("x-{slug}-{}-{seed}", track.name())
+        .chars()
+        .take(64)
+        .collect();
+    cfg.run.dir = run_dir(plan, pc, track, seed).display().to_string();
+    cfg.run.max_steps = plan.max_steps;
+    cfg.sim.track = track;
+    cfg.actor.seed = seed.wrapping_mul(1000).wrapping_add(3);
+    cfg.learner.seed = seed.wrapping_mul(1000).wrapping_add(5);
+    cfg.replay.seed = seed.wrapping_mul(1000).wrapping_add(11);
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn run_dir(plan: &Plan, pc: &PlanConfig, track: TrackKind, seed: u64) -> PathBuf {
+    Path::new(&plan.dir)
+        .join(&pc.name)
+        .join(track.name())
+        .join(format!("seed-{seed}"))
+}
+
+/// Training success over episodes.csv: (env steps, success mean of 100) points, and when it
+/// first reached 90 % (steps, seconds since the first episode).
+pub fn success_curve(run: &Path) -> (Vec<(f64, f64)>, Option<(u64, f64)>) {
+    let Ok(text) = std::fs::read_to_string(run.join("episodes.csv")) else {
+        return (Vec::new(), None);
+    };
+    let mut pts = Vec::new();
+    let mut first_t = None;
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() < 16 {
+            continue;
+        }
+        let (Ok(t), Ok(steps)) = (f[0].parse::<u64>(), f[15].parse::<f64>()) else {
+            continue;
+        };
+        first_t.get_or_insert(t);
+        pts.push((steps, (f[10] == "true") as u8 as f64, t));
+    }
+    let xy: Vec<(f64, f64)> = pts.iter().map(|p| (p.0, p.1)).collect();
+    let curve = moving_average(&xy, 100);
+    let reached = curve
+        .iter()
+        .zip(&pts)
+        .enumerate()
+        .find(|(i, (c, _))| *i >= 99 && c.1 >= 0.9)
+        .map(|(_, (c, p))| (c.0 as u64, (p.2 - first_t.unwrap_or(p.2)) as f64 / 1000.0));
+    (curve, reached)
+}
+
+/// Runs the plan (skipping finished runs), then writes the results table and curves.
+pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<RunResult>> {
+    anyhow::ensure!(
+        !plan.configs.is_empty() && !plan.seeds.is_empty() && !plan.tracks.is_empty(),
+        "the plan needs configurations, seeds and tracks"
+    );
+    let mut results = Vec::new();
+    for pc in &plan.configs {
+        for &track in &plan.tracks {
+            for &seed in &plan.seeds {
+                if shutdown.load(std::sync::atomic::Ordering::SeqCst) {
+                    anyhow::bail!("stopped; run the same command again to continue");
+                }
+                let dir = run_dir(plan, pc, track, seed);
+                let done = dir.join("result.json");
+                if let Ok(text) = std::fs::read_to_string(&done) {
+                    println!("{} / {} / seed {seed}: done before", pc.name, track);
+                    results.push(
+                        serde_json::from_str(&text)
+                            .with_context(|| format!("reading {}", done.display()))?,
+                    );
+                    continue;
+                }
+                let cfg = run_config(base, plan, pc, track, seed)?;
+                let resume = dir.join("learner/checkpoints").exists();
+                println!(
+                    "{} / {} / seed {seed}: training{}",
+                    pc.name,
+                    track,
+                    if resume { " (resumed)" } else { "" }
+                );
+                let summary = train(
+                    cfg.clone(),
+                    TrainOptions {
+                        in_process: false,
+                        resume,
+                    },
+                    shutdown.clone(),
+                )?;
+                if shutdown.load(std::sync::atomic::Ordering::SeqCst) {
+                    anyhow::bail!("stopped; run the same command again to continue");
+                }
+                let checkpoint = summary
+                    .checkpoint
+                    .clone()
+                    .context("the run left no checkpoint")?;
+                let eval_tracks = if plan.eval_tracks.is_empty() {
+                    vec![track]
+                } else {
+                    plan.eval_tracks.clone()
+                };
+                let mut evals = Vec::new();
+                for &et in &eval_tracks {
+                    for &ew in &plan.eval_weathers {
+                        let report = crate::commands::evaluate_checkpoint(
+                            &cfg,
+                            Path::new(&checkpoint),
+                            et,
+                            ew,
+                            plan.eval_episodes,
+                            None,
+                        )?;
+                        println!(
+                            "  eval {} / {}: success {:.0}%",
+                            et,
+                            ew,
+                            report.success_rate * 100.0
+                        );
+                        evals.push(report);
+                    }
+                }
+                let (_, reached) = success_curve(&dir);
+                let result = RunResult {
+                    config: pc.name.clone(),
+                    track: track.to_string(),
+                    seed,
+                    env_steps: summary.env_steps,
+                    seconds: summary.seconds,
+                    steps_to_90: reached.map(|r| r.0),
+                    seconds_to_90: reached.map(|r| r.1),
+                    evals,
+                    checkpoint,
+                };
+                std::fs::write(&done, serde_json::to_vec_pretty(&result)?)
+                    .with_context(|| format!("writing {}", done.display()))?;
+                results.push(result);
+            }
+        }
+    }
+    write_tables(plan, &results)?;
+    write_curves(plan)?;
+    Ok(results)
+}
+
+fn mean_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len().max(1) as f64;
+    let m = xs.iter().sum::<f64>() / n;
+    let v = xs.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n;
+    (m, v.sqrt())
+}
+
+/// `results.csv` (one row per run and evaluation) and `results.md` (means ± std over seeds).
+pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
+    let dir = Path::new(&plan.dir);
+    std::fs::create_dir_all(dir)?;
+    let mut csv = String::from(
+        "config,train_track,seed,eval_track,eval_weather,episodes,success_rate,own_lane_fraction,mean_abs_dsteer,mean_return,crash_rate,train_seconds,env_steps,steps_to_90\n",
+    );
+    for r in results {
+        for e in &r.evals {
+            csv.push_str(&format!(
+                "{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.2},{:.4},{:.0},{},{}\n",
+                r.config,
+                r.track,
+                r.seed,
+                e.track,
+                e.weather,
+                e.episodes,
+                e.success_rate,
+                e.own_lane_fraction,
+                e.mean_abs_dsteer,
+                e.mean_return,
+                e.crash_rate,
+                r.seconds,
+                r.env_steps,
+                r.steps_to_90.map_or(String::new(), |s| s.to_string())
+            ));
+        }
+    }
+    std::fs::write(dir.join("results.csv"), csv)?;
+    let mut groups: BTreeMap<
+        (String, String, String, String),
+        Vec<(&RunResult, &latentdrive_actor::eval::EvalReport)>,
+    > = BTreeMap::new();
+    for r in results {
+        for e in &r.evals {
+            groups
+                .entry((
+                    r.config.clone(),
+                    r.track.clone(),
+                    e.track.clone(),
+                    e.weather.clone(),
+                ))
+                .or_default()
+                .push((r, e));
+        }
+    }
+    let mut md = String::from(
+        "| config | trained on | evaluated on | weather | seeds | success | own lane | mean \\|Δsteer\\| | return | train time | steps to 90 % |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for ((c, t, et, ew), rows) in &groups {
+        let col = |f: &dyn Fn(&latentdrive_actor::eval::EvalReport) -> f64| {
+            mean_std(&rows.iter().map(|(_, e)| f(e)).collect::<Vec<_>>())
+        };
+        let (s, ss) = col(&|e| e.success_rate * 100.0);
+        let (l, ls) = col(&|e| e.own_lane_fraction * 100.0);
+        let (j, js) = col(&|e| e.mean_abs_dsteer);
+        let (ret, rets) = col(&|e| e.mean_return);
+        let (secs, _) = mean_std(
+            &rows
+                .iter()
+                .map(|(r, _)| r.seconds / 60.0)
+                .collect::<Vec<_>>(),
+        );
+        let reached: Vec<f64> = rows
+            .iter()
+            .filter_map(|(r, _)| r.steps_to_90.map(|s| s as f64))
+            .collect();
+        let steps = if reached.len() == rows.len() {
+            format!("{:.0}", mean_std(&reached).0)
+        } else {
+            format!("{} of {} runs", reached.len(), rows.len())
+        };
+        md.push_str(&format!(
+            "| {c} | {t} | {et} | {ew} | {} | {s:.1} ± {ss:.1} % | {l:.1} ± {ls:.1} % | {j:.3} ± {js:.3} | {ret:.1} ± {rets:.1} | {secs:.1} min | {steps} |\n",
+            rows.len()
+        ));
+    }
+    std::fs::write(dir.join("results.md"), md)?;
+    Ok(())
+}
+
+/// `curves-<track>.png`: training success against environment steps, each configuration's
+/// mean over seeds with its minimum and maximum.
+pub fn write_curves(plan: &Plan) -> Result<()> {
+    for &track in &plan.tracks {
+        let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+        for pc in &plan.configs {
+            let curves: Vec<Vec<(f64, f64)>> = plan
+                .seeds
+                .iter()
+                .map(|&s| success_curve(&run_dir(plan, pc, track, s)).0)
+                .filter(|c| !c.is_empty())
+                .collect();
+            if curves.is_empty() {
+                continue;
+            }
+            // Resample on a common grid of environment steps.
+            let grid: Vec<f64> = (0..=100)
+                .map(|k| plan.max_steps as f64 * k as f64 / 100.0)
+                .collect();
+            let at = |c: &Vec<(f64, f64)>, x: f64| {
+                c.iter()
+                    .take_while(|p| p.0 <= x)
+                    .last()
+                    .map_or(0.0, |p| p.1)
+            };
+            let (mut mean, mut lo, mut hi) = (Vec::new(), Vec::new(), Vec::new());
+            for &x in &grid {
+                let ys: Vec<f64> = curves.iter().map(|c| at(c, x)).collect();
+                mean.push((x, ys.iter().sum::<f64>() / ys.len() as f64));
+                lo.push((x, ys.iter().cloned().fold(f64::INFINITY, f64::min)));
+                hi.push((x, ys.iter().cloned().fold(f64::NEG_INFINITY, f64::max)));
+            }
+            series.push((format!("{} (mean)", pc.name), mean));
+            if curves.len() > 1 {
+                series.push((format!("{} (min)", pc.name), lo));
+                series.push((format!("{} (max)", pc.name), hi));
+            }
+        }
+        let s: Vec<Series<'_>> = series
+            .iter()
+            .map(|(n, p)| Series {
+                name: n,
+                points: p.clone(),
+            })
+            .collect();
+        line_chart(
+            &Path::new(&plan.dir).join(format!("curves-{}.png", track.name())),
+            &format!("Training success on {track} (mean of 100 episodes)"),
+            "environment steps",
+            "success",
+            &s,
+        )?;
+    }
+    Ok(())
+}
+
+/// Reads a plan file.
+pub fn load_plan(path: &Path) -> Result<Plan> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("{}: invalid plan", path.display()))
+}

@@ -1,0 +1,66 @@
+//! `latentdrive experiment` on the smoke plan, end to end: train, evaluate, table, curves;
+//! then again, which resumes (skips the finished run) instead of training twice.
+
+use std::process::Command;
+
+#[test]
+fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = std::env::temp_dir().join(format!("latentdrive-experiment-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let plan = std::fs::read_to_string(root.join("config/plans/smoke.toml"))
+        .unwrap()
+        .replace(
+            "dir = \"runs/experiments/smoke\"",
+            &format!("dir = \"{}\"", dir.join("out").display()),
+        );
+    let plan_path = dir.join("plan.toml");
+    std::fs::write(&plan_path, plan).unwrap();
+    let run = || {
+        Command::new(env!("CARGO_BIN_EXE_latentdrive"))
+            .current_dir(root)
+            .args(["experiment", "--plan"])
+            .arg(&plan_path)
+            .output()
+            .unwrap()
+    };
+    let out = run();
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let csv = std::fs::read_to_string(dir.join("out/results.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 3, "header + one row per evaluation: {csv}");
+    let header: Vec<&str> = lines[0].split(',').collect();
+    assert_eq!(header[0], "config");
+    for row in &lines[1..] {
+        let f: Vec<&str> = row.split(',').collect();
+        assert_eq!(f.len(), header.len(), "{row}");
+        assert_eq!(f[0], "paper");
+        let success: f64 = f[6].parse().unwrap();
+        assert!((0.0..=1.0).contains(&success));
+    }
+    assert!(
+        csv.contains(",right-turn,clear,") && csv.contains(",left-turn,clear,"),
+        "{csv}"
+    );
+    let md = std::fs::read_to_string(dir.join("out/results.md")).unwrap();
+    assert!(
+        md.starts_with("| config |") && md.lines().count() == 4,
+        "{md}"
+    );
+    assert!(dir.join("out/curves-right-turn.png").exists());
+    // Again: the finished run is not trained twice.
+    let out = run();
+    assert!(out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("done before"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
