@@ -455,8 +455,9 @@ fn load_net(path: &Path, num_actions: usize, device: &Device) -> Result<QNetwork
 
 /// The configured Adam (with gradient clipping when `max_grad_norm` is set).
 fn adam(cfg: &DqnConfig) -> ModuleOptimizer {
-    let clip = (cfg.max_grad_norm > 0.0)
-        .then(|| burn::grad_clipping::GradientClippingConfig::Norm(cfg.max_grad_norm as f32));
+    let clip = (cfg.max_grad_norm > 0.0).then_some(
+        burn::grad_clipping::GradientClippingConfig::Norm(cfg.max_grad_norm as f32),
+    );
     AdamConfig::new().with_grad_clipping(clip).init()
 }
 
