@@ -17,7 +17,7 @@ pub struct Novelty {
 impl Novelty {
     /// `bits` random projections (at most 64) drawn from `seed`, bonus scale `beta`.
     pub fn new(beta: f32, bits: usize, seed: u64) -> Self {
-        let mut rng = Rng::stream(seed, 0x5EED_0F_4A5);
+        let mut rng = Rng::stream(seed, 0x5EED_F4A5);
         let projections = (0..bits.clamp(1, 64))
             .map(|_| {
                 let mut p = [0f32; LATENT_DIM];
