@@ -6,6 +6,7 @@
 use crate::plots::{Series, line_chart, moving_average};
 use crate::train::{TrainOptions, train};
 use anyhow::{Context, Result};
+use latentdrive_actor::eval::EvalReport;
 use latentdrive_common::config::{Config, TrackKind, Weather};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -121,9 +122,12 @@ fn run_dir(plan: &Plan, pc: &PlanConfig, track: TrackKind, seed: u64) -> PathBuf
         .join(format!("seed-{seed}"))
 }
 
+/// (environment steps, value) points of a curve.
+pub type Curve = Vec<(f64, f64)>;
+
 /// Training success over episodes.csv: (env steps, success mean of 100) points, and when it
 /// first reached 90 % (steps, seconds since the first episode).
-pub fn success_curve(run: &Path) -> (Vec<(f64, f64)>, Option<(u64, f64)>) {
+pub fn success_curve(run: &Path) -> (Curve, Option<(u64, f64)>) {
     let Ok(text) = std::fs::read_to_string(run.join("episodes.csv")) else {
         return (Vec::new(), None);
     };
@@ -245,6 +249,9 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
     Ok(results)
 }
 
+/// (configuration, training track, evaluation track, evaluation weather).
+type GroupKey = (String, String, String, String);
+
 fn mean_std(xs: &[f64]) -> (f64, f64) {
     let n = xs.len().max(1) as f64;
     let m = xs.iter().sum::<f64>() / n;
@@ -281,10 +288,7 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
         }
     }
     std::fs::write(dir.join("results.csv"), csv)?;
-    let mut groups: BTreeMap<
-        (String, String, String, String),
-        Vec<(&RunResult, &latentdrive_actor::eval::EvalReport)>,
-    > = BTreeMap::new();
+    let mut groups: BTreeMap<GroupKey, Vec<(&RunResult, &EvalReport)>> = BTreeMap::new();
     for r in results {
         for e in &r.evals {
             groups
