@@ -313,7 +313,7 @@ pub fn train(
             );
         }
         bar.set_message(line);
-        supervise(&mut workers, &exe, &shutdown, opts.resume)?;
+        supervise(&mut workers, &exe, &shutdown)?;
         if last_plot.elapsed() >= Duration::from_secs(30) {
             last_plot = Instant::now();
             if let Err(e) = write_plots(&run_dir, &observed) {
