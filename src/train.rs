@@ -359,12 +359,7 @@ pub fn train(
 }
 
 /// Restarts child processes that died while the run goes on.
-fn supervise(
-    workers: &mut [(String, Worker)],
-    exe: &Path,
-    shutdown: &AtomicBool,
-    _resume: bool,
-) -> Result<()> {
+fn supervise(workers: &mut [(String, Worker)], exe: &Path, shutdown: &AtomicBool) -> Result<()> {
     if shutdown.load(Ordering::SeqCst) {
         return Ok(());
     }
