@@ -52,6 +52,18 @@ pub enum Command {
     /// Run a plan of configurations × tracks × seeds (train, then evaluate), and write a results
     /// table and learning curves. Run the same command again to continue a stopped plan.
     Experiment(ExperimentArgs),
+    /// A live table of a run: actors alive, steps/s, replay size and ingest, gaps and rejected
+    /// messages, learner updates/s, loss, mean Q, policy lag, recent success rate.
+    Monitor(MonitorArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct MonitorArgs {
+    #[command(flatten)]
+    pub net: NetArgs,
+    /// Print the table once after this many seconds and exit (for scripts).
+    #[arg(long)]
+    pub once_after: Option<f64>,
 }
 
 #[derive(Debug, Args)]

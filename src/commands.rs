@@ -2,8 +2,8 @@
 
 use crate::cli::{
     ActorArgs, BenchArgs, BenchCommand, Cli, CollectArgs, Command, DemoArgs, EvalArgs,
-    ExperimentArgs, LearnerArgs, NetArgs, PerceptionBenchArgs, PerceptionCommand, PolicyEvalArgs,
-    RenderArgs, RoleArgs, SimCommand, TrainArgs, TrainCmdArgs, WorldArgs,
+    ExperimentArgs, LearnerArgs, MonitorArgs, NetArgs, PerceptionBenchArgs, PerceptionCommand,
+    PolicyEvalArgs, RenderArgs, RoleArgs, SimCommand, TrainArgs, TrainCmdArgs, WorldArgs,
 };
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -37,6 +37,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Replay(args)) => crate::bench::replay(config, args),
         Command::Bench(BenchCommand::Weights(args)) => crate::bench::weights(config, args),
         Command::Experiment(args) => experiment(config, args),
+        Command::Monitor(args) => monitor(config, args),
     }
 }
 
@@ -605,4 +606,10 @@ fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {
         println!("{md}");
     }
     Ok(())
+}
+
+fn monitor(mut config: Config, args: MonitorArgs) -> Result<()> {
+    apply_net(&mut config, &args.net)?;
+    let once = args.once_after.map(std::time::Duration::from_secs_f64);
+    crate::monitor::run(&config, once, shutdown_flag())
 }

@@ -5,6 +5,7 @@ pub mod cli;
 pub mod commands;
 pub mod experiment;
 pub mod logging;
+pub mod monitor;
 pub mod plots;
 pub mod train;
 

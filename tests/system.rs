@@ -46,6 +46,31 @@ fn replay_learner_and_two_actors_as_processes() {
         "version {version} at {updates} updates"
     );
 
+    // The monitor shows the run from any zenoh endpoint.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_latentdrive"))
+        .args([
+            "monitor",
+            "--connect",
+            &endpoint,
+            "--run",
+            &run,
+            "--once-after",
+            "3",
+        ])
+        .output()
+        .unwrap();
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(table.contains("actors alive: 2"), "{table}");
+    assert!(
+        table.contains("learner  updates") && table.contains("replay   size"),
+        "{table}"
+    );
+
     // Actors act with the new weights: the versions in their transitions rise.
     wait_for(
         "both actors' transitions to carry weights version ≥ 1",
