@@ -156,3 +156,56 @@ fn eval_of_the_shipped_policy_prints_the_documented_json_and_records_mcap() {
     assert!(bytes.len() > 100_000, "frames were recorded");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn train_runs_end_to_end_in_one_process_and_fills_the_run_folder() {
+    let dir = temp_dir("train");
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("config.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[run]\nname = \"clitrain{}\"\ndir = \"{}\"\nmax_steps = 500\n[actor]\nenvs = 2\n[replay]\nmin_size = 100\n[learner]\nbatch_size = 32\ncheckpoint_every = 300\n",
+            std::process::id(),
+            dir.join("run").display()
+        ),
+    )
+    .unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let output = bin()
+        .current_dir(root)
+        .arg("--config")
+        .arg(&cfg)
+        .args(["train", "--in-process"])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let run = dir.join("run");
+    let episodes = std::fs::read_to_string(run.join("episodes.csv")).unwrap();
+    assert!(
+        episodes.lines().count() > 1,
+        "episodes were recorded: {episodes}"
+    );
+    let metrics = std::fs::read_to_string(run.join("learner/metrics.csv")).unwrap();
+    assert!(
+        metrics.lines().count() > 1,
+        "the learner wrote metrics: {metrics}"
+    );
+    for plot in ["return", "length", "success", "epsilon", "loss"] {
+        assert!(run.join(format!("plots/{plot}.png")).exists(), "{plot}.png");
+    }
+    let checkpoints: Vec<_> = std::fs::read_dir(run.join("learner/checkpoints"))
+        .unwrap()
+        .collect();
+    assert!(!checkpoints.is_empty());
+    let saved = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(
+        saved.contains("max_steps = 500"),
+        "the configuration is saved with the run"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
