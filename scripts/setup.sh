@@ -7,6 +7,9 @@ need_pkgs=()
 # The Vulkan loader and Mesa's software driver (lavapipe): loaded at run time by wgpu.
 dpkg -s libvulkan1 >/dev/null 2>&1 || need_pkgs+=(libvulkan1)
 dpkg -s mesa-vulkan-drivers >/dev/null 2>&1 || need_pkgs+=(mesa-vulkan-drivers)
+# The system tests: network namespaces (ip), and REST checks of the compose stack (curl).
+command -v ip >/dev/null 2>&1 || need_pkgs+=(iproute2)
+command -v curl >/dev/null 2>&1 || need_pkgs+=(curl)
 
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   echo "setup: installing ${need_pkgs[*]}"

@@ -1,7 +1,25 @@
 #!/usr/bin/env bash
 # Runs every test on a fresh machine: installs what is missing, then the whole workspace's
-# tests in the release profile (one profile for building, testing and running).
+# tests in the release profile (one profile for building, testing and running), then the
+# docker compose system test (docker/test.sh: builds the images, brings the stack up with 4
+# actors, checks it, tears it down).
+#
+# Without a Docker engine the compose test is skipped with a message, unless
+# LATENTDRIVE_REQUIRE_DOCKER=1 (CI sets it, so CI cannot skip it); LATENTDRIVE_SKIP_DOCKER=1
+# skips it on purpose. Extra arguments go to `cargo test`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
 cargo test --release --locked --workspace --all-targets "$@"
+
+if [ "${LATENTDRIVE_SKIP_DOCKER:-0}" = 1 ]; then
+  echo "test: compose test skipped (LATENTDRIVE_SKIP_DOCKER=1)"
+elif docker info >/dev/null 2>&1; then
+  echo "== compose system test (docker/test.sh)"
+  docker/test.sh
+elif [ "${LATENTDRIVE_REQUIRE_DOCKER:-0}" = 1 ]; then
+  echo "test: no Docker engine, and LATENTDRIVE_REQUIRE_DOCKER=1" >&2
+  exit 1
+else
+  echo "test: no Docker engine here: compose test skipped"
+fi

@@ -10,7 +10,7 @@ use latentdrive_common::wire::{self, Limits, Message, WeightsMsg};
 use latentdrive_learner::service::{RemoteReplay, SampleSource};
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, mpsc};
+use std::sync::{Arc, mpsc};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
@@ -249,7 +249,7 @@ pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
     let (cfg, endpoint) = bench_config("bench-weights")?;
     let keys = Keys::new(&cfg.run.name).context("run name")?;
     let learner = peer(&cfg, Some(&endpoint), None)?;
-    let sent_at: Arc<Mutex<std::collections::HashMap<u64, Instant>>> = Arc::default();
+    let mut sent_at: std::collections::HashMap<u64, Instant> = std::collections::HashMap::new();
     let (tx, rx) = mpsc::channel::<(u64, Instant)>();
     let mut subs = Vec::new();
     for _ in 0..args.actors {
@@ -283,6 +283,14 @@ pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let payload = dqn.online_bytes();
     let mut latencies = Vec::new();
+    // Publish → applied, for every delivery reported so far.
+    let drain = |sent_at: &std::collections::HashMap<u64, Instant>, latencies: &mut Vec<f64>| {
+        while let Ok((ver, at)) = rx.try_recv() {
+            if let Some(t) = sent_at.get(&ver) {
+                latencies.push(at.duration_since(*t).as_secs_f64() * 1e3);
+            }
+        }
+    };
     for v in 1..=args.broadcasts as u64 {
         let bytes = wire::encode(
             0,
@@ -294,35 +302,16 @@ pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
                 safetensors: payload.clone(),
             }),
         );
-        sent_at
-            .lock()
-            .map_err(|_| anyhow::anyhow!("poisoned"))?
-            .insert(v, Instant::now());
+        sent_at.insert(v, Instant::now());
         publisher
             .put(bytes)
             .wait()
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         std::thread::sleep(Duration::from_millis(20));
-        while let Ok((ver, at)) = rx.try_recv() {
-            if let Some(t) = sent_at
-                .lock()
-                .map_err(|_| anyhow::anyhow!("poisoned"))?
-                .get(&ver)
-            {
-                latencies.push(at.duration_since(*t).as_secs_f64() * 1e3);
-            }
-        }
+        drain(&sent_at, &mut latencies);
     }
     std::thread::sleep(Duration::from_millis(500));
-    while let Ok((ver, at)) = rx.try_recv() {
-        if let Some(t) = sent_at
-            .lock()
-            .map_err(|_| anyhow::anyhow!("poisoned"))?
-            .get(&ver)
-        {
-            latencies.push(at.duration_since(*t).as_secs_f64() * 1e3);
-        }
-    }
+    drain(&sent_at, &mut latencies);
     latencies.sort_by(f64::total_cmp);
     let q = |p: f64| {
         latencies

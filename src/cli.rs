@@ -55,6 +55,39 @@ pub enum Command {
     /// A live table of a run: actors alive, steps/s, replay size and ingest, gaps and rejected
     /// messages, learner updates/s, loss, mean Q, policy lag, recent success rate.
     Monitor(MonitorArgs),
+    /// A zenoh router (the same zenoh as every role): one per machine, connected to the other
+    /// machines' routers with --connect, every role on the machine a client of it. zenohd
+    /// (docker/) does the same job with the REST plugin beside it. A full zenoh configuration
+    /// (access control, authentication) can be given as a JSON5 file in $ZENOH_CONFIG.
+    Router(RouterArgs),
+    /// Ask a role for its status: prints its JSON and exits 0 if it answers within the timeout,
+    /// 1 if not (a health check for containers and scripts).
+    Status(StatusArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct StatusArgs {
+    #[command(flatten)]
+    pub net: NetArgs,
+    /// The role: actor, replay, learner or trainer.
+    #[arg(long)]
+    pub role: String,
+    /// The role's id (`auto`: this host's actor id, as `actor --id auto` picks it).
+    #[arg(long, default_value = "0", env = "LATENTDRIVE_ACTOR_ID")]
+    pub id: String,
+    /// Seconds to wait for an answer.
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout: f64,
+}
+
+#[derive(Debug, Args)]
+pub struct RouterArgs {
+    /// Endpoint(s) to listen on.
+    #[arg(long, default_value = "tcp/0.0.0.0:7447")]
+    pub listen: Vec<String>,
+    /// Other routers to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).
+    #[arg(long)]
+    pub connect: Vec<String>,
 }
 
 #[derive(Debug, Args)]
@@ -92,6 +125,14 @@ pub struct NetArgs {
     /// Run folder [default: the config's `run.dir`].
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// User name for a zenoh router with user/password authentication [default: the config's
+    /// `net.user`].
+    #[arg(long, env = "LATENTDRIVE_ZENOH_USER")]
+    pub user: Option<String>,
+    /// Password for `--user`. Give it by environment rather than on the command line; it is
+    /// never printed or saved.
+    #[arg(long, env = "LATENTDRIVE_ZENOH_PASSWORD", hide_env_values = true)]
+    pub password: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -122,8 +163,10 @@ pub struct ActorArgs {
     #[command(flatten)]
     pub net: NetArgs,
     /// This actor's id: transitions go to `transitions/<id>`; it also seeds its episodes.
-    #[arg(long, default_value_t = 0)]
-    pub id: u32,
+    /// `auto` derives a stable id from the host name (for replicas that share one command line,
+    /// as `docker compose --scale actor=8` does; give explicit 0..N-1 for Ape-X's per-actor ε).
+    #[arg(long, default_value = "0", env = "LATENTDRIVE_ACTOR_ID")]
+    pub id: String,
     /// How many actors the run has (for Ape-X's per-actor ε).
     #[arg(long, default_value_t = 1)]
     pub actors: usize,

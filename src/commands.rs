@@ -3,7 +3,8 @@
 use crate::cli::{
     ActorArgs, BenchArgs, BenchCommand, Cli, CollectArgs, Command, DemoArgs, EvalArgs,
     ExperimentArgs, LearnerArgs, MonitorArgs, NetArgs, PerceptionBenchArgs, PerceptionCommand,
-    PolicyEvalArgs, RenderArgs, RoleArgs, SimCommand, TrainArgs, TrainCmdArgs, WorldArgs,
+    PolicyEvalArgs, RenderArgs, RoleArgs, RouterArgs, SimCommand, StatusArgs, TrainArgs,
+    TrainCmdArgs, WorldArgs,
 };
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -38,6 +39,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Weights(args)) => crate::bench::weights(config, args),
         Command::Experiment(args) => experiment(config, args),
         Command::Monitor(args) => monitor(config, args),
+        Command::Router(args) => router(config, args),
+        Command::Status(args) => status(config, args),
     }
 }
 
@@ -390,6 +393,12 @@ fn apply_net(config: &mut Config, net: &NetArgs) -> Result<()> {
     if let Some(d) = &net.run_dir {
         config.run.dir = d.display().to_string();
     }
+    if let Some(u) = &net.user {
+        config.net.user = u.clone();
+    }
+    if let Some(p) = &net.password {
+        config.net.password = p.clone();
+    }
     config.validate()?;
     Ok(())
 }
@@ -435,19 +444,40 @@ fn actor(mut config: Config, args: ActorArgs) -> Result<()> {
         config.validate()?;
     }
     latentdrive_perception::encoder::set_threads(config.perception.threads);
+    let id = actor_id(&args.id)?;
     print_start("actor", &config);
-    let status = latentdrive_actor::service::run(
-        &config,
-        args.id,
-        args.actors,
-        args.max_steps,
-        shutdown_flag(),
-    )?;
+    let status =
+        latentdrive_actor::service::run(&config, id, args.actors, args.max_steps, shutdown_flag())?;
     eprintln!(
         "actor {} stopped after {} steps, {} episodes",
-        args.id, status.env_steps, status.episodes
+        id, status.env_steps, status.episodes
     );
     Ok(())
+}
+
+/// An actor id from `--id`: a number, or `auto` (a stable hash of the host name, so that
+/// replicas started from one command line, each in its own container, get distinct ids).
+pub fn actor_id(arg: &str) -> Result<u32> {
+    if arg == "auto" {
+        let host = std::fs::read_to_string("/etc/hostname")
+            .ok()
+            .map(|h| h.trim().to_string())
+            .filter(|h| !h.is_empty())
+            .or_else(|| std::env::var("HOSTNAME").ok())
+            .context("--id auto: no host name in /etc/hostname or $HOSTNAME")?;
+        return Ok(hostname_actor_id(&host));
+    }
+    arg.parse()
+        .with_context(|| format!("--id `{arg}`: expected a number or `auto`"))
+}
+
+/// FNV-1a of the host name, kept below 2^31 (ids print as plain numbers everywhere).
+pub fn hostname_actor_id(host: &str) -> u32 {
+    let mut h: u32 = 0x811c_9dc5;
+    for b in host.bytes() {
+        h = (h ^ b as u32).wrapping_mul(0x0100_0193);
+    }
+    h & 0x7fff_ffff
 }
 
 fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
@@ -612,4 +642,95 @@ fn monitor(mut config: Config, args: MonitorArgs) -> Result<()> {
     apply_net(&mut config, &args.net)?;
     let once = args.once_after.map(std::time::Duration::from_secs_f64);
     crate::monitor::run(&config, once, shutdown_flag())
+}
+
+fn router(mut config: Config, args: RouterArgs) -> Result<()> {
+    config.net.mode = NetMode::Router;
+    config.net.listen = args.listen;
+    config.net.connect = args.connect;
+    config.validate()?;
+    let session = latentdrive_common::net::open(&config.net).context("starting the router")?;
+    tracing::info!(
+        zid = %session.zid(),
+        listen = ?config.net.listen,
+        connect = ?config.net.connect,
+        "router up"
+    );
+    eprintln!(
+        "router {} listening on {}",
+        session.zid(),
+        config.net.listen.join(", ")
+    );
+    let stop = shutdown_flag();
+    while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    use zenoh::Wait;
+    session.close().wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(())
+}
+
+fn status(mut config: Config, args: StatusArgs) -> Result<()> {
+    use latentdrive_common::keys::{Keys, Role};
+    use zenoh::Wait;
+    apply_net(&mut config, &args.net)?;
+    let role = match args.role.as_str() {
+        "actor" => Role::Actor,
+        "replay" => Role::Replay,
+        "learner" => Role::Learner,
+        "trainer" => Role::Trainer,
+        other => {
+            anyhow::bail!("unknown role `{other}` (expected actor, replay, learner or trainer)")
+        }
+    };
+    let id = if role == Role::Actor {
+        actor_id(&args.id)?.to_string()
+    } else {
+        args.id.clone()
+    };
+    let keys = Keys::new(&config.run.name).context("run name")?;
+    let key = keys.status(role, &id);
+    let timeout = std::time::Duration::from_secs_f64(args.timeout.max(0.1));
+    let session =
+        latentdrive_common::net::open(&config.net).context("joining the zenoh network")?;
+    let replies = session
+        .get(&key)
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
+    let answer = replies
+        .recv_timeout(timeout + std::time::Duration::from_millis(500))
+        .ok()
+        .flatten()
+        .and_then(|r| r.into_result().ok())
+        .map(|s| s.payload().to_bytes().to_vec());
+    let _ = session.close().wait();
+    match answer {
+        Some(body) => {
+            println!("{}", String::from_utf8_lossy(&body));
+            Ok(())
+        }
+        None => {
+            eprintln!("no answer on {key} within {:.1} s", timeout.as_secs_f64());
+            std::process::exit(1);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn actor_ids_parse_or_derive_from_the_host_name() {
+        assert_eq!(actor_id("7").unwrap(), 7);
+        assert!(actor_id("seven").is_err());
+        // FNV-1a, by hand: distinct containers get distinct, stable ids below 2^31.
+        let a = hostname_actor_id("3f2a9c1b7d4e");
+        assert_eq!(a, hostname_actor_id("3f2a9c1b7d4e"));
+        assert_ne!(a, hostname_actor_id("3f2a9c1b7d4f"));
+        assert!(a < 1 << 31);
+        assert_eq!(hostname_actor_id(""), 0x811c_9dc5 & 0x7fff_ffff);
+        assert_eq!(hostname_actor_id("a"), 0xe40c_292c & 0x7fff_ffff);
+    }
 }

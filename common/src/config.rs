@@ -776,8 +776,12 @@ impl Config {
     }
 
     /// The configuration as TOML, for start-up logs and checkpoints.
+    /// The configuration as TOML, as printed at start-up and saved with checkpoints: the zenoh
+    /// password is left out (blank), never printed or written to disk.
     pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot serialize: {e}"))
+        let mut shown = self.clone();
+        shown.net.password.clear();
+        toml::to_string_pretty(&shown).unwrap_or_else(|e| format!("# cannot serialize: {e}"))
     }
 }
 
@@ -789,6 +793,34 @@ mod tests {
     fn documented_default_file_is_the_default() {
         let text = include_str!("../../config/default.toml");
         assert_eq!(Config::from_toml(text).unwrap(), Config::default());
+    }
+
+    #[test]
+    fn every_shipped_configuration_parses_and_validates() {
+        for (name, text) in [
+            ("compose.toml", include_str!("../../config/compose.toml")),
+            (
+                "encoder-default.toml",
+                include_str!("../../config/encoder-default.toml"),
+            ),
+            (
+                "models/encoder-default/config.toml",
+                include_str!("../../models/encoder-default/config.toml"),
+            ),
+            (
+                "models/policy-paper-right-turn/config.toml",
+                include_str!("../../models/policy-paper-right-turn/config.toml"),
+            ),
+        ] {
+            let c = Config::from_toml(text).unwrap_or_else(|e| panic!("{name}: {e}"));
+            c.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+        let compose = Config::from_toml(include_str!("../../config/compose.toml")).unwrap();
+        assert_eq!(compose.net.mode, NetMode::Client);
+        assert_eq!(compose.net.connect, vec!["tcp/router:7447".to_string()]);
+        let enc = Config::from_toml(include_str!("../../config/encoder-default.toml")).unwrap();
+        assert!(!enc.perception.augment);
+        assert_eq!(enc.perception.train_steps, 3000);
     }
 
     #[test]
@@ -815,6 +847,16 @@ mod tests {
         c.sim.actions = SimConfig::evenly_spaced_actions(7, 0.6);
         c.sim.weather = Weather::Fog;
         assert_eq!(Config::from_toml(&c.to_toml()).unwrap(), c);
+    }
+
+    #[test]
+    fn the_password_is_never_printed_or_saved() {
+        let mut c = Config::default();
+        c.net.user = "actor".into();
+        c.net.password = "s3cret-pw".into();
+        let text = c.to_toml();
+        assert!(!text.contains("s3cret-pw"), "{text}");
+        assert_eq!(Config::from_toml(&text).unwrap().net.user, "actor");
     }
 
     #[test]

@@ -117,7 +117,11 @@ impl Presence {
             .declare_queryable(&key)
             .callback(move |query| {
                 let body = answer.lock().map(|b| b.clone()).unwrap_or_default();
-                if let Err(e) = query.reply(&reply_key, body).wait() {
+                if let Err(e) = query
+                    .reply(&reply_key, body)
+                    .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                    .wait()
+                {
                     tracing::debug!(error = %e, "status reply failed");
                 }
             })

@@ -1,0 +1,292 @@
+//! Extra machines: one zenoh router per machine, the routers connected to each other, every
+//! role a client of its own machine's router. Two "machines" are two network namespaces that
+//! this test creates (joined by a veth pair, like two hosts on one switch) and removes:
+//!
+//! ```text
+//!   namespace A (10.x.y.1)                         namespace B (10.x.y.2)
+//!   router ◄── replay, learner, monitor   ◄─veth─►  router ◄── actor 0, actor 1
+//! ```
+//!
+//! It asserts that the actors behind the second router contribute transitions the learner
+//! trains on, that weights reach them, that the monitor in A sees them, and that cutting B off
+//! is noticed within a few seconds (the tuned liveliness lease).
+//!
+//! Needs root (network namespaces). Without it the test says so and passes only when
+//! LATENTDRIVE_REQUIRE_NETNS is unset; CI sets it, so CI cannot skip it.
+
+mod support;
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use support::*;
+
+fn ip(args: &[&str]) -> bool {
+    Command::new("ip")
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false)
+}
+
+/// Two namespaces joined by a veth pair; removed on drop.
+struct Machines {
+    a: String,
+    b: String,
+    addr_a: String,
+}
+
+impl Machines {
+    fn create() -> Option<Machines> {
+        let pid = std::process::id();
+        let (a, b) = (format!("lda{pid}"), format!("ldb{pid}"));
+        let (va, vb) = (format!("lva{pid}"), format!("lvb{pid}"));
+        let net = format!("10.213.{}", pid % 250);
+        let m = Machines {
+            a: a.clone(),
+            b: b.clone(),
+            addr_a: format!("{net}.1"),
+        };
+        let steps: Vec<Vec<String>> = vec![
+            vec!["netns".into(), "add".into(), a.clone()],
+            vec!["netns".into(), "add".into(), b.clone()],
+            vec![
+                "link".into(),
+                "add".into(),
+                va.clone(),
+                "type".into(),
+                "veth".into(),
+                "peer".into(),
+                "name".into(),
+                vb.clone(),
+            ],
+            vec![
+                "link".into(),
+                "set".into(),
+                va.clone(),
+                "netns".into(),
+                a.clone(),
+            ],
+            vec![
+                "link".into(),
+                "set".into(),
+                vb.clone(),
+                "netns".into(),
+                b.clone(),
+            ],
+        ];
+        for s in &steps {
+            let s: Vec<&str> = s.iter().map(String::as_str).collect();
+            if !ip(&s) {
+                return None;
+            }
+        }
+        for (ns, dev, addr) in [
+            (&a, &va, format!("{net}.1/24")),
+            (&b, &vb, format!("{net}.2/24")),
+        ] {
+            let ok = ip(&["-n", ns, "addr", "add", &addr, "dev", dev])
+                && ip(&["-n", ns, "link", "set", dev, "up"])
+                && ip(&["-n", ns, "link", "set", "lo", "up"]);
+            if !ok {
+                return None;
+            }
+        }
+        Some(m)
+    }
+
+    /// Cuts B off the network (its end of the wire goes down).
+    fn cut_b(&self) {
+        let dev = format!("lvb{}", std::process::id());
+        assert!(ip(&["-n", &self.b, "link", "set", &dev, "down"]));
+    }
+}
+
+impl Drop for Machines {
+    fn drop(&mut self) {
+        // Deleting a namespace kills nothing by itself: the test's children die with `Procs`.
+        ip(&["netns", "del", &self.a]);
+        ip(&["netns", "del", &self.b]);
+    }
+}
+
+/// `latentdrive ARGS` inside namespace `ns`, output to `logs/<name>.log`.
+fn spawn_in(procs: &mut Procs, ns: &str, name: &str, args: &[&str], logs: &Path) {
+    let out = std::fs::File::create(logs.join(format!("{name}.log"))).unwrap();
+    let child: Child = Command::new("ip")
+        .args(["netns", "exec", ns, env!("CARGO_BIN_EXE_latentdrive")])
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(out.try_clone().unwrap())
+        .stderr(out)
+        .spawn()
+        .unwrap();
+    procs.0.push((name.to_string(), child));
+}
+
+/// `latentdrive ARGS` inside `ns`, to completion: (success, stdout).
+fn run_in(ns: &str, args: &[&str]) -> (bool, String) {
+    let out = Command::new("ip")
+        .args(["netns", "exec", ns, env!("CARGO_BIN_EXE_latentdrive")])
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).to_string(),
+    )
+}
+
+#[test]
+fn actors_behind_a_second_router_feed_the_learner() {
+    let Some(m) = Machines::create() else {
+        assert!(
+            std::env::var_os("LATENTDRIVE_REQUIRE_NETNS").is_none(),
+            "cannot create network namespaces (root and iproute2 needed)"
+        );
+        eprintln!("skipped: cannot create network namespaces (needs root)");
+        return;
+    };
+    let local = "tcp/127.0.0.1:7447";
+    let router_a = format!("tcp/{}:7447", m.addr_a);
+    let (dir, config, run) = setup("tworouters", local, "");
+    let logs = dir.join("logs");
+    let cfg = config.display().to_string();
+    let role = |args: &[&str]| -> Vec<String> {
+        let mut v = vec!["--config".to_string(), cfg.clone()];
+        v.extend(args.iter().map(|s| s.to_string()));
+        v
+    };
+    let mut procs = Procs(Vec::new());
+    let spawn = |procs: &mut Procs, ns: &str, name: &str, args: Vec<String>| {
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        spawn_in(procs, ns, name, &a, &logs);
+    };
+    spawn(
+        &mut procs,
+        &m.a,
+        "router-a",
+        role(&["router", "--listen", "tcp/0.0.0.0:7447"]),
+    );
+    spawn(
+        &mut procs,
+        &m.b,
+        "router-b",
+        role(&[
+            "router",
+            "--listen",
+            "tcp/0.0.0.0:7447",
+            "--connect",
+            &router_a,
+        ]),
+    );
+    spawn(
+        &mut procs,
+        &m.a,
+        "replay",
+        role(&["replay", "--connect", local]),
+    );
+    spawn(
+        &mut procs,
+        &m.a,
+        "learner",
+        role(&["learner", "--connect", local]),
+    );
+    for i in ["0", "1"] {
+        spawn(
+            &mut procs,
+            &m.b,
+            &format!("actor{i}"),
+            role(&["actor", "--id", i, "--actors", "2", "--connect", local]),
+        );
+    }
+
+    let status_in = |ns: &str, role_name: &str, id: &str| -> Option<serde_json::Value> {
+        let (ok, out) = run_in(
+            ns,
+            &[
+                "--config",
+                &cfg,
+                "status",
+                "--connect",
+                local,
+                "--role",
+                role_name,
+                "--id",
+                id,
+                "--timeout",
+                "2",
+            ],
+        );
+        ok.then(|| serde_json::from_str(out.trim()).ok()).flatten()
+    };
+    // The replay service in A holds transitions from both actors in B, and the learner trains.
+    wait_for(
+        "transitions from both actors behind router B, and learner updates",
+        Duration::from_secs(180),
+        &logs,
+        || {
+            let r = status_in(&m.a, "replay", "0");
+            let l = status_in(&m.a, "learner", "0");
+            (0..2).all(|a| num(&r, &["actors", &a.to_string(), "transitions"]) > 0)
+                && num(&l, &["updates"]) > 0
+        },
+    );
+    // Weights cross back: both actors act with a broadcast version.
+    wait_for(
+        "weights from the learner in A reaching both actors in B",
+        Duration::from_secs(180),
+        &logs,
+        || {
+            ["0", "1"]
+                .iter()
+                .all(|i| num(&status_in(&m.b, "actor", i), &["policy_version"]) >= 1)
+        },
+    );
+    // The monitor in A sees both actors.
+    let monitor = |secs: &str| {
+        run_in(
+            &m.a,
+            &[
+                "monitor",
+                "--connect",
+                local,
+                "--run",
+                &run,
+                "--once-after",
+                secs,
+            ],
+        )
+    };
+    let (ok, table) = monitor("3");
+    assert!(ok && table.contains("actors alive: 2"), "{table}");
+
+    // Cut machine B off: its actors' liveliness tokens vanish within a few seconds (lease 2 s
+    // in this test's configuration, 3 s by default), not zenoh's default 10 s.
+    m.cut_b();
+    let cut_at = Instant::now();
+    let mut noticed = None;
+    while cut_at.elapsed() < Duration::from_secs(15) {
+        let (_, table) = monitor("1.5");
+        // (The replay line shows the monitor had time to hear the run.)
+        if table.contains("actors alive: 0") && table.contains("replay   size") {
+            noticed = Some(cut_at.elapsed());
+            break;
+        }
+    }
+    let noticed = noticed.expect("a cut-off machine's actors still looked alive after 15 s");
+    eprintln!(
+        "cut-off actors noticed after {:.1} s",
+        noticed.as_secs_f64()
+    );
+    assert!(
+        noticed < Duration::from_secs(8),
+        "noticed only after {noticed:?}"
+    );
+
+    drop(procs);
+    drop(m);
+    let _ = std::fs::remove_dir_all(&dir);
+}
