@@ -85,7 +85,9 @@ fn only_the_learner_publishes_weights_only_actors_publish_transitions_strangers_
     let replay = client(&endpoint, "replay", &password("replay")).expect("replay joins");
     let monitor = client(&endpoint, "monitor", &password("monitor")).expect("monitor joins");
 
-    // The replay service and the monitor listen to everything of the run.
+    // The replay service and a second observer listen to everything of the run (not the
+    // publishers themselves: a session delivers its own puts to its own subscribers locally).
+    let observer = client(&endpoint, "replay", &password("replay")).expect("observer joins");
     let seen_by = |s: &zenoh::Session| {
         let seen: Seen = Arc::default();
         let sink = seen.clone();
@@ -102,7 +104,7 @@ fn only_the_learner_publishes_weights_only_actors_publish_transitions_strangers_
         (seen, sub)
     };
     let (at_replay, _s1) = seen_by(&replay);
-    let (at_monitor, _s2) = seen_by(&monitor);
+    let (at_observer, _s2) = seen_by(&observer);
     std::thread::sleep(Duration::from_millis(500));
 
     let put = |s: &zenoh::Session, key: &str, body: &str| {
@@ -140,7 +142,7 @@ fn only_the_learner_publishes_weights_only_actors_publish_transitions_strangers_
             .iter()
             .any(|(_, b)| b.as_slice() == body.as_bytes())
     };
-    for seen in [&at_replay, &at_monitor] {
+    for seen in [&at_replay, &at_observer] {
         assert!(
             wait_until(Duration::from_secs(5), || has(seen, "from-learner")
                 && has(seen, "from-actor")
@@ -151,11 +153,16 @@ fn only_the_learner_publishes_weights_only_actors_publish_transitions_strangers_
     }
     // Give refused messages every chance to arrive, then check they did not.
     std::thread::sleep(Duration::from_millis(500));
-    for seen in [&at_replay, &at_monitor] {
-        let got = seen.lock().unwrap().clone();
+    for (who, seen) in [("replay", &at_replay), ("observer", &at_observer)] {
+        let got: Vec<(String, String)> = seen
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, b)| (k.clone(), String::from_utf8_lossy(b).to_string()))
+            .collect();
         assert!(
-            !got.iter().any(|(_, b)| b.starts_with(b"forged")),
-            "a refused publisher got through: {got:?}"
+            !got.iter().any(|(_, b)| b.starts_with("forged")),
+            "a refused publisher got through to {who}: {got:?}"
         );
         assert_eq!(got.len(), 3, "{got:?}");
     }

@@ -48,6 +48,8 @@ fn zerr(e: impl std::fmt::Display) -> ActorError {
 
 /// Transition batches held while no replay service is alive; beyond this the oldest go.
 const OUTBOX_BATCHES: usize = 4096;
+/// Without a weights broadcast for this long, the actor queries the latest.
+const WEIGHTS_REFRESH: Duration = Duration::from_secs(5);
 /// A flow signal older than this is ignored (the replay service may be gone).
 const FLOW_STALE: Duration = Duration::from_secs(2);
 
@@ -193,6 +195,7 @@ pub fn run(
         }
     };
     let on_weights = store_weights.clone();
+    let refresh_weights = store_weights.clone();
     let _weights_sub = session
         .declare_subscriber(keys.weights())
         .callback(move |sample| on_weights(&sample.payload().to_bytes()))
@@ -310,6 +313,10 @@ pub fn run(
     let (mut flow_base, mut local_at_flow) = (0u64, 0u64);
     let mut rate_window = (Instant::now(), 0u64);
     let mut actions = vec![0usize; n];
+    // Broadcasts may be dropped on a congested or cut link (weights are latest-wins and sent
+    // with congestion control Drop, so a stalled actor never stalls the learner); without a
+    // new broadcast for this long the actor asks for the latest, without waiting for it.
+    let mut weights_checked = (Instant::now(), 0u64);
 
     while !shutdown.load(Ordering::SeqCst) && (max_steps == 0 || status.env_steps < max_steps) {
         // 1. New weights, if any (never waits).
@@ -318,6 +325,24 @@ pub fn run(
             status.rejected_weights = s.rejected;
             s.latest.take()
         });
+        if status.weights_received != weights_checked.1 {
+            weights_checked = (Instant::now(), status.weights_received);
+        } else if weights_checked.0.elapsed() > WEIGHTS_REFRESH {
+            weights_checked.0 = Instant::now();
+            let store = refresh_weights.clone();
+            let asked = session
+                .get(keys.weights())
+                .timeout(Duration::from_secs(2))
+                .callback(move |reply| {
+                    if let Ok(sample) = reply.result() {
+                        store(&sample.payload().to_bytes());
+                    }
+                })
+                .wait();
+            if let Err(e) = asked {
+                tracing::debug!(error = %e, "weights query failed");
+            }
+        }
         if let Some((v, bytes, k)) = fresh {
             match QPolicy::from_bytes(&bytes, k as usize) {
                 Ok(p) if p.num_actions() == num_actions && v >= version => {

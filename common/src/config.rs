@@ -462,8 +462,13 @@ impl NetConfig {
         if self.keep_alive == 0 {
             return Err(invalid("net.keep_alive", "must be at least 1"));
         }
-        if self.user.is_empty() != self.password.is_empty() {
-            return Err(invalid("net.user", "user and password go together"));
+        // A user without a password is allowed here (saved configurations leave the password
+        // out; it comes from LATENTDRIVE_ZENOH_PASSWORD); opening a session then asks for it.
+        if self.user.is_empty() && !self.password.is_empty() {
+            return Err(invalid(
+                "net.password",
+                "a password needs a user (net.user)",
+            ));
         }
         Ok(())
     }

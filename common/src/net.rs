@@ -60,6 +60,15 @@ pub fn zenoh_config(net: &NetConfig) -> Result<zenoh::Config, NetError> {
     set("transport/link/tx/lease", net.lease_ms.to_string())?;
     set("transport/link/tx/keep_alive", net.keep_alive.to_string())?;
     if !net.user.is_empty() {
+        if net.password.is_empty() {
+            return Err(NetError::Config {
+                key: "net.password".into(),
+                reason: format!(
+                    "user `{}` has no password: give it in LATENTDRIVE_ZENOH_PASSWORD (or --password)",
+                    net.user
+                ),
+            });
+        }
         set("transport/auth/usrpwd/user", json(&net.user))?;
         set("transport/auth/usrpwd/password", json(&net.password))?;
     }

@@ -405,9 +405,11 @@ pub fn run(
     };
 
     // Weights: published every `weights_period` updates, the latest answered on query.
+    // Congestion control Drop: a cut-off or stalled actor must never block the learner (or a
+    // router forwarding to it); weights are latest-wins and actors query for missed ones.
     let weights_pub = session
         .declare_publisher(keys.weights())
-        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
         .wait()
         .map_err(zerr)?;
     let latest = Arc::new(Mutex::new(Vec::<u8>::new()));
