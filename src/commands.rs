@@ -691,8 +691,26 @@ fn status(mut config: Config, args: StatusArgs) -> Result<()> {
     let keys = Keys::new(&config.run.name).context("run name")?;
     let key = keys.status(role, &id);
     let timeout = std::time::Duration::from_secs_f64(args.timeout.max(0.1));
-    let session =
-        latentdrive_common::net::open(&config.net).context("joining the zenoh network")?;
+    // Unlike the roles, give up on the router after the timeout (a refused or absent router
+    // is an unhealthy answer, not a wait).
+    let mut zc = latentdrive_common::net::zenoh_config(&config.net)?;
+    for (k, v) in [
+        (
+            "connect/timeout_ms",
+            (timeout.as_millis() as u64).to_string(),
+        ),
+        ("connect/exit_on_failure", "true".to_string()),
+    ] {
+        zc.insert_json5(k, &v)
+            .map_err(|e| anyhow::anyhow!("zenoh setting {k}: {e}"))?;
+    }
+    let session = match zenoh::open(zc).wait() {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("cannot join the zenoh network: {e}");
+            std::process::exit(1);
+        }
+    };
     let replies = session
         .get(&key)
         .timeout(timeout)
