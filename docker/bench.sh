@@ -50,7 +50,7 @@ docker/build.sh >/dev/null
 results="$tmp/results.jsonl"
 for k in "${counts[@]}"; do
   # Under compose.
-  export LATENTDRIVE_REST_PORT="$(free_port)"
+  export LATENTDRIVE_REST_PORT="$(free_port)" LATENTDRIVE_ZENOH_PORT="$(free_port)"
   "${compose[@]}" -f docker/compose.yaml up -d --scale actor="$k" >/dev/null 2>&1
   sleep "$warm"
   measure compose "$k" "http://127.0.0.1:$LATENTDRIVE_REST_PORT" compose | tee -a "$results"

@@ -32,8 +32,10 @@ services:
     ports:
       # The REST plugin, on this host's loopback only.
       - "127.0.0.1:${LATENTDRIVE_REST_PORT:-8000}:8000"
-      # Uncomment for actors on other machines (their own router connects here):
-      # - "7447:7447"
+      # zenoh, on this host's loopback (monitor and zenoh tools from the host). For actors on
+      # other machines (their own router connects here) publish it on an outside address:
+      # LATENTDRIVE_ZENOH_BIND=0.0.0.0.
+      - "${LATENTDRIVE_ZENOH_BIND:-127.0.0.1}:${LATENTDRIVE_ZENOH_PORT:-7447}:7447"
     healthcheck:
       test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/7447"]
       interval: 2s

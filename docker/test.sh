@@ -16,6 +16,7 @@ cd "$repo"
 if docker compose version >/dev/null 2>&1; then compose=(docker compose); else compose=(docker-compose); fi
 export COMPOSE_PROJECT_NAME="ldtest$$"
 export LATENTDRIVE_REST_PORT="$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')"
+export LATENTDRIVE_ZENOH_PORT="$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')"
 export LATENTDRIVE_ACTOR_ENVS=2
 run=compose
 rest="http://127.0.0.1:$LATENTDRIVE_REST_PORT"

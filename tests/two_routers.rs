@@ -17,7 +17,7 @@
 mod support;
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use support::*;
 
@@ -114,16 +114,10 @@ impl Drop for Machines {
 
 /// `latentdrive ARGS` inside namespace `ns`, output to `logs/<name>.log`.
 fn spawn_in(procs: &mut Procs, ns: &str, name: &str, args: &[&str], logs: &Path) {
-    let out = std::fs::File::create(logs.join(format!("{name}.log"))).unwrap();
-    let child: Child = Command::new("ip")
-        .args(["netns", "exec", ns, env!("CARGO_BIN_EXE_latentdrive")])
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(out.try_clone().unwrap())
-        .stderr(out)
-        .spawn()
-        .unwrap();
-    procs.0.push((name.to_string(), child));
+    let mut cmd = Command::new("ip");
+    cmd.args(["netns", "exec", ns, env!("CARGO_BIN_EXE_latentdrive")])
+        .args(args);
+    procs.spawn_command(name, cmd, logs);
 }
 
 /// `latentdrive ARGS` inside `ns`, to completion: (success, stdout).

@@ -23,11 +23,15 @@ impl Drop for Procs {
 
 impl Procs {
     pub fn spawn(&mut self, name: &str, config: &Path, args: &[&str], log: &Path) {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_latentdrive"));
+        cmd.arg("--config").arg(config).args(args);
+        self.spawn_command(name, cmd, log);
+    }
+
+    /// Starts `cmd` with its output in `log/<name>.log`.
+    pub fn spawn_command(&mut self, name: &str, mut cmd: Command, log: &Path) {
         let out = std::fs::File::create(log.join(format!("{name}.log"))).unwrap();
-        let child = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
-            .arg("--config")
-            .arg(config)
-            .args(args)
+        let child = cmd
             .stdin(Stdio::null())
             .stdout(out.try_clone().unwrap())
             .stderr(out)
