@@ -674,15 +674,14 @@ fn status(mut config: Config, args: StatusArgs) -> Result<()> {
     use latentdrive_common::keys::{Keys, Role};
     use zenoh::Wait;
     apply_net(&mut config, &args.net)?;
-    let role = match args.role.as_str() {
-        "actor" => Role::Actor,
-        "replay" => Role::Replay,
-        "learner" => Role::Learner,
-        "trainer" => Role::Trainer,
-        other => {
-            anyhow::bail!("unknown role `{other}` (expected actor, replay, learner or trainer)")
-        }
-    };
+    let role = Role::from_name(&args.role)
+        .filter(|r| *r != Role::Monitor)
+        .with_context(|| {
+            format!(
+                "unknown role `{}` (expected actor, replay, learner or trainer)",
+                args.role
+            )
+        })?;
     let id = if role == Role::Actor {
         actor_id(&args.id)?.to_string()
     } else {
@@ -693,21 +692,10 @@ fn status(mut config: Config, args: StatusArgs) -> Result<()> {
     let timeout = std::time::Duration::from_secs_f64(args.timeout.max(0.1));
     // Unlike the roles, give up on the router after the timeout (a refused or absent router
     // is an unhealthy answer, not a wait).
-    let mut zc = latentdrive_common::net::zenoh_config(&config.net)?;
-    for (k, v) in [
-        (
-            "connect/timeout_ms",
-            (timeout.as_millis() as u64).to_string(),
-        ),
-        ("connect/exit_on_failure", "true".to_string()),
-    ] {
-        zc.insert_json5(k, &v)
-            .map_err(|e| anyhow::anyhow!("zenoh setting {k}: {e}"))?;
-    }
-    let session = match zenoh::open(zc).wait() {
+    let session = match latentdrive_common::net::open_within(&config.net, timeout) {
         Ok(s) => s,
         Err(e) => {
-            eprintln!("cannot join the zenoh network: {e}");
+            eprintln!("{e}");
             std::process::exit(1);
         }
     };

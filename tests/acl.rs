@@ -37,7 +37,11 @@ fn password(user: &str) -> String {
         .to_string()
 }
 
-fn client(endpoint: &str, user: &str, password: &str) -> zenoh::Result<zenoh::Session> {
+fn client(
+    endpoint: &str,
+    user: &str,
+    password: &str,
+) -> Result<zenoh::Session, latentdrive_common::net::NetError> {
     let net = NetConfig {
         mode: NetMode::Client,
         connect: vec![endpoint.to_string()],
@@ -45,11 +49,8 @@ fn client(endpoint: &str, user: &str, password: &str) -> zenoh::Result<zenoh::Se
         password: password.to_string(),
         ..NetConfig::default()
     };
-    let mut c = latentdrive_common::net::zenoh_config(&net).unwrap();
     // Fail fast instead of waiting for the router forever, as roles do.
-    c.insert_json5("connect/timeout_ms", "3000").unwrap();
-    c.insert_json5("connect/exit_on_failure", "true").unwrap();
-    zenoh::open(c).wait()
+    latentdrive_common::net::open_within(&net, Duration::from_secs(3))
 }
 
 type Seen = Arc<Mutex<Vec<(String, Vec<u8>)>>>;

@@ -40,6 +40,22 @@ impl Role {
     }
 }
 
+impl Role {
+    /// Every role, in the order they are listed.
+    pub const ALL: [Role; 5] = [
+        Role::Actor,
+        Role::Replay,
+        Role::Learner,
+        Role::Trainer,
+        Role::Monitor,
+    ];
+
+    /// The role named `name` (as in keys: `actor`, `replay`, …).
+    pub fn from_name(name: &str) -> Option<Role> {
+        Role::ALL.into_iter().find(|r| r.name() == name)
+    }
+}
+
 impl fmt::Display for Role {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
@@ -134,6 +150,14 @@ impl Keys {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn role_names_round_trip() {
+        for r in Role::ALL {
+            assert_eq!(Role::from_name(r.name()), Some(r));
+        }
+        assert_eq!(Role::from_name("router"), None);
+    }
 
     #[test]
     fn keys_follow_the_documented_table() {
