@@ -16,7 +16,7 @@ cargo build --release --locked --bin latentdrive
 mkdir -p docker/bin
 install -m 0755 "$CARGO_TARGET_DIR/release/latentdrive" docker/bin/latentdrive
 if [ ! -x docker/bin/zenohd ] || [ ! -f docker/bin/libzenoh_plugin_rest.so ] \
-   || ! docker/bin/zenohd --version 2>/dev/null | grep -q "v$ZENOH_VERSION"; then
+   || [[ "$(docker/bin/zenohd --version 2>/dev/null || true)" != *"v$ZENOH_VERSION"* ]]; then
   docker/zenohd/build.sh
 fi
 echo "build: images"

@@ -112,7 +112,10 @@ docker run --rm --network "$net" -e LATENTDRIVE_ZENOH_USER=monitor -e LATENTDRIV
 echo "ok: no credentials → no session; the monitor user is answered"
 
 echo "== stop one actor"
-victim="$(dc ps -q actor | head -1)"
+# (no `| head` here: under pipefail, head closing the pipe early fails the test with SIGPIPE)
+mapfile -t running < <(dc ps -q actor)
+[ "${#running[@]}" -ge 1 ] || fail "no actor containers to stop"
+victim="${running[0]}"
 docker stop -t 10 "$victim" >/dev/null
 inserts="$(status_json | python3 -c 'import json,sys; print(next(r["value"]["table"]["inserts"] for r in json.load(sys.stdin) if r["key"].endswith("status/replay/0")))' 2>/dev/null || echo 0)"
 wait_for 30 "3 actor liveliness tokens after one stopped" check 'len(alive) == 3'
