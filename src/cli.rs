@@ -217,6 +217,14 @@ pub struct PolicyEvalArgs {
     /// Record the episodes (RGB, labels, steering, reward, pose) to this MCAP file.
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// Also write a picture strip of the first evaluation episode to this PNG: for evenly spaced
+    /// frames, the camera image above its labels above a steering gauge (bar right of the
+    /// centre tick: steering right; full half-width: the largest action).
+    #[arg(long)]
+    pub strip: Option<PathBuf>,
+    /// Frames in the picture strip.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=32))]
+    pub strip_frames: u32,
 }
 
 #[derive(Debug, Subcommand)]

@@ -517,6 +517,8 @@ fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
                     episodes: Some(args.eval_episodes),
                     json: false,
                     record: None,
+                    strip: None,
+                    strip_frames: 8,
                 },
             )?;
         }
@@ -606,6 +608,10 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
         episodes,
         args.record.as_deref(),
     )?;
+    if let Some(path) = &args.strip {
+        write_eval_strip(&config, &args.checkpoint, track, weather, args.strip_frames, path)?;
+        eprintln!("picture strip of episode seed {} in {}", config.eval.seed, path.display());
+    }
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
@@ -621,6 +627,93 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
             report.crash_rate * 100.0
         );
     }
+    Ok(())
+}
+
+/// Height of the steering gauge under each frame of a picture strip.
+const GAUGE_HEIGHT: u32 = 20;
+
+/// A `width × GAUGE_HEIGHT` RGB gauge: a grey track, a centre tick, and a blue bar from the
+/// centre to `steer / full_scale` of the half-width (right of centre: steering right).
+fn steering_gauge(steer: f32, full_scale: f32, width: u32) -> Vec<u8> {
+    let mut img = vec![235u8; (width * GAUGE_HEIGHT * 3) as usize];
+    let centre = width as f32 / 2.0;
+    let end = centre + (steer / full_scale.max(1e-6)).clamp(-1.0, 1.0) * (centre - 2.0);
+    let (lo, hi) = if end < centre { (end, centre) } else { (centre, end) };
+    for y in 4..GAUGE_HEIGHT - 4 {
+        for x in 0..width {
+            let xf = x as f32 + 0.5;
+            let colour = if (xf - centre).abs() < 1.0 {
+                [40, 40, 40]
+            } else if xf >= lo && xf <= hi {
+                [30, 90, 200]
+            } else {
+                continue;
+            };
+            let at = ((y * width + x) * 3) as usize;
+            img[at..at + 3].copy_from_slice(&colour);
+        }
+    }
+    img
+}
+
+/// The picture strip of `latentdrive eval --strip`: the first evaluation episode, `frames`
+/// evenly spaced frames, each RGB above labels above its steering gauge.
+fn write_eval_strip(
+    config: &Config,
+    checkpoint: &std::path::Path,
+    track: TrackKind,
+    weather: latentdrive_common::config::Weather,
+    frames: u32,
+    path: &std::path::Path,
+) -> Result<()> {
+    let (policy, mut cfg) = load_policy(checkpoint, config)?;
+    cfg.eval = config.eval.clone();
+    let encoder_dir = std::path::Path::new(&cfg.actor.encoder);
+    let encoder = latentdrive_perception::LatentEncoder::load(encoder_dir)
+        .with_context(|| format!("loading {}", encoder_dir.display()))?;
+    let every = cfg.sim.max_episode_steps.div_ceil(frames);
+    let (shots, last) = latentdrive_actor::eval::drive_snapshots(
+        &cfg,
+        &policy,
+        &encoder,
+        track,
+        weather,
+        cfg.eval.seed,
+        every,
+        Gpu::new()?,
+    )?;
+    let full_scale = cfg.sim.actions.iter().fold(0.0f32, |m, a| m.max(a.abs()));
+    let columns: Vec<Vec<u8>> = shots
+        .iter()
+        .map(|s| {
+            let labels = colorize(&s.labels);
+            let gauge = steering_gauge(s.steer, full_scale, IMAGE_SIZE);
+            vstack(
+                &[
+                    (&s.rgb, IMAGE_SIZE),
+                    (&labels, IMAGE_SIZE),
+                    (&gauge, GAUGE_HEIGHT),
+                ],
+                IMAGE_SIZE,
+                2,
+            )
+            .0
+        })
+        .collect();
+    let height = IMAGE_SIZE * 2 + GAUGE_HEIGHT + 4;
+    let refs: Vec<(&[u8], u32)> = columns.iter().map(|c| (c.as_slice(), IMAGE_SIZE)).collect();
+    let (img, width) = hstack(&refs, height, 2);
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    write_rgb_png(path, width, height, &img)?;
+    tracing::info!(
+        steps = last.step,
+        crashed = last.crashed,
+        "picture strip: {} frames",
+        shots.len()
+    );
     Ok(())
 }
 

@@ -129,8 +129,12 @@ fn eval_of_the_shipped_policy_prints_the_documented_json_and_records_mcap() {
             "--episodes",
             "2",
             "--json",
-            "--record",
+            "--strip-frames",
+            "4",
+            "--strip",
         ])
+        .arg(dir.join("strip.png"))
+        .arg("--record")
         .arg(&record)
         .output()
         .unwrap();
@@ -154,6 +158,13 @@ fn eval_of_the_shipped_policy_prints_the_documented_json_and_records_mcap() {
     let bytes = std::fs::read(&record).unwrap();
     assert_eq!(&bytes[..8], b"\x89MCAP0\r\n", "an MCAP file");
     assert!(bytes.len() > 100_000, "frames were recorded");
+    // The strip: up to 4 columns of 128 px with 2 px gaps; RGB, labels and a 20 px gauge.
+    let png = std::fs::read(dir.join("strip.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let width = u32::from_be_bytes(png[16..20].try_into().unwrap());
+    let height = u32::from_be_bytes(png[20..24].try_into().unwrap());
+    assert_eq!(height, 128 * 2 + 20 + 4);
+    assert!((width + 2) % 130 == 0 && (1..=4).contains(&((width + 2) / 130)), "{width}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

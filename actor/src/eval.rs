@@ -177,3 +177,54 @@ pub fn evaluate(
         weather: weather.to_string(),
     })
 }
+
+/// One frame of a greedy drive, for picture strips.
+#[derive(Clone, Debug)]
+pub struct Snapshot {
+    pub step: u32,
+    /// The steering chosen at this frame (the action taken from it).
+    pub steer: f32,
+    pub rgb: Vec<u8>,
+    pub labels: Vec<u8>,
+}
+
+/// Drives one greedy episode on track seed `seed` (the same episode [`evaluate`] drives for
+/// that seed) and keeps every `every`-th frame with the steering chosen there, until the
+/// episode ends. Also returns the episode's last step report.
+#[allow(clippy::too_many_arguments)]
+pub fn drive_snapshots(
+    cfg: &Config,
+    policy: &QPolicy,
+    encoder: &LatentEncoder,
+    track: TrackKind,
+    weather: Weather,
+    seed: u64,
+    every: u32,
+    gpu: Arc<Gpu>,
+) -> Result<(Vec<Snapshot>, latentdrive_sim::StepInfo), EvalError> {
+    let scenario = Scenario {
+        track,
+        weather,
+        seed,
+    };
+    let mut env = VecEnv::new(cfg.sim.clone(), &[scenario], Some(gpu))?;
+    let mut shots = Vec::new();
+    let every = every.max(1);
+    loop {
+        let latent = encoder.encode(env.rgb_batch(), 1);
+        let action = policy.greedy(&latent, 1)[0];
+        let step = env.infos()[0].step;
+        if step % every == 0 {
+            shots.push(Snapshot {
+                step,
+                steer: cfg.sim.actions[action],
+                rgb: env.rgb(0).to_vec(),
+                labels: env.labels(0).to_vec(),
+            });
+        }
+        let info = env.step(&[action])?[0];
+        if info.done() {
+            return Ok((shots, info));
+        }
+    }
+}

@@ -153,6 +153,12 @@ pub struct SimConfig {
     pub reward: RewardKind,
     /// Barrier-aware reward: distance from a barrier, metres, below which the penalty starts.
     pub barrier_margin: f32,
+    /// Lane-keeping term: `lane_keeping · (offset / (lane width / 2))²` is taken off the reward,
+    /// `offset` being the car centre's distance from its own lane's centre (0: off, the paper).
+    pub lane_keeping: f32,
+    /// Smooth-steering term: `steer_change_penalty · |steer − previous steer|` is taken off the
+    /// reward (0: off, the paper).
+    pub steer_change_penalty: f32,
 }
 
 impl Default for SimConfig {
@@ -167,6 +173,8 @@ impl Default for SimConfig {
             actions: vec![-0.4, 0.0, 0.4],
             reward: RewardKind::Paper,
             barrier_margin: 2.0,
+            lane_keeping: 0.0,
+            steer_change_penalty: 0.0,
         }
     }
 }
@@ -213,6 +221,12 @@ impl SimConfig {
         }
         if !(self.barrier_margin > 0.0 && self.barrier_margin <= 10.0) {
             return Err(invalid("sim.barrier_margin", "must be in (0, 10] m"));
+        }
+        if !(0.0..=6.0).contains(&self.lane_keeping) {
+            return Err(invalid("sim.lane_keeping", "must be in [0, 6]"));
+        }
+        if !(0.0..=6.0).contains(&self.steer_change_penalty) {
+            return Err(invalid("sim.steer_change_penalty", "must be in [0, 6]"));
         }
         Ok(())
     }

@@ -4,7 +4,7 @@
 
 use crate::geometry::{LaneFractions, barrier_gap, lane_fractions};
 use crate::physics::{CarParams, PhysicsWorld, Pose};
-use crate::reward::{barrier_aware_reward, paper_reward, terminates};
+use crate::reward::{barrier_aware_reward, paper_reward, shaped_reward, terminates};
 use crate::track::{LANE_WIDTH, START_S, Track};
 use latentdrive_common::config::{RewardKind, SimConfig, TrackKind, Weather};
 use std::sync::Arc;
@@ -190,11 +190,25 @@ impl Episode {
         let terminated = terminates(r, crashed);
         let end_of_road = centre.s >= self.track.length() - 1.0;
         let gap = barrier_gap(&self.track, pos, pose.yaw, self.car.footprint, self.hint);
+        let lateral_offset = centre.d - OWN_LANE_D;
         let reward = match cfg.reward {
             RewardKind::Paper => paper_reward(l, r, crashed),
             RewardKind::BarrierAware => {
                 barrier_aware_reward(l, r, crashed, gap, cfg.barrier_margin)
             }
+        };
+        // `self.last` still holds the previous step (steer 0 right after a reset).
+        let reward = if crashed {
+            reward
+        } else {
+            shaped_reward(
+                reward,
+                lateral_offset,
+                LANE_WIDTH / 2.0,
+                steer - self.last.steer,
+                cfg.lane_keeping,
+                cfg.steer_change_penalty,
+            )
         };
         StepInfo {
             step: self.steps,
@@ -206,7 +220,7 @@ impl Episode {
             l,
             r,
             distance: centre.s - START_S,
-            lateral_offset: centre.d - OWN_LANE_D,
+            lateral_offset,
             speed: self.world.speed(),
             barrier_gap: gap.unwrap_or(f32::INFINITY),
             pose,
@@ -274,6 +288,32 @@ mod tests {
         }
         assert_eq!(n, 500);
         assert!((e.info().distance - 300.0).abs() < 1.0);
+    }
+
+    #[test]
+    fn shaping_terms_take_exactly_their_weights_off_the_papers_reward() {
+        let plain = cfg();
+        let shaped = SimConfig {
+            lane_keeping: 0.5,
+            steer_change_penalty: 0.25,
+            ..cfg()
+        };
+        let mut a = Episode::new(&plain, scenario(TrackKind::Curvy, 7));
+        let mut b = Episode::new(&shaped, scenario(TrackKind::Curvy, 7));
+        let mut prev_steer = 0.0;
+        for k in 0..60 {
+            let action = [0, 2, 2, 1, 0][k % 5];
+            let (sa, sb) = (a.step(&plain, action), b.step(&shaped, action));
+            assert_eq!(sa.pose, sb.pose, "shaping never changes the dynamics");
+            if sa.done() {
+                break;
+            }
+            let x = sa.lateral_offset / (LANE_WIDTH / 2.0);
+            let want = (sa.reward - 0.5 * x * x - 0.25 * (sa.steer - prev_steer).abs())
+                .max(CRASH_REWARD);
+            assert!((sb.reward - want).abs() < 1e-5, "step {k}: {} vs {want}", sb.reward);
+            prev_steer = sa.steer;
+        }
     }
 
     #[test]

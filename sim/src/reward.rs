@@ -41,6 +41,26 @@ pub fn barrier_aware_reward(l: f32, r: f32, crashed: bool, gap: Option<f32>, mar
     }
 }
 
+/// The optional shaping terms added to either reward: `lane_keeping · (offset / half_lane)²`
+/// for the car centre's distance `offset` from its own lane's centre (a lane is `2·half_lane`
+/// wide), and `steer_change_penalty · |Δsteer|` for the change of normalized steering since the
+/// last step. Both are taken off `reward`, and the result is clipped at the crash value, so a
+/// crash stays the worst outcome; with both weights 0 this returns `reward` unchanged.
+pub fn shaped_reward(
+    reward: f32,
+    offset: f32,
+    half_lane: f32,
+    steer_change: f32,
+    lane_keeping: f32,
+    steer_change_penalty: f32,
+) -> f32 {
+    if lane_keeping == 0.0 && steer_change_penalty == 0.0 {
+        return reward;
+    }
+    let x = offset / half_lane;
+    (reward - lane_keeping * x * x - steer_change_penalty * steer_change.abs()).max(CRASH_REWARD)
+}
+
 /// Whether the episode ends (terminates) at this step: a crash, or half the car off the road.
 /// The paper says "r > 0.5"; at exactly 0.5 its reward already equals the crash penalty, so the
 /// episode ends there too (which makes "half off the road ends the episode" hold exactly).
@@ -128,6 +148,25 @@ mod tests {
             assert!(now <= prev);
             prev = now;
         }
+    }
+
+    #[test]
+    fn shaping_terms_are_exact_and_off_by_default() {
+        for r in [1.0, 0.3, -5.0] {
+            assert_eq!(shaped_reward(r, 1.2, 1.75, 0.4, 0.0, 0.0), r);
+        }
+        assert_eq!(shaped_reward(1.0, 0.0, 1.75, 0.0, 1.0, 1.0), 1.0);
+        let half = shaped_reward(1.0, 0.875, 1.75, 0.0, 2.0, 0.0);
+        assert!((half - (1.0 - 2.0 * 0.25)).abs() < 1e-6, "{half}");
+        let left = shaped_reward(1.0, -0.875, 1.75, 0.0, 2.0, 0.0);
+        assert_eq!(half, left, "symmetric in the offset");
+        let jerk = shaped_reward(1.0, 0.0, 1.75, -0.4, 0.0, 0.5);
+        assert!((jerk - 0.8).abs() < 1e-6, "{jerk}");
+        assert_eq!(
+            shaped_reward(-4.0, 3.0, 1.75, 0.8, 6.0, 6.0),
+            CRASH_REWARD,
+            "never below a crash"
+        );
     }
 
     #[test]
