@@ -609,8 +609,19 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
         args.record.as_deref(),
     )?;
     if let Some(path) = &args.strip {
-        write_eval_strip(&config, &args.checkpoint, track, weather, args.strip_frames, path)?;
-        eprintln!("picture strip of episode seed {} in {}", config.eval.seed, path.display());
+        write_eval_strip(
+            &config,
+            &args.checkpoint,
+            track,
+            weather,
+            args.strip_frames,
+            path,
+        )?;
+        eprintln!(
+            "picture strip of episode seed {} in {}",
+            config.eval.seed,
+            path.display()
+        );
     }
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
@@ -639,7 +650,11 @@ fn steering_gauge(steer: f32, full_scale: f32, width: u32) -> Vec<u8> {
     let mut img = vec![235u8; (width * GAUGE_HEIGHT * 3) as usize];
     let centre = width as f32 / 2.0;
     let end = centre + (steer / full_scale.max(1e-6)).clamp(-1.0, 1.0) * (centre - 2.0);
-    let (lo, hi) = if end < centre { (end, centre) } else { (centre, end) };
+    let (lo, hi) = if end < centre {
+        (end, centre)
+    } else {
+        (centre, end)
+    };
     for y in 4..GAUGE_HEIGHT - 4 {
         for x in 0..width {
             let xf = x as f32 + 0.5;

@@ -96,11 +96,7 @@ pub fn run_config(
     let text = toml::to_string(&table)?;
     let mut cfg =
         Config::from_toml(&text).with_context(|| format!("configuration `{}`", pc.name))?;
-    let slug: String = pc
-        .name
-        .chars()
-        .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
-        .collect();
+    let slug = slug(&pc.name);
     cfg.run.name = format!("x-{slug}-{}-{seed}", track.name())
         .chars()
         .take(64)
@@ -115,9 +111,22 @@ pub fn run_config(
     Ok(cfg)
 }
 
+/// A configuration name as a file and key name: runs of non-alphanumerics become one `-`.
+fn slug(name: &str) -> String {
+    let mut out = String::new();
+    for c in name.chars() {
+        if c.is_ascii_alphanumeric() {
+            out.push(c.to_ascii_lowercase());
+        } else if !out.is_empty() && !out.ends_with('-') {
+            out.push('-');
+        }
+    }
+    out.trim_end_matches('-').to_string()
+}
+
 fn run_dir(plan: &Plan, pc: &PlanConfig, track: TrackKind, seed: u64) -> PathBuf {
     Path::new(&plan.dir)
-        .join(&pc.name)
+        .join(slug(&pc.name))
         .join(track.name())
         .join(format!("seed-{seed}"))
 }
@@ -259,18 +268,27 @@ fn mean_std(xs: &[f64]) -> (f64, f64) {
     (m, v.sqrt())
 }
 
+/// A CSV field, quoted when it holds a comma, a quote or a line break (RFC 4180).
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
 /// `results.csv` (one row per run and evaluation) and `results.md` (means ± std over seeds).
 pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
     let dir = Path::new(&plan.dir);
     std::fs::create_dir_all(dir)?;
     let mut csv = String::from(
-        "config,train_track,seed,eval_track,eval_weather,episodes,success_rate,own_lane_fraction,mean_abs_dsteer,mean_return,crash_rate,train_seconds,env_steps,steps_to_90\n",
+        "config,train_track,seed,eval_track,eval_weather,episodes,success_rate,own_lane_fraction,mean_abs_dsteer,mean_return,crash_rate,train_seconds,env_steps,steps_to_90,seconds_to_90\n",
     );
     for r in results {
         for e in &r.evals {
             csv.push_str(&format!(
-                "{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.2},{:.4},{:.0},{},{}\n",
-                r.config,
+                "{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.2},{:.4},{:.0},{},{},{}\n",
+                csv_field(&r.config),
                 r.track,
                 r.seed,
                 e.track,
@@ -283,7 +301,8 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
                 e.crash_rate,
                 r.seconds,
                 r.env_steps,
-                r.steps_to_90.map_or(String::new(), |s| s.to_string())
+                r.steps_to_90.map_or(String::new(), |s| s.to_string()),
+                r.seconds_to_90.map_or(String::new(), |s| format!("{s:.0}"))
             ));
         }
     }
@@ -303,7 +322,7 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
         }
     }
     let mut md = String::from(
-        "| config | trained on | evaluated on | weather | seeds | success | own lane | mean \\|Δsteer\\| | return | train time | steps to 90 % |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| config | trained on | evaluated on | weather | seeds | success | own lane | mean \\|Δsteer\\| | return | train time | steps to 90 % | time to 90 % |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for ((c, t, et, ew), rows) in &groups {
         let col = |f: &dyn Fn(&latentdrive_actor::eval::EvalReport) -> f64| {
@@ -323,13 +342,21 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
             .iter()
             .filter_map(|(r, _)| r.steps_to_90.map(|s| s as f64))
             .collect();
-        let steps = if reached.len() == rows.len() {
-            format!("{:.0}", mean_std(&reached).0)
+        let reached_s: Vec<f64> = rows
+            .iter()
+            .filter_map(|(r, _)| r.seconds_to_90.map(|s| s / 60.0))
+            .collect();
+        let (steps, time) = if reached.len() == rows.len() {
+            (
+                format!("{:.0}", mean_std(&reached).0),
+                format!("{:.1} min", mean_std(&reached_s).0),
+            )
         } else {
-            format!("{} of {} runs", reached.len(), rows.len())
+            let some = format!("{} of {} runs", reached.len(), rows.len());
+            (some.clone(), some)
         };
         md.push_str(&format!(
-            "| {c} | {t} | {et} | {ew} | {} | {s:.1} ± {ss:.1} % | {l:.1} ± {ls:.1} % | {j:.3} ± {js:.3} | {ret:.1} ± {rets:.1} | {secs:.1} min | {steps} |\n",
+            "| {c} | {t} | {et} | {ew} | {} | {s:.1} ± {ss:.1} % | {l:.1} ± {ls:.1} % | {j:.3} ± {js:.3} | {ret:.1} ± {rets:.1} | {secs:.1} min | {steps} | {time} |\n",
             rows.len()
         ));
     }
@@ -397,5 +424,83 @@ pub fn write_curves(plan: &Plan) -> Result<()> {
 pub fn load_plan(path: &Path) -> Result<Plan> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    toml::from_str(&text).with_context(|| format!("{}: invalid plan", path.display()))
+    let plan: Plan =
+        toml::from_str(&text).with_context(|| format!("{}: invalid plan", path.display()))?;
+    check_plan(&plan).with_context(|| format!("{}: invalid plan", path.display()))?;
+    Ok(plan)
+}
+
+/// What serde cannot check: something to run, and configuration names that stay apart as
+/// folder names.
+fn check_plan(plan: &Plan) -> Result<()> {
+    anyhow::ensure!(!plan.configs.is_empty(), "no [[config]]");
+    anyhow::ensure!(!plan.seeds.is_empty(), "no seeds");
+    anyhow::ensure!(!plan.tracks.is_empty(), "no tracks");
+    anyhow::ensure!(plan.eval_episodes > 0, "eval_episodes must be at least 1");
+    let mut seen = BTreeMap::new();
+    for pc in &plan.configs {
+        let s = slug(&pc.name);
+        anyhow::ensure!(
+            !s.is_empty(),
+            "config name `{}` has no letters or digits",
+            pc.name
+        );
+        if let Some(other) = seen.insert(s.clone(), pc.name.clone()) {
+            anyhow::bail!(
+                "configs `{other}` and `{}` would share the folder `{s}`",
+                pc.name
+            );
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_fields_with_commas_are_quoted() {
+        assert_eq!(csv_field("paper"), "paper");
+        assert_eq!(csv_field("a, b"), "\"a, b\"");
+        assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
+    }
+
+    #[test]
+    fn config_names_become_tidy_folder_names() {
+        assert_eq!(slug("paper"), "paper");
+        assert_eq!(
+            slug("shaped, 5 actions, gamma 0.99"),
+            "shaped-5-actions-gamma-0-99"
+        );
+        assert_eq!(
+            slug("ape-x (prioritized, double, 3-step)"),
+            "ape-x-prioritized-double-3-step"
+        );
+        assert_eq!(slug("  More Actions (7) "), "more-actions-7");
+    }
+
+    #[test]
+    fn plans_with_clashing_or_empty_names_are_refused() {
+        let plan = |names: &[&str]| Plan {
+            dir: "x".into(),
+            seeds: vec![1],
+            tracks: vec![TrackKind::RightTurn],
+            eval_tracks: vec![],
+            eval_weathers: default_weathers(),
+            eval_episodes: 5,
+            max_steps: 100,
+            configs: names
+                .iter()
+                .map(|n| PlanConfig {
+                    name: n.to_string(),
+                    overrides: toml::Table::new(),
+                })
+                .collect(),
+        };
+        assert!(check_plan(&plan(&["paper", "barrier-aware reward"])).is_ok());
+        assert!(check_plan(&plan(&["more actions", "more-actions"])).is_err());
+        assert!(check_plan(&plan(&["(!)"])).is_err());
+        assert!(check_plan(&plan(&[])).is_err());
+    }
 }

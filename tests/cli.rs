@@ -164,7 +164,10 @@ fn eval_of_the_shipped_policy_prints_the_documented_json_and_records_mcap() {
     let width = u32::from_be_bytes(png[16..20].try_into().unwrap());
     let height = u32::from_be_bytes(png[20..24].try_into().unwrap());
     assert_eq!(height, 128 * 2 + 20 + 4);
-    assert!((width + 2) % 130 == 0 && (1..=4).contains(&((width + 2) / 130)), "{width}");
+    assert!(
+        (width + 2) % 130 == 0 && (1..=4).contains(&((width + 2) / 130)),
+        "{width}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -139,6 +139,9 @@ pub struct SimConfig {
     pub track: TrackKind,
     /// Weather preset.
     pub weather: Weather,
+    /// Weathers training episodes are drawn from, one per episode by its seed (empty: always
+    /// `weather`). Evaluations name their weather themselves.
+    pub weathers: Vec<Weather>,
     /// Fixed simulation step, seconds.
     pub dt: f32,
     /// An episode is truncated after this many steps (the paper's N).
@@ -166,6 +169,7 @@ impl Default for SimConfig {
         SimConfig {
             track: TrackKind::RightTurn,
             weather: Weather::Clear,
+            weathers: Vec::new(),
             dt: 0.1,
             max_episode_steps: 500,
             target_speed: 6.0,

@@ -18,11 +18,18 @@ pub struct Scenario {
 }
 
 impl Scenario {
-    /// The configured track and weather with this seed.
+    /// The configured track with this seed, in the configured weather, or, when `weathers`
+    /// lists several, in the one this seed draws from them (a fixed function of the seed).
     pub fn from_config(cfg: &SimConfig, seed: u64) -> Self {
+        let weather = if cfg.weathers.is_empty() {
+            cfg.weather
+        } else {
+            let mixed = (seed ^ 0x5DEE_CE66_D1CE_4E5B).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 33;
+            cfg.weathers[(mixed % cfg.weathers.len() as u64) as usize]
+        };
         Scenario {
             track: cfg.track,
-            weather: cfg.weather,
+            weather,
             seed,
         }
     }
@@ -291,6 +298,34 @@ mod tests {
     }
 
     #[test]
+    fn episodes_draw_their_weather_from_the_list_by_seed() {
+        let one = cfg();
+        assert!((0..50).all(|s| Scenario::from_config(&one, s).weather == Weather::Clear));
+        let list = [
+            Weather::Clear,
+            Weather::Overcast,
+            Weather::Wet,
+            Weather::Fog,
+        ];
+        let many = SimConfig {
+            weathers: list.to_vec(),
+            ..cfg()
+        };
+        let drawn: Vec<Weather> = (0..400)
+            .map(|s| Scenario::from_config(&many, s).weather)
+            .collect();
+        for w in list {
+            let n = drawn.iter().filter(|d| **d == w).count();
+            assert!((60..=140).contains(&n), "{w:?} drawn {n} times in 400");
+        }
+        assert!(!drawn.contains(&Weather::Sunset));
+        let again: Vec<Weather> = (0..400)
+            .map(|s| Scenario::from_config(&many, s).weather)
+            .collect();
+        assert_eq!(drawn, again, "a function of the seed");
+    }
+
+    #[test]
     fn shaping_terms_take_exactly_their_weights_off_the_papers_reward() {
         let plain = cfg();
         let shaped = SimConfig {
@@ -309,9 +344,13 @@ mod tests {
                 break;
             }
             let x = sa.lateral_offset / (LANE_WIDTH / 2.0);
-            let want = (sa.reward - 0.5 * x * x - 0.25 * (sa.steer - prev_steer).abs())
-                .max(CRASH_REWARD);
-            assert!((sb.reward - want).abs() < 1e-5, "step {k}: {} vs {want}", sb.reward);
+            let want =
+                (sa.reward - 0.5 * x * x - 0.25 * (sa.steer - prev_steer).abs()).max(CRASH_REWARD);
+            assert!(
+                (sb.reward - want).abs() < 1e-5,
+                "step {k}: {} vs {want}",
+                sb.reward
+            );
             prev_steer = sa.steer;
         }
     }
