@@ -126,8 +126,13 @@ pub fn train(
     } else {
         (net::open(&cfg.net)?, cfg.net.clone())
     };
+    // The run folder keeps the configuration as given, so that `--config <run>/config.toml
+    // train --resume` works again later; the roles get theirs, wired to this run's router.
+    let user_config = run_dir.join("config.toml");
+    std::fs::write(&user_config, cfg.to_toml())
+        .with_context(|| format!("writing {}", user_config.display()))?;
     cfg.net = role_net;
-    let config_path = run_dir.join("config.toml");
+    let config_path = logs.join("roles.toml");
     std::fs::write(&config_path, cfg.to_toml())
         .with_context(|| format!("writing {}", config_path.display()))?;
     println!(

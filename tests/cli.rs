@@ -221,6 +221,12 @@ fn train_runs_end_to_end_in_one_process_and_fills_the_run_folder() {
         saved.contains("max_steps = 500"),
         "the configuration is saved with the run"
     );
+    assert!(
+        !saved.contains("connect = [\"tcp/127.0.0.1"),
+        "the run's configuration is the one given, not the roles' wiring: {saved}"
+    );
+    let roles = std::fs::read_to_string(run.join("logs/roles.toml")).unwrap();
+    assert!(roles.contains("mode = \"client\""), "{roles}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -83,6 +83,14 @@ fn json<T: Serialize + ?Sized>(v: &T) -> String {
 /// Opens a session configured by `net`.
 pub fn open(net: &NetConfig) -> Result<zenoh::Session, NetError> {
     let config = zenoh_config(net)?;
+    if net.mode == NetMode::Client && !net.connect.is_empty() {
+        // A client waits for its router as long as it takes; say so, or a wrong endpoint
+        // looks like a hang.
+        tracing::info!(
+            connect = ?net.connect,
+            "connecting; waiting until a router answers at one of these endpoints"
+        );
+    }
     zenoh::open(config)
         .wait()
         .map_err(|e| NetError::Open(e.to_string()))
