@@ -481,6 +481,31 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_plan_and_the_best_config_load() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let best = Config::load(&root.join("config/best.toml")).unwrap();
+        assert_eq!(best.sim.actions.len(), 5);
+        assert!(best.sim.lane_keeping > 0.0 && best.sim.steer_change_penalty > 0.0);
+        assert!(
+            !best.sim.weathers.contains(&Weather::Sunset),
+            "sunset stays held out"
+        );
+        let mut n = 0;
+        for entry in std::fs::read_dir(root.join("config/plans")).unwrap() {
+            let path = entry.unwrap().path();
+            let plan = load_plan(&path).unwrap();
+            for pc in &plan.configs {
+                for &track in &plan.tracks {
+                    run_config(&best, &plan, pc, track, plan.seeds[0])
+                        .unwrap_or_else(|e| panic!("{}: {}: {e:#}", path.display(), pc.name));
+                }
+            }
+            n += 1;
+        }
+        assert!(n >= 5, "{n} plans");
+    }
+
+    #[test]
     fn plans_with_clashing_or_empty_names_are_refused() {
         let plan = |names: &[&str]| Plan {
             dir: "x".into(),
