@@ -557,6 +557,29 @@ fn load_policy(
     Ok((policy, cfg))
 }
 
+/// A policy folder's policy, the encoder it was trained with, and its configuration (its own
+/// action set, reward and encoder, with the caller's `[eval]` section).
+fn load_policy_and_encoder(
+    config: &Config,
+    checkpoint: &std::path::Path,
+) -> Result<(
+    latentdrive_learner::qnet::QPolicy,
+    latentdrive_perception::LatentEncoder,
+    Config,
+)> {
+    let (policy, mut cfg) = load_policy(checkpoint, config)?;
+    cfg.eval = config.eval.clone();
+    latentdrive_perception::encoder::set_threads(config.perception.threads);
+    let encoder_dir = std::path::Path::new(&cfg.actor.encoder);
+    let encoder = latentdrive_perception::LatentEncoder::load(encoder_dir).with_context(|| {
+        format!(
+            "loading the encoder the policy was trained with ({})",
+            encoder_dir.display()
+        )
+    })?;
+    Ok((policy, encoder, cfg))
+}
+
 /// Greedy evaluation of a policy folder (checkpoint, run folder or shipped policy) with the
 /// encoder and action set it was trained with.
 pub fn evaluate_checkpoint(
@@ -567,18 +590,8 @@ pub fn evaluate_checkpoint(
     episodes: usize,
     record: Option<&std::path::Path>,
 ) -> Result<latentdrive_actor::eval::EvalReport> {
-    let (policy, mut cfg) = load_policy(checkpoint, config)?;
-    // The policy's own action set, reward and encoder; the caller picks track and weather.
-    cfg.eval = config.eval.clone();
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-    latentdrive_perception::encoder::set_threads(config.perception.threads);
-    let encoder_dir = std::path::Path::new(&cfg.actor.encoder);
-    let encoder = latentdrive_perception::LatentEncoder::load(encoder_dir).with_context(|| {
-        format!(
-            "loading the encoder the policy was trained with ({})",
-            encoder_dir.display()
-        )
-    })?;
+    let (policy, encoder, cfg) = load_policy_and_encoder(config, checkpoint)?;
     let gpu = Gpu::new()?;
     let bar = progress_bar(episodes as u64, "eval");
     let report = latentdrive_actor::eval::evaluate(
@@ -682,11 +695,7 @@ fn write_eval_strip(
     frames: u32,
     path: &std::path::Path,
 ) -> Result<()> {
-    let (policy, mut cfg) = load_policy(checkpoint, config)?;
-    cfg.eval = config.eval.clone();
-    let encoder_dir = std::path::Path::new(&cfg.actor.encoder);
-    let encoder = latentdrive_perception::LatentEncoder::load(encoder_dir)
-        .with_context(|| format!("loading {}", encoder_dir.display()))?;
+    let (policy, encoder, cfg) = load_policy_and_encoder(config, checkpoint)?;
     let every = cfg.sim.max_episode_steps.div_ceil(frames);
     let (shots, last) = latentdrive_actor::eval::drive_snapshots(
         &cfg,

@@ -38,9 +38,7 @@ impl Role {
             Role::Monitor => "monitor",
         }
     }
-}
 
-impl Role {
     /// Every role, in the order they are listed.
     pub const ALL: [Role; 5] = [
         Role::Actor,

@@ -204,19 +204,16 @@ impl Episode {
                 barrier_aware_reward(l, r, crashed, gap, cfg.barrier_margin)
             }
         };
-        // `self.last` still holds the previous step (steer 0 right after a reset).
-        let reward = if crashed {
-            reward
-        } else {
-            shaped_reward(
-                reward,
-                lateral_offset,
-                LANE_WIDTH / 2.0,
-                steer - self.last.steer,
-                cfg.lane_keeping,
-                cfg.steer_change_penalty,
-            )
-        };
+        // `self.last` still holds the previous step (steer 0 right after a reset). A crash stays
+        // at the crash value: the shaping clips there.
+        let reward = shaped_reward(
+            reward,
+            lateral_offset,
+            LANE_WIDTH / 2.0,
+            steer - self.last.steer,
+            cfg.lane_keeping,
+            cfg.steer_change_penalty,
+        );
         StepInfo {
             step: self.steps,
             steer,
