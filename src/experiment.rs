@@ -49,12 +49,59 @@ fn default_episodes() -> usize {
 }
 
 /// One named configuration: overrides of the base configuration, as a TOML table.
-#[derive(Clone, Debug, Deserialize, Serialize)]
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlanConfig {
     pub name: String,
+    /// A configuration file this one starts from instead of the experiment's base (`--config`),
+    /// e.g. `config/best.toml`; relative to the working directory.
+    #[serde(default)]
+    pub base: Option<PathBuf>,
+    /// Environment steps of this configuration's runs [default: the plan's `max_steps`].
+    #[serde(default)]
+    pub max_steps: Option<u64>,
+    /// Seeds of this configuration [default: the plan's `seeds`].
+    #[serde(default)]
+    pub seeds: Option<Vec<u64>>,
     #[serde(default)]
     pub overrides: toml::Table,
+}
+
+impl PlanConfig {
+    fn seeds<'a>(&'a self, plan: &'a Plan) -> &'a [u64] {
+        self.seeds.as_deref().unwrap_or(&plan.seeds)
+    }
+
+    fn max_steps(&self, plan: &Plan) -> u64 {
+        self.max_steps.unwrap_or(plan.max_steps)
+    }
+}
+
+impl Plan {
+    /// Every run as (configuration, training track, seed), seed by seed, so that a plan cut
+    /// short has compared every configuration on its first seeds.
+    pub fn runs(&self) -> Vec<(&PlanConfig, TrackKind, u64)> {
+        let mut seeds: Vec<u64> = Vec::new();
+        for pc in &self.configs {
+            for &s in pc.seeds(self) {
+                if !seeds.contains(&s) {
+                    seeds.push(s);
+                }
+            }
+        }
+        let mut out = Vec::new();
+        for seed in seeds {
+            for pc in &self.configs {
+                if !pc.seeds(self).contains(&seed) {
+                    continue;
+                }
+                for &track in &self.tracks {
+                    out.push((pc, track, seed));
+                }
+            }
+        }
+        out
+    }
 }
 
 /// What one run produced.
@@ -64,6 +111,9 @@ pub struct RunResult {
     pub track: String,
     pub seed: u64,
     pub env_steps: u64,
+    /// The run's budget (`run.max_steps`); a plan that raises it continues the run.
+    #[serde(default)]
+    pub max_steps: Option<u64>,
     pub seconds: f64,
     /// Environment steps at which training success (mean of 100 episodes) first reached 90 %.
     pub steps_to_90: Option<u64>,
@@ -91,6 +141,15 @@ pub fn run_config(
     track: TrackKind,
     seed: u64,
 ) -> Result<Config> {
+    let own_base;
+    let base = match &pc.base {
+        Some(path) => {
+            own_base = Config::load(path)
+                .with_context(|| format!("configuration `{}`: base {}", pc.name, path.display()))?;
+            &own_base
+        }
+        None => base,
+    };
     let mut table: toml::Table = toml::from_str(&base.to_toml()).context("base configuration")?;
     merge(&mut table, &pc.overrides);
     let text = toml::to_string(&table)?;
@@ -102,7 +161,7 @@ pub fn run_config(
         .take(64)
         .collect();
     cfg.run.dir = run_dir(plan, pc, track, seed).display().to_string();
-    cfg.run.max_steps = plan.max_steps;
+    cfg.run.max_steps = pc.max_steps(plan);
     cfg.sim.track = track;
     cfg.actor.seed = seed.wrapping_mul(1000).wrapping_add(3);
     cfg.learner.seed = seed.wrapping_mul(1000).wrapping_add(5);
@@ -164,94 +223,106 @@ pub fn success_curve(run: &Path) -> (Curve, Option<(u64, f64)>) {
     (curve, reached)
 }
 
-/// Runs the plan (skipping finished runs), then writes the results table and curves.
+/// Runs the plan (skipping finished runs), writing the results table and curves after each run.
 pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<RunResult>> {
     anyhow::ensure!(
         !plan.configs.is_empty() && !plan.seeds.is_empty() && !plan.tracks.is_empty(),
         "the plan needs configurations, seeds and tracks"
     );
     let mut results = Vec::new();
-    for pc in &plan.configs {
-        for &track in &plan.tracks {
-            for &seed in &plan.seeds {
-                if shutdown.load(std::sync::atomic::Ordering::SeqCst) {
-                    anyhow::bail!("stopped; run the same command again to continue");
-                }
-                let dir = run_dir(plan, pc, track, seed);
-                let done = dir.join("result.json");
-                if let Ok(text) = std::fs::read_to_string(&done) {
-                    println!("{} / {} / seed {seed}: done before", pc.name, track);
-                    results.push(
-                        serde_json::from_str(&text)
-                            .with_context(|| format!("reading {}", done.display()))?,
-                    );
-                    continue;
-                }
-                let cfg = run_config(base, plan, pc, track, seed)?;
-                let resume = dir.join("learner/checkpoints").exists();
+    let runs = plan.runs();
+    let n = runs.len();
+    for (i, (pc, track, seed)) in runs.into_iter().enumerate() {
+        if shutdown.load(std::sync::atomic::Ordering::SeqCst) {
+            anyhow::bail!("stopped; run the same command again to continue");
+        }
+        let dir = run_dir(plan, pc, track, seed);
+        let done = dir.join("result.json");
+        let cfg = run_config(base, plan, pc, track, seed)?;
+        if let Ok(text) = std::fs::read_to_string(&done) {
+            let before: RunResult = serde_json::from_str(&text)
+                .with_context(|| format!("reading {}", done.display()))?;
+            if before.max_steps.is_none_or(|m| m >= cfg.run.max_steps) {
                 println!(
-                    "{} / {} / seed {seed}: training{}",
+                    "[{}/{n}] {} / {} / seed {seed}: done before",
+                    i + 1,
                     pc.name,
-                    track,
-                    if resume { " (resumed)" } else { "" }
+                    track
                 );
-                let summary = train(
-                    cfg.clone(),
-                    TrainOptions {
-                        in_process: false,
-                        resume,
-                    },
-                    shutdown.clone(),
+                results.push(before);
+                continue;
+            }
+            // The plan's budget grew since: train on from the last checkpoint.
+            std::fs::remove_file(&done).with_context(|| format!("removing {}", done.display()))?;
+        }
+        let resume = dir.join("learner/checkpoints").exists();
+        println!(
+            "[{}/{n}] {} / {} / seed {seed}: training {} steps{}",
+            i + 1,
+            pc.name,
+            track,
+            cfg.run.max_steps,
+            if resume { " (resumed)" } else { "" }
+        );
+        let summary = train(
+            cfg.clone(),
+            TrainOptions {
+                in_process: false,
+                resume,
+            },
+            shutdown.clone(),
+        )?;
+        if shutdown.load(std::sync::atomic::Ordering::SeqCst) {
+            anyhow::bail!("stopped; run the same command again to continue");
+        }
+        let checkpoint = summary
+            .checkpoint
+            .clone()
+            .context("the run left no checkpoint")?;
+        let eval_tracks = if plan.eval_tracks.is_empty() {
+            vec![track]
+        } else {
+            plan.eval_tracks.clone()
+        };
+        let mut evals = Vec::new();
+        for &et in &eval_tracks {
+            for &ew in &plan.eval_weathers {
+                let report = crate::commands::evaluate_checkpoint(
+                    &cfg,
+                    Path::new(&checkpoint),
+                    et,
+                    ew,
+                    plan.eval_episodes,
+                    None,
                 )?;
-                if shutdown.load(std::sync::atomic::Ordering::SeqCst) {
-                    anyhow::bail!("stopped; run the same command again to continue");
-                }
-                let checkpoint = summary
-                    .checkpoint
-                    .clone()
-                    .context("the run left no checkpoint")?;
-                let eval_tracks = if plan.eval_tracks.is_empty() {
-                    vec![track]
-                } else {
-                    plan.eval_tracks.clone()
-                };
-                let mut evals = Vec::new();
-                for &et in &eval_tracks {
-                    for &ew in &plan.eval_weathers {
-                        let report = crate::commands::evaluate_checkpoint(
-                            &cfg,
-                            Path::new(&checkpoint),
-                            et,
-                            ew,
-                            plan.eval_episodes,
-                            None,
-                        )?;
-                        println!(
-                            "  eval {} / {}: success {:.0}%",
-                            et,
-                            ew,
-                            report.success_rate * 100.0
-                        );
-                        evals.push(report);
-                    }
-                }
-                let (_, reached) = success_curve(&dir);
-                let result = RunResult {
-                    config: pc.name.clone(),
-                    track: track.to_string(),
-                    seed,
-                    env_steps: summary.env_steps,
-                    seconds: summary.seconds,
-                    steps_to_90: reached.map(|r| r.0),
-                    seconds_to_90: reached.map(|r| r.1),
-                    evals,
-                    checkpoint,
-                };
-                std::fs::write(&done, serde_json::to_vec_pretty(&result)?)
-                    .with_context(|| format!("writing {}", done.display()))?;
-                results.push(result);
+                println!(
+                    "  eval {} / {}: success {:.0}%",
+                    et,
+                    ew,
+                    report.success_rate * 100.0
+                );
+                evals.push(report);
             }
         }
+        let (_, reached) = success_curve(&dir);
+        let result = RunResult {
+            config: pc.name.clone(),
+            track: track.to_string(),
+            seed,
+            env_steps: summary.env_steps,
+            max_steps: Some(cfg.run.max_steps),
+            seconds: summary.seconds,
+            steps_to_90: reached.map(|r| r.0),
+            seconds_to_90: reached.map(|r| r.1),
+            evals,
+            checkpoint,
+        };
+        std::fs::write(&done, serde_json::to_vec_pretty(&result)?)
+            .with_context(|| format!("writing {}", done.display()))?;
+        results.push(result);
+        // The tables and curves stay current: a plan stopped part way has them for what ran.
+        write_tables(plan, &results)?;
+        write_curves(plan)?;
     }
     write_tables(plan, &results)?;
     write_curves(plan)?;
@@ -370,8 +441,8 @@ pub fn write_curves(plan: &Plan) -> Result<()> {
     for &track in &plan.tracks {
         let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
         for pc in &plan.configs {
-            let curves: Vec<Vec<(f64, f64)>> = plan
-                .seeds
+            let curves: Vec<Vec<(f64, f64)>> = pc
+                .seeds(plan)
                 .iter()
                 .map(|&s| success_curve(&run_dir(plan, pc, track, s)).0)
                 .filter(|c| !c.is_empty())
@@ -381,7 +452,7 @@ pub fn write_curves(plan: &Plan) -> Result<()> {
             }
             // Resample on a common grid of environment steps.
             let grid: Vec<f64> = (0..=100)
-                .map(|k| plan.max_steps as f64 * k as f64 / 100.0)
+                .map(|k| pc.max_steps(plan) as f64 * k as f64 / 100.0)
                 .collect();
             let at = |c: &Vec<(f64, f64)>, x: f64| {
                 c.iter()
@@ -437,8 +508,19 @@ fn check_plan(plan: &Plan) -> Result<()> {
     anyhow::ensure!(!plan.seeds.is_empty(), "no seeds");
     anyhow::ensure!(!plan.tracks.is_empty(), "no tracks");
     anyhow::ensure!(plan.eval_episodes > 0, "eval_episodes must be at least 1");
+    anyhow::ensure!(plan.max_steps > 0, "max_steps must be at least 1");
     let mut seen = BTreeMap::new();
     for pc in &plan.configs {
+        anyhow::ensure!(
+            pc.seeds.as_ref().is_none_or(|s| !s.is_empty()),
+            "config `{}` has an empty list of seeds",
+            pc.name
+        );
+        anyhow::ensure!(
+            pc.max_steps != Some(0),
+            "config `{}`: max_steps must be at least 1",
+            pc.name
+        );
         let s = slug(&pc.name);
         anyhow::ensure!(
             !s.is_empty(),
@@ -519,7 +601,7 @@ mod tests {
                 .iter()
                 .map(|n| PlanConfig {
                     name: n.to_string(),
-                    overrides: toml::Table::new(),
+                    ..PlanConfig::default()
                 })
                 .collect(),
         };
@@ -527,5 +609,76 @@ mod tests {
         assert!(check_plan(&plan(&["more actions", "more-actions"])).is_err());
         assert!(check_plan(&plan(&["(!)"])).is_err());
         assert!(check_plan(&plan(&[])).is_err());
+    }
+
+    #[test]
+    fn runs_go_seed_by_seed_and_honour_each_configs_seeds_steps_and_base() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let plan: Plan = toml::from_str(&format!(
+            r#"
+dir = "x"
+seeds = [1, 2]
+tracks = ["right-turn", "left-turn"]
+max_steps = 1000
+[[config]]
+name = "paper"
+max_steps = 3000
+[[config]]
+name = "best"
+base = "{}"
+seeds = [2, 7]
+[config.overrides.learner]
+gamma = 0.5
+"#,
+            root.join("config/best.toml").display()
+        ))
+        .unwrap();
+        check_plan(&plan).unwrap();
+        let order: Vec<(String, &str, u64)> = plan
+            .runs()
+            .iter()
+            .map(|(pc, t, s)| (pc.name.clone(), t.name(), *s))
+            .collect();
+        let want = [
+            ("paper", "right-turn", 1),
+            ("paper", "left-turn", 1),
+            ("paper", "right-turn", 2),
+            ("paper", "left-turn", 2),
+            ("best", "right-turn", 2),
+            ("best", "left-turn", 2),
+            ("best", "right-turn", 7),
+            ("best", "left-turn", 7),
+        ];
+        assert_eq!(
+            order,
+            want.iter()
+                .map(|(c, t, s)| (c.to_string(), *t, *s))
+                .collect::<Vec<_>>()
+        );
+        let paper_base = Config::default();
+        let paper = run_config(
+            &paper_base,
+            &plan,
+            &plan.configs[0],
+            TrackKind::RightTurn,
+            1,
+        )
+        .unwrap();
+        assert_eq!(paper.run.max_steps, 3000);
+        assert_eq!(paper.sim.actions, paper_base.sim.actions);
+        let best =
+            run_config(&paper_base, &plan, &plan.configs[1], TrackKind::LeftTurn, 7).unwrap();
+        assert_eq!(best.run.max_steps, 1000);
+        assert_eq!(best.sim.actions.len(), 5, "from config/best.toml");
+        assert_eq!(
+            best.learner.gamma, 0.5,
+            "overrides apply on top of the base file"
+        );
+        assert_eq!(best.sim.track, TrackKind::LeftTurn);
+        let bad: Plan = toml::from_str(
+            "dir = \"x\"\nseeds = [1]\ntracks = [\"right-turn\"]\nmax_steps = 10\n[[config]]\nname = \"a\"\nseeds = []\n",
+        )
+        .unwrap();
+        assert!(check_plan(&bad).is_err());
     }
 }

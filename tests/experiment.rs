@@ -1,5 +1,6 @@
 //! `latentdrive experiment` on the smoke plan, end to end: train, evaluate, table, curves;
-//! then again, which resumes (skips the finished run) instead of training twice.
+//! then again, which resumes (skips the finished run) instead of training twice; then with a
+//! larger budget, which trains the run on from its checkpoint.
 
 use std::process::Command;
 
@@ -61,6 +62,33 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         String::from_utf8_lossy(&out.stdout).contains("done before"),
         "{}",
         String::from_utf8_lossy(&out.stdout)
+    );
+    // A larger budget continues the run from its checkpoint instead of starting over.
+    let result_path = dir.join("out/paper/right-turn/seed-1/result.json");
+    let steps = |path: &std::path::Path| -> (u64, u64) {
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        (
+            r["env_steps"].as_u64().unwrap(),
+            r["max_steps"].as_u64().unwrap(),
+        )
+    };
+    let (first_steps, first_budget) = steps(&result_path);
+    assert_eq!(first_budget, 400);
+    assert!(first_steps >= 400, "{first_steps}");
+    let plan = std::fs::read_to_string(&plan_path)
+        .unwrap()
+        .replace("max_steps = 400", "max_steps = 800");
+    std::fs::write(&plan_path, plan).unwrap();
+    let out = run();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("training 800 steps (resumed)"), "{stdout}");
+    let (steps_after, budget_after) = steps(&result_path);
+    assert_eq!(budget_after, 800);
+    assert!(
+        steps_after >= 800 && steps_after > first_steps,
+        "{first_steps} -> {steps_after}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
