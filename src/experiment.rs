@@ -225,10 +225,7 @@ pub fn success_curve(run: &Path) -> (Curve, Option<(u64, f64)>) {
 
 /// Runs the plan (skipping finished runs), writing the results table and curves after each run.
 pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<RunResult>> {
-    anyhow::ensure!(
-        !plan.configs.is_empty() && !plan.seeds.is_empty() && !plan.tracks.is_empty(),
-        "the plan needs configurations, seeds and tracks"
-    );
+    check_plan(plan)?;
     let mut results = Vec::new();
     let runs = plan.runs();
     let n = runs.len();
