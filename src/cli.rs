@@ -308,6 +308,10 @@ pub struct TrainArgs {
     /// Continue from the folder's last checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Start from the weights of this trained model folder (fine-tuning: a fresh optimizer,
+    /// step 0) instead of a random initialization; ignored when --resume finds a checkpoint.
+    #[arg(long, value_name = "MODEL")]
+    pub init: Option<PathBuf>,
     /// Print the final report as JSON.
     #[arg(long)]
     pub json: bool,

@@ -255,6 +255,7 @@ fn perception_train(mut config: Config, args: TrainArgs) -> Result<()> {
         &args.data,
         &args.out,
         args.resume,
+        args.init.as_deref(),
         |p| {
             bar.set_position(p.step);
             if p.step % 10 == 0 {

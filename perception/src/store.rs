@@ -106,6 +106,9 @@ pub struct Manifest {
     pub dataset: Option<DatasetStats>,
     pub train_steps: u64,
     pub seed: u64,
+    /// The model folder training started from (`perception train --init`), if not random.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initialized_from: Option<String>,
 }
 
 impl Manifest {
@@ -138,6 +141,7 @@ impl Manifest {
             dataset,
             train_steps,
             seed,
+            initialized_from: None,
         }
     }
 

@@ -247,6 +247,22 @@ impl Trainer {
         Ok(())
     }
 
+    /// Takes the weights of the trained model folder `dir` (same preset), keeping the fresh
+    /// optimizer and step 0.
+    pub fn init_from(&mut self, dir: &Path) -> Result<(), TrainError> {
+        let manifest = Manifest::load(dir)?;
+        if manifest.preset != self.cfg.preset {
+            return Err(TrainError::Invalid(format!(
+                "{}: a `{}` model, the configuration asks for `{}`",
+                dir.display(),
+                manifest.preset,
+                self.cfg.preset
+            )));
+        }
+        load_weights(&mut self.model, &dir.join(&manifest.model_weights), Naming::Burn)?;
+        Ok(())
+    }
+
     /// Restores weights, optimizer state and step from `dir/checkpoint`, if one is complete.
     fn load_checkpoint(&mut self, dir: &Path) -> Result<bool, TrainError> {
         let ck = dir.join("checkpoint");
@@ -339,12 +355,15 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<(), TrainError> {
 }
 
 /// `latentdrive perception train`: trains on `data` into `out`, resuming from its checkpoint
-/// when `resume` is set.
+/// when `resume` is set. A fresh run (nothing resumed) starts from the weights of the trained
+/// model folder `init` when one is given (fine-tuning: step 0, a new optimizer), otherwise from
+/// a random initialization.
 pub fn train(
     cfg: &PerceptionConfig,
     data: &Path,
     out: &Path,
     resume: bool,
+    init: Option<&Path>,
     mut progress: impl FnMut(TrainProgress),
 ) -> Result<TrainReport, TrainError> {
     let Dataset { frames, stats } = read_dataset(data)?;
@@ -369,16 +388,21 @@ pub fn train(
         tracing::info!(step = trainer.step, "resumed from checkpoint");
         truncate_metrics(&metrics_path, trainer.step)?;
     } else {
+        if let Some(dir) = init {
+            trainer.init_from(dir)?;
+            tracing::info!(model = %dir.display(), "starting from a trained model's weights");
+        }
         write_atomic(&metrics_path, b"step,loss,seconds,images_per_sec,val_seen_miou,val_held_out_miou,val_seen_pixel_acc\n")?;
     }
     let preset: Preset = cfg.preset.parse().map_err(TrainError::Invalid)?;
-    let manifest = Manifest::new(
+    let mut manifest = Manifest::new(
         &cfg.preset,
         preset.widths(),
         stats.clone(),
         cfg.train_steps,
         cfg.seed,
     );
+    manifest.initialized_from = init.map(|p| p.display().to_string());
     manifest.save(out)?;
     let val_seen = every_nth(&parts.val_seen, 64);
     let val_out = every_nth(&parts.held_out, 64);

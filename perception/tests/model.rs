@@ -195,3 +195,44 @@ fn augmentation_changes_colours_deterministically() {
     augment(&mut c, &mut Rng::new(6));
     assert_ne!(a, c);
 }
+
+#[test]
+fn fine_tuning_starts_from_the_given_models_weights() {
+    let dir = temp_dir("init");
+    let dev = device();
+    dev.seed(5);
+    let model = Autoencoder::new(Preset::Tiny.widths(), &dev).valid();
+    save_weights(&model, &dir.join("model.safetensors"), Naming::Burn).unwrap();
+    Manifest::new("tiny", Preset::Tiny.widths(), None, 0, 5)
+        .save(&dir)
+        .unwrap();
+    let f = frames();
+    let refs: Vec<&Frame> = f.iter().collect();
+    let x = rgb_to_tensor(&f[0].rgb, 1, &dev);
+    let want = model.logits(x.clone()).into_data();
+
+    let cfg = PerceptionConfig {
+        preset: "tiny".into(),
+        seed: 11,
+        ..PerceptionConfig::default()
+    };
+    let mut t = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+    assert_ne!(
+        t.inference_model().logits(x.clone()).into_data(),
+        want,
+        "a fresh trainer starts elsewhere"
+    );
+    t.init_from(&dir).unwrap();
+    assert_eq!(t.inference_model().logits(x).into_data(), want);
+    assert_eq!(t.step, 0);
+
+    // Another preset's configuration is refused, naming the folder.
+    let slim = PerceptionConfig {
+        preset: "slim".into(),
+        ..cfg
+    };
+    let mut t = Trainer::new(&slim, loss_weights(None, &refs)).unwrap();
+    let err = t.init_from(&dir).unwrap_err().to_string();
+    assert!(err.contains("`tiny` model") && err.contains("slim"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
