@@ -436,7 +436,9 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
 /// mean over seeds with its minimum and maximum.
 pub fn write_curves(plan: &Plan) -> Result<()> {
     for &track in &plan.tracks {
-        let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+        // (name, mean, band) per configuration.
+        type Curve = (String, Vec<(f64, f64)>, Vec<(f64, f64, f64)>);
+        let mut series: Vec<Curve> = Vec::new();
         for pc in &plan.configs {
             let curves: Vec<Vec<(f64, f64)>> = pc
                 .seeds(plan)
@@ -457,24 +459,34 @@ pub fn write_curves(plan: &Plan) -> Result<()> {
                     .last()
                     .map_or(0.0, |p| p.1)
             };
-            let (mut mean, mut lo, mut hi) = (Vec::new(), Vec::new(), Vec::new());
+            let (mut mean, mut band) = (Vec::new(), Vec::new());
             for &x in &grid {
                 let ys: Vec<f64> = curves.iter().map(|c| at(c, x)).collect();
                 mean.push((x, ys.iter().sum::<f64>() / ys.len() as f64));
-                lo.push((x, ys.iter().cloned().fold(f64::INFINITY, f64::min)));
-                hi.push((x, ys.iter().cloned().fold(f64::NEG_INFINITY, f64::max)));
+                band.push((
+                    x,
+                    ys.iter().cloned().fold(f64::INFINITY, f64::min),
+                    ys.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+                ));
             }
-            series.push((format!("{} (mean)", pc.name), mean));
-            if curves.len() > 1 {
-                series.push((format!("{} (min)", pc.name), lo));
-                series.push((format!("{} (max)", pc.name), hi));
-            }
+            let name = if curves.len() > 1 {
+                format!(
+                    "{} (mean of {} seeds; shaded: min–max)",
+                    pc.name,
+                    curves.len()
+                )
+            } else {
+                band.clear();
+                pc.name.clone()
+            };
+            series.push((name, mean, band));
         }
         let s: Vec<Series<'_>> = series
             .iter()
-            .map(|(n, p)| Series {
+            .map(|(n, p, b)| Series {
                 name: n,
                 points: p.clone(),
+                band: b.clone(),
             })
             .collect();
         line_chart(

@@ -14,10 +14,12 @@ fn register_font() {
     });
 }
 
-/// A named series of (x, y) points.
+/// A named series of (x, y) points, with an optional band (x, low, high) shaded around it
+/// in its colour (e.g. the spread over seeds); the band has no legend entry of its own.
 pub struct Series<'a> {
     pub name: &'a str,
     pub points: Vec<(f64, f64)>,
+    pub band: Vec<(f64, f64, f64)>,
 }
 
 /// Trailing moving average over `window` points.
@@ -42,6 +44,9 @@ const COLORS: [RGBColor; 4] = [
     RGBColor(214, 39, 40),
 ];
 
+const WIDTH: u32 = 720;
+const HEIGHT: u32 = 420;
+
 /// Draws `series` into a 720×420 PNG at `path`.
 pub fn line_chart(
     path: &Path,
@@ -50,20 +55,33 @@ pub fn line_chart(
     y_label: &str,
     series: &[Series<'_>],
 ) -> Result<()> {
+    let buf = render(title, x_label, y_label, series)?;
+    latentdrive_common::image::write_rgb_png(path, WIDTH, HEIGHT, &buf)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// The chart as 720×420 RGB pixels.
+fn render(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>]) -> Result<Vec<u8>> {
     register_font();
-    let (w, h) = (720u32, 420u32);
+    let (w, h) = (WIDTH, HEIGHT);
     let mut buf = vec![255u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let pts = series.iter().flat_map(|s| s.points.iter());
+        let pts = series.iter().flat_map(|s| {
+            s.points
+                .iter()
+                .copied()
+                .chain(s.band.iter().flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)]))
+        });
         let (mut x0, mut x1, mut y0, mut y1) = (
             f64::INFINITY,
             f64::NEG_INFINITY,
             f64::INFINITY,
             f64::NEG_INFINITY,
         );
-        for &(x, y) in pts {
+        for (x, y) in pts {
             if x.is_finite() && y.is_finite() {
                 (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
             }
@@ -94,6 +112,25 @@ pub fn line_chart(
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         for (k, s) in series.iter().enumerate() {
             let color = COLORS[k % COLORS.len()];
+            let band: Vec<(f64, f64, f64)> = s
+                .band
+                .iter()
+                .copied()
+                .filter(|b| b.0.is_finite() && b.1.is_finite() && b.2.is_finite())
+                .collect();
+            if band.len() > 1 {
+                let outline: Vec<(f64, f64)> = band
+                    .iter()
+                    .map(|b| (b.0, b.1))
+                    .chain(band.iter().rev().map(|b| (b.0, b.2)))
+                    .collect();
+                chart
+                    .draw_series(std::iter::once(Polygon::new(
+                        outline,
+                        color.mix(0.18).filled(),
+                    )))
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+            }
             chart
                 .draw_series(LineSeries::new(
                     s.points
@@ -119,9 +156,7 @@ pub fn line_chart(
         }
         root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
     }
-    latentdrive_common::image::write_rgb_png(path, w, h, &buf)
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    Ok(buf)
 }
 
 #[cfg(test)]
@@ -148,11 +183,47 @@ mod tests {
             &[Series {
                 name: "a",
                 points: vec![(0.0, 1.0), (1.0, 2.0)],
+                band: Vec::new(),
             }],
         )
         .unwrap();
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(&bytes[1..4], b"PNG");
         std::fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn a_band_is_shaded_in_its_series_colour() {
+        let line: Vec<(f64, f64)> = (0..=10).map(|x| (x as f64, 5.0)).collect();
+        let band: Vec<(f64, f64, f64)> = (0..=10).map(|x| (x as f64, 0.0, 10.0)).collect();
+        let chart = |band: Vec<(f64, f64, f64)>| {
+            render(
+                "t",
+                "x",
+                "y",
+                &[Series {
+                    name: "a",
+                    points: line.clone(),
+                    band,
+                }],
+            )
+            .unwrap()
+        };
+        // Pixels tinted towards the first colour (blue: more blue than red, not white).
+        let tinted = |buf: &[u8]| {
+            buf.chunks_exact(3)
+                .filter(|p| p[2] > p[0] + 10 && p[0] > 150)
+                .count()
+        };
+        let (plain, shaded) = (tinted(&chart(Vec::new())), tinted(&chart(band)));
+        let area = (WIDTH * HEIGHT) as usize;
+        assert!(
+            plain < area / 50,
+            "{plain} light-blue pixels without a band"
+        );
+        assert!(
+            shaded > area / 3,
+            "{shaded} light-blue pixels with a band covering the plot"
+        );
     }
 }

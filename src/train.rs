@@ -451,10 +451,12 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
             Series {
                 name: "episode",
                 points: ret.clone(),
+                band: Vec::new(),
             },
             Series {
                 name: "mean of 50",
                 points: moving_average(&ret, 50),
+                band: Vec::new(),
             },
         ],
     )?;
@@ -468,10 +470,12 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
             Series {
                 name: "episode",
                 points: len.clone(),
+                band: Vec::new(),
             },
             Series {
                 name: "mean of 50",
                 points: moving_average(&len, 50),
+                band: Vec::new(),
             },
         ],
     )?;
@@ -483,6 +487,7 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
         &[Series {
             name: "success",
             points: moving_average(&pts(&|e| e.success as u8 as f64), 100),
+            band: Vec::new(),
         }],
     )?;
     line_chart(
@@ -493,6 +498,7 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
         &[Series {
             name: "ε",
             points: pts(&|e| e.epsilon),
+            band: Vec::new(),
         }],
     )?;
     // Loss from the learner's metrics CSV.
@@ -518,6 +524,7 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
             &[Series {
                 name: "loss",
                 points: loss,
+                band: Vec::new(),
             }],
         )?;
         line_chart(
@@ -528,6 +535,7 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
             &[Series {
                 name: "mean Q",
                 points: q,
+                band: Vec::new(),
             }],
         )?;
     }

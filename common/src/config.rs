@@ -831,6 +831,14 @@ mod tests {
                 include_str!("../../models/encoder-default/config.toml"),
             ),
             (
+                "encoder-augmented.toml",
+                include_str!("../../config/encoder-augmented.toml"),
+            ),
+            (
+                "models/encoder-augmented/config.toml",
+                include_str!("../../models/encoder-augmented/config.toml"),
+            ),
+            (
                 "models/policy-paper-right-turn/config.toml",
                 include_str!("../../models/policy-paper-right-turn/config.toml"),
             ),
@@ -844,6 +852,10 @@ mod tests {
         let enc = Config::from_toml(include_str!("../../config/encoder-default.toml")).unwrap();
         assert!(!enc.perception.augment);
         assert_eq!(enc.perception.train_steps, 3000);
+        let aug = Config::from_toml(include_str!("../../config/encoder-augmented.toml")).unwrap();
+        assert!(aug.perception.augment);
+        assert_eq!(aug.perception.train_steps, 2000);
+        assert_eq!(aug.perception.learning_rate, 0.0005);
     }
 
     #[test]

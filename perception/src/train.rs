@@ -259,7 +259,11 @@ impl Trainer {
                 self.cfg.preset
             )));
         }
-        load_weights(&mut self.model, &dir.join(&manifest.model_weights), Naming::Burn)?;
+        load_weights(
+            &mut self.model,
+            &dir.join(&manifest.model_weights),
+            Naming::Burn,
+        )?;
         Ok(())
     }
 

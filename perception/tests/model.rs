@@ -233,6 +233,9 @@ fn fine_tuning_starts_from_the_given_models_weights() {
     };
     let mut t = Trainer::new(&slim, loss_weights(None, &refs)).unwrap();
     let err = t.init_from(&dir).unwrap_err().to_string();
-    assert!(err.contains("`tiny` model") && err.contains("slim"), "{err}");
+    assert!(
+        err.contains("`tiny` model") && err.contains("slim"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
