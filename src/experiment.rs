@@ -581,6 +581,9 @@ mod tests {
             !best.sim.weathers.contains(&Weather::Sunset),
             "sunset stays held out"
         );
+        // The recommended encoder is shipped and loads.
+        assert_eq!(best.actor.encoder, "models/encoder-augmented");
+        latentdrive_perception::LatentEncoder::load(&root.join(&best.actor.encoder)).unwrap();
         let mut n = 0;
         for entry in std::fs::read_dir(root.join("config/plans")).unwrap() {
             let path = entry.unwrap().path();

@@ -212,7 +212,7 @@ mod tests {
         // Pixels tinted towards the first colour (blue: more blue than red, not white).
         let tinted = |buf: &[u8]| {
             buf.chunks_exact(3)
-                .filter(|p| p[2] > p[0] + 10 && p[0] > 150)
+                .filter(|p| p[2] as i32 > p[0] as i32 + 10 && p[0] > 150)
                 .count()
         };
         let (plain, shaded) = (tinted(&chart(Vec::new())), tinted(&chart(band)));
