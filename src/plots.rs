@@ -145,7 +145,8 @@ fn render(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>]) -> R
                     PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
                 });
         }
-        if series.len() > 1 {
+        // A legend when there is more than one line, or a band to explain.
+        if series.len() > 1 || series.iter().any(|s| !s.band.is_empty()) {
             chart
                 .configure_series_labels()
                 .background_style(WHITE.mix(0.8))
