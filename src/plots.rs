@@ -22,6 +22,17 @@ pub struct Series<'a> {
     pub band: Vec<(f64, f64, f64)>,
 }
 
+impl<'a> Series<'a> {
+    /// A plain line, no band.
+    pub fn line(name: &'a str, points: Vec<(f64, f64)>) -> Self {
+        Series {
+            name,
+            points,
+            band: Vec::new(),
+        }
+    }
+}
+
 /// Trailing moving average over `window` points.
 pub fn moving_average(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
     let w = window.max(1);
@@ -181,11 +192,7 @@ mod tests {
             "t",
             "x",
             "y",
-            &[Series {
-                name: "a",
-                points: vec![(0.0, 1.0), (1.0, 2.0)],
-                band: Vec::new(),
-            }],
+            &[Series::line("a", vec![(0.0, 1.0), (1.0, 2.0)])],
         )
         .unwrap();
         let bytes = std::fs::read(&path).unwrap();

@@ -448,16 +448,8 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
         "environment steps",
         "return",
         &[
-            Series {
-                name: "episode",
-                points: ret.clone(),
-                band: Vec::new(),
-            },
-            Series {
-                name: "mean of 50",
-                points: moving_average(&ret, 50),
-                band: Vec::new(),
-            },
+            Series::line("episode", ret.clone()),
+            Series::line("mean of 50", moving_average(&ret, 50)),
         ],
     )?;
     let len = pts(&|e| e.length as f64);
@@ -467,16 +459,8 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
         "environment steps",
         "steps",
         &[
-            Series {
-                name: "episode",
-                points: len.clone(),
-                band: Vec::new(),
-            },
-            Series {
-                name: "mean of 50",
-                points: moving_average(&len, 50),
-                band: Vec::new(),
-            },
+            Series::line("episode", len.clone()),
+            Series::line("mean of 50", moving_average(&len, 50)),
         ],
     )?;
     line_chart(
@@ -484,22 +468,17 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
         "Success rate (mean of 100 episodes)",
         "environment steps",
         "success",
-        &[Series {
-            name: "success",
-            points: moving_average(&pts(&|e| e.success as u8 as f64), 100),
-            band: Vec::new(),
-        }],
+        &[Series::line(
+            "success",
+            moving_average(&pts(&|e| e.success as u8 as f64), 100),
+        )],
     )?;
     line_chart(
         &dir.join("epsilon.png"),
         "Exploration ε",
         "environment steps",
         "ε",
-        &[Series {
-            name: "ε",
-            points: pts(&|e| e.epsilon),
-            band: Vec::new(),
-        }],
+        &[Series::line("ε", pts(&|e| e.epsilon))],
     )?;
     // Loss from the learner's metrics CSV.
     let metrics = run_dir.join("learner").join("metrics.csv");
@@ -521,22 +500,14 @@ fn write_plots(run_dir: &Path, observed: &Mutex<Observed>) -> Result<()> {
             "TD loss",
             "updates",
             "loss",
-            &[Series {
-                name: "loss",
-                points: loss,
-                band: Vec::new(),
-            }],
+            &[Series::line("loss", loss)],
         )?;
         line_chart(
             &dir.join("q.png"),
             "Mean Q(s, a) of sampled batches",
             "updates",
             "Q",
-            &[Series {
-                name: "mean Q",
-                points: q,
-                band: Vec::new(),
-            }],
+            &[Series::line("mean Q", q)],
         )?;
     }
     Ok(())

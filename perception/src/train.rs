@@ -247,18 +247,23 @@ impl Trainer {
         Ok(())
     }
 
+    /// Refuses weights of another width preset than the configuration's, naming `source`.
+    fn check_preset(&self, preset: &str, source: &Path) -> Result<(), TrainError> {
+        if preset == self.cfg.preset {
+            return Ok(());
+        }
+        Err(TrainError::Invalid(format!(
+            "{}: a `{preset}` model, the configuration asks for `{}`",
+            source.display(),
+            self.cfg.preset
+        )))
+    }
+
     /// Takes the weights of the trained model folder `dir` (same preset), keeping the fresh
     /// optimizer and step 0.
     pub fn init_from(&mut self, dir: &Path) -> Result<(), TrainError> {
         let manifest = Manifest::load(dir)?;
-        if manifest.preset != self.cfg.preset {
-            return Err(TrainError::Invalid(format!(
-                "{}: a `{}` model, the configuration asks for `{}`",
-                dir.display(),
-                manifest.preset,
-                self.cfg.preset
-            )));
-        }
+        self.check_preset(&manifest.preset, dir)?;
         load_weights(
             &mut self.model,
             &dir.join(&manifest.model_weights),
@@ -276,14 +281,7 @@ impl Trainer {
         };
         let state: CheckpointState = serde_json::from_str(&text)
             .map_err(|e| TrainError::Invalid(format!("{}: {e}", state_path.display())))?;
-        if state.config.preset != self.cfg.preset {
-            return Err(TrainError::Invalid(format!(
-                "{}: the checkpoint is a `{}` model, the configuration asks for `{}`",
-                state_path.display(),
-                state.config.preset,
-                self.cfg.preset
-            )));
-        }
+        self.check_preset(&state.config.preset, &state_path)?;
         load_weights(&mut self.model, &ck.join("model.safetensors"), Naming::Burn)?;
         let opt_path = ck.join("optimizer.bin");
         let bytes = std::fs::read(&opt_path).map_err(|source| TrainError::Io {
@@ -388,7 +386,8 @@ pub fn train(
     let weights = loss_weights(stats.as_ref(), &parts.train);
     let mut trainer = Trainer::new(cfg, weights)?;
     let metrics_path = out.join("metrics.csv");
-    if resume && trainer.load_checkpoint(out)? {
+    let resumed = resume && trainer.load_checkpoint(out)?;
+    if resumed {
         tracing::info!(step = trainer.step, "resumed from checkpoint");
         truncate_metrics(&metrics_path, trainer.step)?;
     } else {
@@ -406,7 +405,12 @@ pub fn train(
         cfg.train_steps,
         cfg.seed,
     );
-    manifest.initialized_from = init.map(|p| p.display().to_string());
+    // A resumed run started where its first part did; a fresh one from `init`, if given.
+    manifest.initialized_from = if resumed {
+        Manifest::load(out).ok().and_then(|m| m.initialized_from)
+    } else {
+        init.map(|p| p.display().to_string())
+    };
     manifest.save(out)?;
     let val_seen = every_nth(&parts.val_seen, 64);
     let val_out = every_nth(&parts.held_out, 64);
