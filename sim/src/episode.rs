@@ -376,47 +376,66 @@ mod tests {
 
     #[test]
     fn barrier_aware_reward_has_no_jump_driving_straight_into_a_barrier() {
-        // The bound: the penalty's slope is 12/margin = 6 per metre of gap, and driving
-        // straight out of the bend closes the gap by at most ~0.3 m per step (6 m/s · 0.1 s ·
-        // sin of the heading error), so consecutive rewards differ by less than 2.5 — against
+        // The bound: the penalty 6·(1 − gap/margin)² has its steepest slope, 12/margin per
+        // metre of gap, at contact, and driving straight out of the bend closes the gap by
+        // ~0.1–0.3 m per step (6 m/s · 0.1 s · sin of the heading error). Measured on these five
+        // tracks (2026-12-15), the largest step-to-step change is 0.95 with the default 2 m
+        // margin and 2.23 with config/best.toml's 0.8 m (which leaves a car centred in its lane,
+        // 0.9 m from the guard rail, at the paper's reward); the bounds are 1.5 and 3 — against
         // the paper's jump of 6 from 1 to −5 at impact.
-        let mut c = cfg();
-        for seed in 0..5 {
-            let mut rewards = Vec::new();
-            let mut paper = Vec::new();
-            for kind in [RewardKind::BarrierAware, RewardKind::Paper] {
-                c.reward = kind;
-                let mut e = Episode::new(&c, scenario(TrackKind::LeftTurn, seed));
-                let mut rs = vec![];
-                while !e.done() {
-                    let s = e.step(&c, 1);
-                    rs.push((s.reward, s.barrier_gap));
+        for (margin, bound) in [(2.0, 1.5), (0.8, 3.0)] {
+            let mut c = SimConfig {
+                barrier_margin: margin,
+                ..cfg()
+            };
+            for seed in 0..5 {
+                let mut rewards = Vec::new();
+                let mut paper = Vec::new();
+                for kind in [RewardKind::BarrierAware, RewardKind::Paper] {
+                    c.reward = kind;
+                    let mut e = Episode::new(&c, scenario(TrackKind::LeftTurn, seed));
+                    let mut rs = vec![];
+                    while !e.done() {
+                        let s = e.step(&c, 1);
+                        rs.push((s.reward, s.barrier_gap));
+                    }
+                    assert!(
+                        e.info().crashed,
+                        "seed {seed}: drove straight into the barrier"
+                    );
+                    if kind == RewardKind::Paper {
+                        paper = rs;
+                    } else {
+                        rewards = rs;
+                    }
+                }
+                let worst = rewards
+                    .windows(2)
+                    .map(|w| (w[1].0 - w[0].0).abs())
+                    .fold(0.0, f32::max);
+                assert!(
+                    worst < bound,
+                    "margin {margin}, seed {seed}: jump {worst} in {rewards:?}"
+                );
+                let paper_jump = (paper[paper.len() - 1].0 - paper[paper.len() - 2].0).abs();
+                assert!(
+                    paper_jump >= 5.9,
+                    "the paper's reward jumps at impact: {paper_jump}"
+                );
+                // Where no barrier is near, both rewards agree; the penalty starts inside the
+                // margin (so the two differ somewhere before the crash).
+                let mut differ = false;
+                for (a, p) in rewards.iter().zip(&paper) {
+                    if a.1 >= margin {
+                        assert_eq!(a.0, p.0);
+                    } else if a.0 != p.0 {
+                        differ = true;
+                    }
                 }
                 assert!(
-                    e.info().crashed,
-                    "seed {seed}: drove straight into the barrier"
+                    differ,
+                    "margin {margin}, seed {seed}: no penalty before impact"
                 );
-                if kind == RewardKind::Paper {
-                    paper = rs;
-                } else {
-                    rewards = rs;
-                }
-            }
-            let worst = rewards
-                .windows(2)
-                .map(|w| (w[1].0 - w[0].0).abs())
-                .fold(0.0, f32::max);
-            assert!(worst < 2.5, "seed {seed}: jump {worst} in {rewards:?}");
-            let paper_jump = (paper[paper.len() - 1].0 - paper[paper.len() - 2].0).abs();
-            assert!(
-                paper_jump >= 5.9,
-                "the paper's reward jumps at impact: {paper_jump}"
-            );
-            // Where no barrier is near, both rewards agree.
-            for (a, p) in rewards.iter().zip(&paper) {
-                if a.1 >= c.barrier_margin {
-                    assert_eq!(a.0, p.0);
-                }
             }
         }
     }

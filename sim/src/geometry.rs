@@ -250,6 +250,41 @@ mod tests {
     }
 
     #[test]
+    fn rails_beside_the_sidewalk_stay_beyond_the_recommended_margin() {
+        // config/best.toml's barrier_margin (0.8 m) penalizes nothing on the road except the
+        // left turn's guard rails: on the other tracks a car wholly on the road (|d| ≤ 2.6),
+        // up to 0.3 rad off the road's heading, is more than 0.8 m from every rail (1.87 m at the
+        // nearest on these tracks).
+        for kind in [TrackKind::RightTurn, TrackKind::Curvy, TrackKind::Straight] {
+            for seed in 0..4 {
+                let t = Track::generate(kind, seed, 300.0);
+                let mut nearest = f32::INFINITY;
+                let mut s = 5.0;
+                while s < t.length() - 5.0 {
+                    let (_, heading, _) = t.frame_at(s);
+                    for d in [-2.6, -1.75, 0.0, 1.75, 2.6] {
+                        for yaw in [-0.3, 0.0, 0.3] {
+                            let p = t.world(s, d);
+                            if let Some(g) =
+                                barrier_gap(&t, p, heading + yaw, CAR, t.project(p, None).index)
+                            {
+                                nearest = nearest.min(g);
+                            }
+                        }
+                    }
+                    s += 2.0;
+                }
+                assert!(
+                    nearest.is_finite(),
+                    "{kind} seed {seed}: no rail beside the road"
+                );
+                assert!(nearest > 0.8, "{kind} seed {seed}: a rail {nearest} m away");
+            }
+        }
+        // The left turn's guard rails are nearer: 0.9 m from the own lane's centre (above).
+    }
+
+    #[test]
     fn share_in_closed_form() {
         assert_eq!(share_in(-1.0, 1.0, 0.0, 5.0), 0.5);
         assert_eq!(share_in(1.0, -1.0, 0.0, 5.0), 0.5);
