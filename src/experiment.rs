@@ -223,6 +223,25 @@ pub fn success_curve(run: &Path) -> (Curve, Option<(u64, f64)>) {
     (curve, reached)
 }
 
+/// The files of a policy folder (`latentdrive eval --checkpoint` reads them), the state file last.
+const POLICY_FILES: [&str; 3] = [
+    latentdrive_learner::dqn::ONLINE_FILE,
+    "config.toml",
+    "learner_state.json",
+];
+
+/// Copies a checkpoint's policy files (weights, configuration, learner state: tens of kB, not
+/// the target network or the optimizer's moments) to `to`.
+pub fn keep_policy(checkpoint: &Path, to: &Path) -> Result<PathBuf> {
+    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
+    for name in POLICY_FILES {
+        let (from, dest) = (checkpoint.join(name), to.join(name));
+        std::fs::copy(&from, &dest)
+            .with_context(|| format!("copying {} to {}", from.display(), dest.display()))?;
+    }
+    Ok(to.to_path_buf())
+}
+
 /// Runs the plan (skipping finished runs), writing the results table and curves after each run.
 pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<RunResult>> {
     check_plan(plan)?;
@@ -276,6 +295,11 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
             .checkpoint
             .clone()
             .context("the run left no checkpoint")?;
+        // The final policy, kept beside the result in the folder shape of models/policy-*, so
+        // that a run's table entry can be re-evaluated once the checkpoints are gone.
+        let checkpoint = keep_policy(Path::new(&checkpoint), &dir.join("policy"))?
+            .display()
+            .to_string();
         let eval_tracks = if plan.eval_tracks.is_empty() {
             vec![track]
         } else {

@@ -55,6 +55,17 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         "{md}"
     );
     assert!(dir.join("out/curves-right-turn.png").exists());
+    // The run keeps its final policy beside its result, and the result names it.
+    let run_dir = dir.join("out/paper/right-turn/seed-1");
+    let result: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("result.json")).unwrap())
+            .unwrap();
+    let policy = std::path::PathBuf::from(result["checkpoint"].as_str().unwrap());
+    assert_eq!(policy, run_dir.join("policy"));
+    for f in ["online.safetensors", "config.toml", "learner_state.json"] {
+        let len = std::fs::metadata(policy.join(f)).unwrap().len();
+        assert!(len > 0, "{f}");
+    }
     // Again: the finished run is not trained twice.
     let out = run();
     assert!(out.status.success());
