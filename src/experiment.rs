@@ -272,6 +272,15 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
             std::fs::remove_file(&done).with_context(|| format!("removing {}", done.display()))?;
         }
         let resume = dir.join("learner/checkpoints").exists();
+        if !resume {
+            // A run stopped before its first checkpoint (or one whose checkpoints stayed on
+            // another machine) starts over: its old learning curve must not run into the new.
+            let stale = dir.join("episodes.csv");
+            if stale.exists() {
+                std::fs::remove_file(&stale)
+                    .with_context(|| format!("removing {}", stale.display()))?;
+            }
+        }
         println!(
             "[{}/{n}] {} / {} / seed {seed}: training {} steps{}",
             i + 1,

@@ -101,5 +101,21 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         steps_after >= 800 && steps_after > first_steps,
         "{first_steps} -> {steps_after}"
     );
+    // A run folder without checkpoints (stopped before the first, or its checkpoints left on
+    // another machine) and without a result starts over, with a fresh learning curve.
+    std::fs::remove_file(&result_path).unwrap();
+    std::fs::remove_dir_all(run_dir.join("learner/checkpoints")).unwrap();
+    let csv_path = run_dir.join("episodes.csv");
+    let mut stale = std::fs::read_to_string(&csv_path).unwrap();
+    stale.push_str("stale row of an earlier attempt\n");
+    std::fs::write(&csv_path, stale).unwrap();
+    let out = run();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("training 800 steps\n"), "{stdout}");
+    let csv = std::fs::read_to_string(&csv_path).unwrap();
+    assert!(!csv.contains("stale row"), "{csv}");
+    assert_eq!(csv.lines().filter(|l| l.starts_with("t_ms")).count(), 1);
+    assert!(result_path.exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
