@@ -232,7 +232,7 @@ const POLICY_FILES: [&str; 3] = [
 
 /// Copies a checkpoint's policy files (weights, configuration, learner state: tens of kB, not
 /// the target network or the optimizer's moments) to `to`.
-pub fn keep_policy(checkpoint: &Path, to: &Path) -> Result<PathBuf> {
+fn keep_policy(checkpoint: &Path, to: &Path) -> Result<PathBuf> {
     std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
     for name in POLICY_FILES {
         let (from, dest) = (checkpoint.join(name), to.join(name));
@@ -272,15 +272,6 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
             std::fs::remove_file(&done).with_context(|| format!("removing {}", done.display()))?;
         }
         let resume = dir.join("learner/checkpoints").exists();
-        if !resume {
-            // A run stopped before its first checkpoint (or one whose checkpoints stayed on
-            // another machine) starts over: its old learning curve must not run into the new.
-            let stale = dir.join("episodes.csv");
-            if stale.exists() {
-                std::fs::remove_file(&stale)
-                    .with_context(|| format!("removing {}", stale.display()))?;
-            }
-        }
         println!(
             "[{}/{n}] {} / {} / seed {seed}: training {} steps{}",
             i + 1,

@@ -223,12 +223,15 @@ pub fn train(
             .progress_chars("=> "),
     );
     let csv_path = run_dir.join("episodes.csv");
-    let new_csv = !csv_path.exists();
-    let mut csv = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&csv_path)
-        .with_context(|| format!("opening {}", csv_path.display()))?;
+    // A resumed run continues its learning curve; a fresh one (even in a folder an earlier,
+    // unfinished attempt left behind) starts a new one.
+    let new_csv = !opts.resume || !csv_path.exists();
+    let mut csv = if new_csv {
+        std::fs::File::create(&csv_path)
+    } else {
+        std::fs::OpenOptions::new().append(true).open(&csv_path)
+    }
+    .with_context(|| format!("opening {}", csv_path.display()))?;
     if new_csv {
         writeln!(
             csv,
