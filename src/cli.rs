@@ -104,6 +104,10 @@ pub struct ExperimentArgs {
     /// The plan (TOML; see config/plans/).
     #[arg(long)]
     pub plan: PathBuf,
+    /// Train nothing: rewrite results.md, results.csv and the curves from the runs already
+    /// finished (e.g. run folders gathered from other machines).
+    #[arg(long)]
+    pub report_only: bool,
 }
 
 /// Where a role joins the network and which run it belongs to.

@@ -744,7 +744,11 @@ fn write_eval_strip(
 
 fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {
     let plan = crate::experiment::load_plan(&args.plan)?;
-    let results = crate::experiment::run(&config, &plan, shutdown_flag())?;
+    let results = if args.report_only {
+        crate::experiment::report(&config, &plan)?
+    } else {
+        crate::experiment::run(&config, &plan, shutdown_flag())?
+    };
     println!(
         "{} runs; results in {}/results.md and results.csv",
         results.len(),

@@ -350,6 +350,29 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
     Ok(results)
 }
 
+/// Rewrites the tables and curves from the plan's finished runs (those with a `result.json`
+/// for the plan's current budget) without training or evaluating anything: for results
+/// gathered from other machines, or after a change to how the tables or curves are drawn.
+pub fn report(base: &Config, plan: &Plan) -> Result<Vec<RunResult>> {
+    check_plan(plan)?;
+    let mut results = Vec::new();
+    for (pc, track, seed) in plan.runs() {
+        let done = run_dir(plan, pc, track, seed).join("result.json");
+        let Ok(text) = std::fs::read_to_string(&done) else {
+            continue;
+        };
+        let result: RunResult =
+            serde_json::from_str(&text).with_context(|| format!("reading {}", done.display()))?;
+        let budget = run_config(base, plan, pc, track, seed)?.run.max_steps;
+        if result.max_steps.is_none_or(|m| m >= budget) {
+            results.push(result);
+        }
+    }
+    write_tables(plan, &results)?;
+    write_curves(plan)?;
+    Ok(results)
+}
+
 /// (configuration, training track, evaluation track, evaluation weather).
 type GroupKey = (String, String, String, String);
 

@@ -48,12 +48,56 @@ pub fn moving_average(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
     out
 }
 
-const COLORS: [RGBColor; 4] = [
+/// Tableau's ten categorical colours: a plan's configurations (six in the full study) each get
+/// their own line colour.
+const COLORS: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
 ];
+
+/// The corner of the plot whose box (40 % of the width, 35 % of the height) holds the fewest
+/// of the series' points, so that the legend covers as little of the data as it can: learning
+/// curves rise (upper left stays empty), losses fall (upper right). Ties go upper right, upper
+/// left, lower right, lower left.
+fn legend_corner(series: &[Series<'_>], x: (f64, f64), y: (f64, f64)) -> SeriesLabelPosition {
+    let corners = [
+        (SeriesLabelPosition::UpperRight, true, true),
+        (SeriesLabelPosition::UpperLeft, false, true),
+        (SeriesLabelPosition::LowerRight, true, false),
+        (SeriesLabelPosition::LowerLeft, false, false),
+    ];
+    let (w, h) = (
+        (x.1 - x.0).max(f64::MIN_POSITIVE),
+        (y.1 - y.0).max(f64::MIN_POSITIVE),
+    );
+    let inside = |right: bool, upper: bool| {
+        let pts = series.iter().flat_map(|s| {
+            s.points
+                .iter()
+                .copied()
+                .chain(s.band.iter().flat_map(|&(px, lo, hi)| [(px, lo), (px, hi)]))
+        });
+        pts.filter(|&(px, py)| {
+            let (u, v) = ((px - x.0) / w, (py - y.0) / h);
+            let in_x = if right { u >= 0.6 } else { u <= 0.4 };
+            let in_y = if upper { v >= 0.65 } else { v <= 0.35 };
+            in_x && in_y
+        })
+        .count()
+    };
+    corners
+        .iter()
+        .min_by_key(|&&(_, right, upper)| inside(right, upper))
+        .map_or(SeriesLabelPosition::UpperRight, |c| c.0.clone())
+}
 
 const WIDTH: u32 = 720;
 const HEIGHT: u32 = 420;
@@ -160,6 +204,7 @@ fn render(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>]) -> R
         if series.len() > 1 || series.iter().any(|s| !s.band.is_empty()) {
             chart
                 .configure_series_labels()
+                .position(legend_corner(series, (x0, x1), (y0 - pad, y1 + pad)))
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
                 .label_font(("sans-serif", 13))
@@ -182,6 +227,34 @@ mod tests {
             moving_average(&p, 2),
             vec![(0.0, 1.0), (1.0, 2.0), (2.0, 4.0), (3.0, 6.0)]
         );
+    }
+
+    #[test]
+    fn ten_series_get_ten_colours() {
+        for (i, a) in COLORS.iter().enumerate() {
+            for b in &COLORS[i + 1..] {
+                assert_ne!(a, b);
+            }
+        }
+        assert!(COLORS.len() >= 6, "the full study plots six configurations");
+    }
+
+    #[test]
+    fn the_legend_goes_where_the_curves_are_not() {
+        let rising: Vec<(f64, f64)> = (0..=100)
+            .map(|i| (i as f64, (i as f64 / 100.0).powi(2)))
+            .collect();
+        let falling: Vec<(f64, f64)> = rising.iter().map(|&(x, y)| (x, 1.0 - y)).collect();
+        let corner = |p: &[(f64, f64)]| {
+            legend_corner(&[Series::line("a", p.to_vec())], (0.0, 100.0), (0.0, 1.0))
+        };
+        assert!(matches!(corner(&rising), SeriesLabelPosition::UpperLeft));
+        assert!(matches!(corner(&falling), SeriesLabelPosition::UpperRight));
+        // A curve that hugs the top, like a learned policy's success, leaves the bottom right.
+        let high: Vec<(f64, f64)> = (0..=100)
+            .map(|i| (i as f64, 1.0 - (-(i as f64) / 5.0).exp()))
+            .collect();
+        assert!(matches!(corner(&high), SeriesLabelPosition::LowerRight));
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! `latentdrive experiment` on the smoke plan, end to end: train, evaluate, table, curves;
 //! then again, which resumes (skips the finished run) instead of training twice; then with a
-//! larger budget, which trains the run on from its checkpoint.
+//! larger budget, which trains the run on from its checkpoint. `--report-only` rewrites the
+//! tables from what finished.
 
 use std::process::Command;
 
@@ -66,6 +67,21 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         let len = std::fs::metadata(policy.join(f)).unwrap().len();
         assert!(len > 0, "{f}");
     }
+    // --report-only rewrites the tables and curves from the finished run, training nothing.
+    let csv_path = dir.join("out/results.csv");
+    std::fs::remove_file(&csv_path).unwrap();
+    std::fs::remove_file(dir.join("out/curves-right-turn.png")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
+        .current_dir(root)
+        .args(["experiment", "--report-only", "--plan"])
+        .arg(&plan_path)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(!stdout.contains("training"), "{stdout}");
+    assert_eq!(std::fs::read_to_string(&csv_path).unwrap(), csv);
+    assert!(dir.join("out/curves-right-turn.png").exists());
     // Again: the finished run is not trained twice.
     let out = run();
     assert!(out.status.success());
