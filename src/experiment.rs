@@ -479,6 +479,19 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
     Ok(())
 }
 
+/// The training-success curves of a configuration's finished runs (those with a
+/// `result.json`) on `track`, one per seed: a run still training (or stopped part way) would
+/// pull the mean down where its curve ends, and the table does not count it either.
+fn finished_curves(plan: &Plan, pc: &PlanConfig, track: TrackKind) -> Vec<Curve> {
+    pc.seeds(plan)
+        .iter()
+        .map(|&s| run_dir(plan, pc, track, s))
+        .filter(|dir| dir.join("result.json").exists())
+        .map(|dir| success_curve(&dir).0)
+        .filter(|c| !c.is_empty())
+        .collect()
+}
+
 /// `curves-<track>.png`: training success against environment steps, each configuration's
 /// mean over seeds with its minimum and maximum.
 pub fn write_curves(plan: &Plan) -> Result<()> {
@@ -487,12 +500,7 @@ pub fn write_curves(plan: &Plan) -> Result<()> {
         type Curve = (String, Vec<(f64, f64)>, Vec<(f64, f64, f64)>);
         let mut series: Vec<Curve> = Vec::new();
         for pc in &plan.configs {
-            let curves: Vec<Vec<(f64, f64)>> = pc
-                .seeds(plan)
-                .iter()
-                .map(|&s| success_curve(&run_dir(plan, pc, track, s)).0)
-                .filter(|c| !c.is_empty())
-                .collect();
+            let curves = finished_curves(plan, pc, track);
             if curves.is_empty() {
                 continue;
             }
@@ -644,6 +652,52 @@ mod tests {
             n += 1;
         }
         assert!(n >= 5, "{n} plans");
+    }
+
+    #[test]
+    fn curves_count_only_finished_runs() {
+        let dir = std::env::temp_dir().join(format!("ld-curves-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let plan = Plan {
+            dir: dir.display().to_string(),
+            seeds: vec![1, 2],
+            tracks: vec![TrackKind::RightTurn],
+            eval_tracks: vec![],
+            eval_weathers: default_weathers(),
+            eval_episodes: 5,
+            max_steps: 1000,
+            configs: vec![PlanConfig {
+                name: "paper".into(),
+                ..PlanConfig::default()
+            }],
+        };
+        let pc = &plan.configs[0];
+        let mut csv = String::from(
+            "t_ms,actor,env,episode,track,weather,seed,return,length,crashed,success,own_lane_fraction,mean_abs_dsteer,epsilon,policy_version,env_steps\n",
+        );
+        for i in 0..10u64 {
+            csv.push_str(&format!(
+                "{},0,0,{i},right-turn,clear,7,1.0,100,false,true,0.9,0.1,0.05,1,{}\n",
+                1000 + i,
+                100 * (i + 1)
+            ));
+        }
+        for seed in [1, 2] {
+            let run = run_dir(&plan, pc, TrackKind::RightTurn, seed);
+            std::fs::create_dir_all(&run).unwrap();
+            std::fs::write(run.join("episodes.csv"), &csv).unwrap();
+        }
+        // Seed 1 finished, seed 2 is still training.
+        std::fs::write(
+            run_dir(&plan, pc, TrackKind::RightTurn, 1).join("result.json"),
+            "{}",
+        )
+        .unwrap();
+        let curves = finished_curves(&plan, pc, TrackKind::RightTurn);
+        assert_eq!(curves.len(), 1);
+        assert_eq!(curves[0].len(), 10);
+        assert_eq!(curves[0][9], (1000.0, 1.0));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

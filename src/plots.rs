@@ -48,6 +48,23 @@ pub fn moving_average(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
     out
 }
 
+/// An axis tick without a spurious ".0", thousands as "k": 20000.0 → "20k", 2500 → "2.5k",
+/// 0.25 → "0.25".
+fn tick(x: f64) -> String {
+    let trim = |s: String| {
+        if s.contains('.') {
+            s.trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            s
+        }
+    };
+    if x.abs() >= 1000.0 {
+        format!("{}k", trim(format!("{:.1}", x / 1000.0)))
+    } else {
+        trim(format!("{x:.3}"))
+    }
+}
+
 /// Tableau's ten categorical colours: a plan's configurations (six in the full study) each get
 /// their own line colour.
 const COLORS: [RGBColor; 10] = [
@@ -160,6 +177,7 @@ fn render(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>]) -> R
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         chart
             .configure_mesh()
+            .x_label_formatter(&|x| tick(*x))
             .x_desc(x_label)
             .y_desc(y_label)
             .label_style(("sans-serif", 13))
@@ -227,6 +245,22 @@ mod tests {
             moving_average(&p, 2),
             vec![(0.0, 1.0), (1.0, 2.0), (2.0, 4.0), (3.0, 6.0)]
         );
+    }
+
+    #[test]
+    fn ticks_read_like_numbers() {
+        let cases = [
+            (20000.0, "20k"),
+            (2500.0, "2.5k"),
+            (150000.0, "150k"),
+            (0.0, "0"),
+            (0.25, "0.25"),
+            (500.0, "500"),
+            (-1500.0, "-1.5k"),
+        ];
+        for (x, s) in cases {
+            assert_eq!(tick(x), s, "{x}");
+        }
     }
 
     #[test]
