@@ -255,19 +255,17 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
         let dir = run_dir(plan, pc, track, seed);
         let done = dir.join("result.json");
         let cfg = run_config(base, plan, pc, track, seed)?;
-        if let Ok(text) = std::fs::read_to_string(&done) {
-            let before: RunResult = serde_json::from_str(&text)
-                .with_context(|| format!("reading {}", done.display()))?;
-            if before.max_steps.is_none_or(|m| m >= cfg.run.max_steps) {
-                println!(
-                    "[{}/{n}] {} / {} / seed {seed}: done before",
-                    i + 1,
-                    pc.name,
-                    track
-                );
-                results.push(before);
-                continue;
-            }
+        if let Some(before) = finished_result(&done, cfg.run.max_steps)? {
+            println!(
+                "[{}/{n}] {} / {} / seed {seed}: done before",
+                i + 1,
+                pc.name,
+                track
+            );
+            results.push(before);
+            continue;
+        }
+        if done.exists() {
             // The plan's budget grew since: train on from the last checkpoint.
             std::fs::remove_file(&done).with_context(|| format!("removing {}", done.display()))?;
         }
@@ -350,6 +348,20 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
     Ok(results)
 }
 
+/// The run's `result.json` at `done` when it exists and covers `budget` environment steps
+/// (a plan whose budget grew since trains the run on); an unreadable result is an error.
+fn finished_result(done: &Path, budget: u64) -> Result<Option<RunResult>> {
+    let Ok(text) = std::fs::read_to_string(done) else {
+        return Ok(None);
+    };
+    let result: RunResult =
+        serde_json::from_str(&text).with_context(|| format!("reading {}", done.display()))?;
+    Ok(result
+        .max_steps
+        .is_none_or(|m| m >= budget)
+        .then_some(result))
+}
+
 /// Rewrites the tables and curves from the plan's finished runs (those with a `result.json`
 /// for the plan's current budget) without training or evaluating anything: for results
 /// gathered from other machines, or after a change to how the tables or curves are drawn.
@@ -358,15 +370,8 @@ pub fn report(base: &Config, plan: &Plan) -> Result<Vec<RunResult>> {
     let mut results = Vec::new();
     for (pc, track, seed) in plan.runs() {
         let done = run_dir(plan, pc, track, seed).join("result.json");
-        let Ok(text) = std::fs::read_to_string(&done) else {
-            continue;
-        };
-        let result: RunResult =
-            serde_json::from_str(&text).with_context(|| format!("reading {}", done.display()))?;
         let budget = run_config(base, plan, pc, track, seed)?.run.max_steps;
-        if result.max_steps.is_none_or(|m| m >= budget) {
-            results.push(result);
-        }
+        results.extend(finished_result(&done, budget)?);
     }
     write_tables(plan, &results)?;
     write_curves(plan)?;

@@ -80,6 +80,16 @@ const COLORS: [RGBColor; 10] = [
     RGBColor(23, 190, 207),
 ];
 
+/// Every point the series draw: their lines and both edges of their bands.
+fn all_points<'s>(series: &'s [Series<'_>]) -> impl Iterator<Item = (f64, f64)> + 's {
+    series.iter().flat_map(|s| {
+        s.points
+            .iter()
+            .copied()
+            .chain(s.band.iter().flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)]))
+    })
+}
+
 /// The corner of the plot whose box (40 % of the width, 35 % of the height) holds the fewest
 /// of the series' points, so that the legend covers as little of the data as it can: learning
 /// curves rise (upper left stays empty), losses fall (upper right). Ties go upper right, upper
@@ -96,19 +106,14 @@ fn legend_corner(series: &[Series<'_>], x: (f64, f64), y: (f64, f64)) -> SeriesL
         (y.1 - y.0).max(f64::MIN_POSITIVE),
     );
     let inside = |right: bool, upper: bool| {
-        let pts = series.iter().flat_map(|s| {
-            s.points
-                .iter()
-                .copied()
-                .chain(s.band.iter().flat_map(|&(px, lo, hi)| [(px, lo), (px, hi)]))
-        });
-        pts.filter(|&(px, py)| {
-            let (u, v) = ((px - x.0) / w, (py - y.0) / h);
-            let in_x = if right { u >= 0.6 } else { u <= 0.4 };
-            let in_y = if upper { v >= 0.65 } else { v <= 0.35 };
-            in_x && in_y
-        })
-        .count()
+        all_points(series)
+            .filter(|&(px, py)| {
+                let (u, v) = ((px - x.0) / w, (py - y.0) / h);
+                let in_x = if right { u >= 0.6 } else { u <= 0.4 };
+                let in_y = if upper { v >= 0.65 } else { v <= 0.35 };
+                in_x && in_y
+            })
+            .count()
     };
     corners
         .iter()
@@ -141,12 +146,7 @@ fn render(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>]) -> R
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let pts = series.iter().flat_map(|s| {
-            s.points
-                .iter()
-                .copied()
-                .chain(s.band.iter().flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)]))
-        });
+        let pts = all_points(series);
         let (mut x0, mut x1, mut y0, mut y1) = (
             f64::INFINITY,
             f64::NEG_INFINITY,
