@@ -745,7 +745,7 @@ fn write_eval_strip(
 fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {
     let plan = crate::experiment::load_plan(&args.plan)?;
     let results = if args.report_only {
-        crate::experiment::report(&config, &plan)?
+        crate::experiment::report(&plan)?
     } else {
         crate::experiment::run(&config, &plan, shutdown_flag())?
     };

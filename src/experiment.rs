@@ -365,13 +365,12 @@ fn finished_result(done: &Path, budget: u64) -> Result<Option<RunResult>> {
 /// Rewrites the tables and curves from the plan's finished runs (those with a `result.json`
 /// for the plan's current budget) without training or evaluating anything: for results
 /// gathered from other machines, or after a change to how the tables or curves are drawn.
-pub fn report(base: &Config, plan: &Plan) -> Result<Vec<RunResult>> {
+pub fn report(plan: &Plan) -> Result<Vec<RunResult>> {
     check_plan(plan)?;
     let mut results = Vec::new();
     for (pc, track, seed) in plan.runs() {
         let done = run_dir(plan, pc, track, seed).join("result.json");
-        let budget = run_config(base, plan, pc, track, seed)?.run.max_steps;
-        results.extend(finished_result(&done, budget)?);
+        results.extend(finished_result(&done, pc.max_steps(plan))?);
     }
     write_tables(plan, &results)?;
     write_curves(plan)?;
@@ -484,17 +483,19 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
     Ok(())
 }
 
-/// The training-success curves of a configuration's finished runs (those with a
-/// `result.json`) on `track`, one per seed: a run still training (or stopped part way) would
-/// pull the mean down where its curve ends, and the table does not count it either.
-fn finished_curves(plan: &Plan, pc: &PlanConfig, track: TrackKind) -> Vec<Curve> {
-    pc.seeds(plan)
-        .iter()
-        .map(|&s| run_dir(plan, pc, track, s))
-        .filter(|dir| dir.join("result.json").exists())
-        .map(|dir| success_curve(&dir).0)
-        .filter(|c| !c.is_empty())
-        .collect()
+/// The training-success curves of a configuration's finished runs on `track` (the runs the
+/// table counts: `finished_result`), one per seed: a run still training (or stopped part way)
+/// would pull the mean down where its curve ends.
+fn finished_curves(plan: &Plan, pc: &PlanConfig, track: TrackKind) -> Result<Vec<Curve>> {
+    let mut curves = Vec::new();
+    for &seed in pc.seeds(plan) {
+        let dir = run_dir(plan, pc, track, seed);
+        if finished_result(&dir.join("result.json"), pc.max_steps(plan))?.is_some() {
+            curves.push(success_curve(&dir).0);
+        }
+    }
+    curves.retain(|c| !c.is_empty());
+    Ok(curves)
 }
 
 /// `curves-<track>.png`: training success against environment steps, each configuration's
@@ -505,7 +506,7 @@ pub fn write_curves(plan: &Plan) -> Result<()> {
         type Curve = (String, Vec<(f64, f64)>, Vec<(f64, f64, f64)>);
         let mut series: Vec<Curve> = Vec::new();
         for pc in &plan.configs {
-            let curves = finished_curves(plan, pc, track);
+            let curves = finished_curves(plan, pc, track)?;
             if curves.is_empty() {
                 continue;
             }
@@ -693,12 +694,24 @@ mod tests {
             std::fs::write(run.join("episodes.csv"), &csv).unwrap();
         }
         // Seed 1 finished, seed 2 is still training.
+        let result = RunResult {
+            config: "paper".into(),
+            track: "right-turn".into(),
+            seed: 1,
+            env_steps: 1000,
+            max_steps: Some(1000),
+            seconds: 1.0,
+            steps_to_90: None,
+            seconds_to_90: None,
+            evals: vec![],
+            checkpoint: String::new(),
+        };
         std::fs::write(
             run_dir(&plan, pc, TrackKind::RightTurn, 1).join("result.json"),
-            "{}",
+            serde_json::to_vec(&result).unwrap(),
         )
         .unwrap();
-        let curves = finished_curves(&plan, pc, TrackKind::RightTurn);
+        let curves = finished_curves(&plan, pc, TrackKind::RightTurn).unwrap();
         assert_eq!(curves.len(), 1);
         assert_eq!(curves[0].len(), 10);
         assert_eq!(curves[0][9], (1000.0, 1.0));
