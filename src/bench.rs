@@ -27,13 +27,13 @@ pub fn learner(json: bool) -> Result<()> {
         let threads: usize = t.parse().context("LATENTDRIVE_BENCH_THREADS")?;
         latentdrive_perception::encoder::set_threads(threads);
         let ups = latentdrive_learner::dqn::bench_updates(512, 4.0);
-        println!(
+        crate::outln!(
             "{}",
             serde_json::to_string(&LearnerRun {
                 threads,
                 updates_per_sec: ups
             })?
-        );
+        )?;
         return Ok(());
     }
     let exe = std::env::current_exe()?;
@@ -60,16 +60,17 @@ pub fn learner(json: bool) -> Result<()> {
         .max_by(|a, b| a.updates_per_sec.total_cmp(&b.updates_per_sec))
         .context("no runs")?;
     if json {
-        println!(
+        crate::outln!(
             "{}",
             serde_json::json!({"batch": 512, "updates_per_sec": best.updates_per_sec, "threads": best.threads, "runs": runs})
-        );
+        )?;
     } else {
         for r in &runs {
-            println!(
+            crate::outln!(
                 "batch 512, {} thread(s): {:.0} updates/s",
-                r.threads, r.updates_per_sec
-            );
+                r.threads,
+                r.updates_per_sec
+            )?;
         }
     }
     Ok(())
@@ -236,9 +237,9 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
         "next_batch_wait_ms_p90": p(0.9),
     });
     if args.json {
-        println!("{report}");
+        crate::outln!("{report}")?;
     } else {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        crate::outln!("{}", serde_json::to_string_pretty(&report)?)?;
     }
     Ok(())
 }
@@ -330,9 +331,9 @@ pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
         "latency_ms_max": latencies.last().copied().unwrap_or(f64::NAN),
     });
     if args.json {
-        println!("{report}");
+        crate::outln!("{report}")?;
     } else {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        crate::outln!("{}", serde_json::to_string_pretty(&report)?)?;
     }
     Ok(())
 }

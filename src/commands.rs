@@ -83,14 +83,14 @@ fn sim_render(mut config: Config, args: RenderArgs) -> Result<()> {
     })
     .with_context(|| format!("rendering into {}", args.out.display()))?;
     bar.finish_and_clear();
-    println!(
+    crate::outln!(
         "wrote {} frames of {} / {} / seed {} to {}",
         written.len() / 2,
         scenario.track,
         scenario.weather,
         scenario.seed,
         args.out.display()
-    );
+    )?;
     Ok(())
 }
 
@@ -107,9 +107,9 @@ fn sim_bench(mut config: Config, args: BenchArgs) -> Result<()> {
     })?;
     bar.finish_and_clear();
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
-        println!(
+        crate::outln!(
             "{} envs on {}: {:.0} rendered steps/s, {:.0} physics-only steps/s, {:.0} triangles per view ({})",
             report.envs,
             report.track,
@@ -117,7 +117,7 @@ fn sim_bench(mut config: Config, args: BenchArgs) -> Result<()> {
             report.physics_steps_per_sec,
             report.triangles_per_view,
             report.adapter
-        );
+        )?;
     }
     Ok(())
 }
@@ -126,7 +126,7 @@ fn demo(mut config: Config, args: DemoArgs) -> Result<()> {
     if let Some(w) = args.weather {
         config.sim.weather = w;
     }
-    println!("configuration:\n{}", config.to_toml());
+    crate::progress!("configuration:\n{}", config.to_toml());
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let gpu = Gpu::new()?;
@@ -180,17 +180,21 @@ fn demo(mut config: Config, args: DemoArgs) -> Result<()> {
         write_rgb_png(&path, width, IMAGE_SIZE * 2 + 2, &img)?;
     }
     bar.finish_and_clear();
-    println!(
+    crate::outln!(
         "{:<11} {:>6} {:>8} {:>8} {:>9}",
-        "track", "steps", "return", "crashed", "distance"
-    );
+        "track",
+        "steps",
+        "return",
+        "crashed",
+        "distance"
+    )?;
     for row in rows {
-        println!("{row}");
+        crate::outln!("{row}")?;
     }
-    println!(
+    crate::outln!(
         "picture strips (RGB above labels) in {}",
         args.out.display()
-    );
+    )?;
     Ok(())
 }
 
@@ -215,23 +219,23 @@ fn collect(mut config: Config, args: CollectArgs) -> Result<()> {
     .with_context(|| format!("collecting into {}", args.out.display()))?;
     bar.finish_and_clear();
     let s = &summary.stats;
-    println!(
+    crate::outln!(
         "recorded {} frames ({} of training weather) from {} episodes, {} steps, into {}",
         s.frames,
         s.train_frames,
         summary.episodes,
         summary.steps,
         args.out.display()
-    );
-    println!("class frequency / loss weight over the training split:");
+    )?;
+    crate::outln!("class frequency / loss weight over the training split:")?;
     for (k, class) in latentdrive_common::Class::ALL.iter().enumerate() {
-        println!(
+        crate::outln!(
             "  {:>2} {:<13} {:>8.5} {:>8.5}",
             class.id(),
             class.name(),
             s.class_frequency[k],
             s.class_weights[k]
-        );
+        )?;
     }
     Ok(())
 }
@@ -245,7 +249,7 @@ fn perception_train(mut config: Config, args: TrainArgs) -> Result<()> {
     }
     config.validate()?;
     latentdrive_perception::encoder::set_threads(config.perception.threads);
-    println!(
+    crate::progress!(
         "configuration:\n{}",
         toml_section("perception", &config.perception)
     );
@@ -275,9 +279,9 @@ fn perception_train(mut config: Config, args: TrainArgs) -> Result<()> {
     std::fs::write(args.out.join("config.toml"), config.to_toml())
         .with_context(|| format!("writing {}", args.out.join("config.toml").display()))?;
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
-        println!(
+        crate::outln!(
             "trained {} steps in {:.0} s ({:.2} s/step), final loss {:.4}; validation mIoU {:.3} (seen weather), {:.3} (held out); model in {}",
             report.steps,
             report.seconds,
@@ -286,7 +290,7 @@ fn perception_train(mut config: Config, args: TrainArgs) -> Result<()> {
             report.val_seen.miou,
             report.val_held_out.miou,
             args.out.display()
-        );
+        )?;
     }
     Ok(())
 }
@@ -312,18 +316,20 @@ fn perception_eval(config: Config, args: EvalArgs) -> Result<()> {
     let device = latentdrive_perception::encoder::device();
     let report = latentdrive_perception::eval::evaluate(&model, &data.frames, &held_out, &device);
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
         for (name, split) in [
             ("seen weather", &report.seen),
             ("held-out weather", &report.held_out),
         ] {
-            println!(
+            crate::outln!(
                 "{name}: {} frames, mIoU {:.3}, pixel accuracy {:.3}",
-                split.frames, split.miou, split.pixel_acc
-            );
+                split.frames,
+                split.miou,
+                split.pixel_acc
+            )?;
             for (class, iou) in &split.iou {
-                println!("  {class:<13} {iou:.3}");
+                crate::outln!("  {class:<13} {iou:.3}")?;
             }
         }
     }
@@ -340,16 +346,16 @@ fn perception_bench(config: Config, args: PerceptionBenchArgs) -> Result<()> {
     let threads = rayon_threads();
     let report = latentdrive_perception::bench::bench(&presets, threads, args.scale);
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
-        println!("{} threads", report.threads);
+        crate::outln!("{} threads", report.threads)?;
         for (name, b) in &report.presets {
-            println!(
+            crate::outln!(
                 "{name:<5} encode {:.2} ms/image (batch 1), {:.2} ms/image (batch 16); train step {:.3} s (batch 16)",
                 b.encode_ms_per_image_batch1,
                 b.encode_ms_per_image_batch16,
                 b.train_step_seconds_batch16
-            );
+            )?;
         }
     }
     Ok(())
@@ -490,13 +496,13 @@ fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
         config.run.max_steps = n;
     }
     config.validate()?;
-    println!("configuration:\n{}", config.to_toml());
+    crate::progress!("configuration:\n{}", config.to_toml());
     let opts = crate::train::TrainOptions {
         in_process: args.in_process,
         resume: args.resume,
     };
     let summary = crate::train::train(config.clone(), opts, shutdown_flag())?;
-    println!(
+    crate::progress!(
         "trained: {} environment steps, {} episodes, {} updates in {:.0} s; success over the last 100 episodes {:.0}%",
         summary.env_steps,
         summary.episodes,
@@ -505,7 +511,7 @@ fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
         summary.recent_success_rate * 100.0
     );
     if let Some(ck) = &summary.checkpoint {
-        println!("final checkpoint: {ck}");
+        crate::progress!("final checkpoint: {ck}");
         if args.eval_episodes > 0 {
             eval(
                 config,
@@ -638,9 +644,9 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
         );
     }
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
-        println!(
+        crate::outln!(
             "{} episodes on {} / {}: success {:.1}%, own lane {:.1}% of steps, mean |Δsteer| {:.3}, mean return {:.1}, crashes {:.1}%",
             report.episodes,
             report.track,
@@ -650,7 +656,7 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
             report.mean_abs_dsteer,
             report.mean_return,
             report.crash_rate * 100.0
-        );
+        )?;
     }
     Ok(())
 }
@@ -749,13 +755,13 @@ fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {
     } else {
         crate::experiment::run(&config, &plan, shutdown_flag())?
     };
-    println!(
+    crate::outln!(
         "{} runs; results in {}/results.md and results.csv",
         results.len(),
         plan.dir
-    );
+    )?;
     if let Ok(md) = std::fs::read_to_string(std::path::Path::new(&plan.dir).join("results.md")) {
-        println!("{md}");
+        crate::outln!("{md}")?;
     }
     Ok(())
 }
@@ -835,7 +841,7 @@ fn status(mut config: Config, args: StatusArgs) -> Result<()> {
     let _ = session.close().wait();
     match answer {
         Some(body) => {
-            println!("{}", String::from_utf8_lossy(&body));
+            crate::outln!("{}", String::from_utf8_lossy(&body))?;
             Ok(())
         }
         None => {

@@ -256,7 +256,7 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
         let done = dir.join("result.json");
         let cfg = run_config(base, plan, pc, track, seed)?;
         if let Some(before) = finished_result(&done, cfg.run.max_steps)? {
-            println!(
+            crate::progress!(
                 "[{}/{n}] {} / {} / seed {seed}: done before",
                 i + 1,
                 pc.name,
@@ -270,7 +270,7 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
             std::fs::remove_file(&done).with_context(|| format!("removing {}", done.display()))?;
         }
         let resume = dir.join("learner/checkpoints").exists();
-        println!(
+        crate::progress!(
             "[{}/{n}] {} / {} / seed {seed}: training {} steps{}",
             i + 1,
             pc.name,
@@ -314,7 +314,7 @@ pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<
                     plan.eval_episodes,
                     None,
                 )?;
-                println!(
+                crate::progress!(
                     "  eval {} / {}: success {:.0}%",
                     et,
                     ew,

@@ -6,6 +6,7 @@ pub mod commands;
 pub mod experiment;
 pub mod logging;
 pub mod monitor;
+pub mod output;
 pub mod plots;
 pub mod train;
 

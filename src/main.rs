@@ -10,6 +10,8 @@ fn main() -> std::process::ExitCode {
     latentdrive::logging::init(cli.verbose);
     match latentdrive::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        // `latentdrive … | head`: the reader has what it wanted.
+        Err(e) if latentdrive::output::is_stdout_closed(&e) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE

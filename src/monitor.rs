@@ -7,7 +7,6 @@ use latentdrive_common::keys::Keys;
 use latentdrive_common::messages::{self, EpisodeSummary};
 use latentdrive_common::net;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
-use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -189,7 +188,7 @@ pub fn run(cfg: &Config, once: Option<Duration>, shutdown: Arc<AtomicBool>) -> R
                     &keys,
                     &*view.lock().map_err(|_| anyhow::anyhow!("poisoned"))?,
                 );
-                println!("{table}");
+                crate::outln!("{table}")?;
                 return Ok(());
             }
         } else {
@@ -198,8 +197,7 @@ pub fn run(cfg: &Config, once: Option<Duration>, shutdown: Arc<AtomicBool>) -> R
                 &*view.lock().map_err(|_| anyhow::anyhow!("poisoned"))?,
             );
             // Clear the screen and draw the table at the top.
-            print!("\x1b[2J\x1b[H{table}");
-            let _ = std::io::stdout().flush();
+            crate::outln!("\x1b[2J\x1b[H{table}")?;
         }
         if shutdown.load(Ordering::SeqCst) {
             return Ok(());

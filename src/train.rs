@@ -135,7 +135,7 @@ pub fn train(
     let config_path = logs.join("roles.toml");
     std::fs::write(&config_path, cfg.to_toml())
         .with_context(|| format!("writing {}", config_path.display()))?;
-    println!(
+    crate::progress!(
         "run folder {}, network {}",
         run_dir.display(),
         cfg.net.connect.join(", ")
@@ -314,7 +314,7 @@ pub fn train(
         bar.set_position(env_steps);
         if !tty && last_line.elapsed() >= Duration::from_secs(10) {
             last_line = Instant::now();
-            println!(
+            crate::progress!(
                 "[{:>5.0} s] {env_steps}/{} steps {line}",
                 started.elapsed().as_secs_f64(),
                 cfg.run.max_steps

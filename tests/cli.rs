@@ -258,3 +258,20 @@ fn status_of_an_absent_router_answers_unhealthy_within_its_timeout() {
     };
     assert_eq!(status.code(), Some(1));
 }
+
+#[test]
+fn a_closed_stdout_ends_a_print_only_command_quietly_not_with_a_panic() {
+    // `latentdrive sim bench | head -0`: the reader is gone before the first line is written.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let output = bin()
+        .args(["sim", "bench", "--envs", "1", "--steps", "2", "--json"])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!err.contains("error:"), "{err}");
+    assert_eq!(output.status.code(), Some(0), "{err}");
+}
