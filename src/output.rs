@@ -24,12 +24,7 @@ impl std::error::Error for StdoutClosed {}
 
 /// One line on stdout. Any failure other than a closed pipe is returned as itself.
 pub fn line(args: fmt::Arguments<'_>) -> anyhow::Result<()> {
-    let mut out = io::stdout().lock();
-    let written = out
-        .write_fmt(args)
-        .and_then(|()| out.write_all(b"\n"))
-        .and_then(|()| out.flush());
-    match written {
+    match write_line(args) {
         Ok(()) => Ok(()),
         Err(e) if e.kind() == io::ErrorKind::BrokenPipe => Err(StdoutClosed.into()),
         Err(e) => Err(anyhow::Error::new(e).context("writing to stdout")),
@@ -39,11 +34,14 @@ pub fn line(args: fmt::Arguments<'_>) -> anyhow::Result<()> {
 /// One progress line on stdout, for long jobs: a stdout that cannot be written to (closed pipe,
 /// full disk) loses the line but never stops the job.
 pub fn progress_line(args: fmt::Arguments<'_>) {
+    let _ = write_line(args);
+}
+
+fn write_line(args: fmt::Arguments<'_>) -> io::Result<()> {
     let mut out = io::stdout().lock();
-    let _ = out
-        .write_fmt(args)
-        .and_then(|()| out.write_all(b"\n"))
-        .and_then(|()| out.flush());
+    out.write_fmt(args)?;
+    out.write_all(b"\n")?;
+    out.flush()
 }
 
 /// Whether an error is (or was caused by) a closed stdout.
