@@ -92,14 +92,19 @@ pub fn render(keys: &Keys, view: &View) -> String {
                 ));
             }
             Some("learner") => out.push_str(&format!(
-                "learner  updates {:>9.0} ({:>5.0}/s)  loss {:>9.4}  mean Q {:>8.2}  max Q {:>8.2}  policy lag {:>6.2}  version {:.0}\n",
+                "learner  updates {:>9.0} ({:>5.0}/s)  loss {:>9.4}  mean Q {:>8.2}  max Q {:>8.2}  policy lag {:>6.2}  version {:.0}{}\n",
                 f(v, "updates"),
                 f(v, "updates_per_sec"),
                 f(v, "loss"),
                 f(v, "mean_q"),
                 f(v, "max_q"),
                 f(v, "policy_lag"),
-                f(v, "weights_version")
+                f(v, "weights_version"),
+                if v["q_diverged"].as_bool() == Some(true) {
+                    format!("  DIVERGED: max Q above the return bound {:.0}", f(v, "q_bound"))
+                } else {
+                    String::new()
+                }
             )),
             _ => {}
         }
@@ -203,5 +208,42 @@ pub fn run(cfg: &Config, once: Option<Duration>, shutdown: Arc<AtomicBool>) -> R
             return Ok(());
         }
         std::thread::sleep(Duration::from_millis(500));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use latentdrive_common::keys::Role;
+
+    fn learner_line(status: serde_json::Value) -> String {
+        let keys = Keys::new("t").expect("valid run name");
+        let mut view = View::default();
+        view.status.insert(keys.status(Role::Learner, "0"), status);
+        let table = render(&keys, &view);
+        table
+            .lines()
+            .find(|l| l.starts_with("learner"))
+            .unwrap_or_else(|| panic!("no learner line in\n{table}"))
+            .to_string()
+    }
+
+    #[test]
+    fn a_learner_above_its_q_bound_is_flagged_and_one_under_it_is_not() {
+        let healthy = learner_line(serde_json::json!({
+            "updates": 100_000, "max_q": 770.0, "q_bound": 1000.0, "q_diverged": false
+        }));
+        assert!(healthy.contains("max Q   770.00"), "{healthy}");
+        assert!(!healthy.contains("DIVERGED"), "{healthy}");
+        let diverged = learner_line(serde_json::json!({
+            "updates": 113_000, "max_q": 9400.0, "q_bound": 1000.0, "q_diverged": true
+        }));
+        assert!(
+            diverged.ends_with("DIVERGED: max Q above the return bound 1000"),
+            "{diverged}"
+        );
+        // A learner older than the flag shows as before.
+        let old = learner_line(serde_json::json!({ "updates": 5, "max_q": 1.0 }));
+        assert!(!old.contains("DIVERGED"), "{old}");
     }
 }

@@ -6,6 +6,11 @@ pub const LATENT_DIM: usize = 64;
 /// A latent state.
 pub type Latent = [f32; LATENT_DIM];
 
+/// The largest reward one environment step can give: the paper's `R = 1` for a car wholly in
+/// its own lane (the barrier-aware reward and the shaping terms only take from it). With the
+/// novelty bonus `β` a step can earn up to `1 + β`.
+pub const MAX_STEP_REWARD: f32 = 1.0;
+
 /// One step of experience. With n-step returns, `reward` is the discounted sum of `n` rewards
 /// and the learner bootstraps with `gamma^bootstrap_steps`.
 #[derive(Clone, Debug, PartialEq)]

@@ -122,6 +122,66 @@ pub struct UpdateStats {
     pub td_errors: Vec<f32>,
 }
 
+/// The largest value a discounted return can take when no step earns more than `max_reward`:
+/// `max_reward / (1 − γ)` (infinite for γ = 1). A Q-network whose estimates rise above it has
+/// diverged: bootstrapping feeds on its own overestimates (the paper's γ 0.999 allows 1 000).
+pub fn q_value_bound(gamma: f64, max_reward: f64) -> f64 {
+    if gamma >= 1.0 {
+        f64::INFINITY
+    } else {
+        max_reward / (1.0 - gamma)
+    }
+}
+
+/// Watches the largest Q-value of each reporting window against [`q_value_bound`] and says
+/// when it crosses the bound and when it comes back under it, once each way (so a diverging
+/// run logs one warning, not one per second).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DivergenceWatch {
+    bound: f64,
+    above: bool,
+}
+
+/// What [`DivergenceWatch::observe`] saw change.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Divergence {
+    /// Max Q rose above the bound.
+    Crossed,
+    /// Max Q is back under the bound.
+    Recovered,
+}
+
+impl DivergenceWatch {
+    pub fn new(bound: f64) -> Self {
+        DivergenceWatch {
+            bound,
+            above: false,
+        }
+    }
+
+    /// The bound it compares against.
+    pub fn bound(&self) -> f64 {
+        self.bound
+    }
+
+    /// Whether the last observed max Q was above the bound.
+    pub fn above(&self) -> bool {
+        self.above
+    }
+
+    /// Takes one window's max Q (a NaN counts as above: the network is lost either way).
+    pub fn observe(&mut self, max_q: f64) -> Option<Divergence> {
+        let above = max_q.is_nan() || max_q > self.bound;
+        let change = match (self.above, above) {
+            (false, true) => Some(Divergence::Crossed),
+            (true, false) => Some(Divergence::Recovered),
+            _ => None,
+        };
+        self.above = above;
+        change
+    }
+}
+
 /// The contents of `dqn_state.json`.
 #[derive(Serialize, Deserialize)]
 struct DqnState {

@@ -5,12 +5,12 @@
 //! Batches come from a [`SampleSource`]: the replay service over zenoh (several requests kept
 //! in flight to hide the round trip) or a table inside this process (`colocated_replay`).
 
-use crate::dqn::{Dqn, DqnConfig, DqnError};
+use crate::dqn::{Divergence, DivergenceWatch, Dqn, DqnConfig, DqnError, q_value_bound};
 use latentdrive_common::config::Config;
 use latentdrive_common::keys::{Keys, Role};
 use latentdrive_common::messages::JSON_VERSION;
 use latentdrive_common::net::{self, NetError, Presence, unix_ms};
-use latentdrive_common::transition::SampledTransition;
+use latentdrive_common::transition::{MAX_STEP_REWARD, SampledTransition};
 use latentdrive_common::wire::{
     self, Limits, Message, PriorityUpdate, SampleRequest, WeightsMsg, WireStats,
 };
@@ -253,6 +253,10 @@ pub struct LearnerStatus {
     pub loss: f64,
     pub mean_q: f64,
     pub max_q: f64,
+    /// The largest Q a return can have, `(1 + novelty bonus) / (1 − γ)` (null for γ = 1).
+    pub q_bound: f64,
+    /// The last second's max Q was above `q_bound`: the Q-values have diverged.
+    pub q_diverged: bool,
     /// Learner weights version minus the version that chose each sampled action (mean).
     pub policy_lag: f64,
     pub weights_version: u64,
@@ -260,6 +264,15 @@ pub struct LearnerStatus {
     pub waiting_for_samples_ms: u64,
     pub rejected: WireStats,
     pub t_ms: u64,
+}
+
+/// The largest Q-value the configuration's rewards allow: [`q_value_bound`] for a step reward
+/// of at most [`MAX_STEP_REWARD`] plus the novelty bonus.
+pub fn q_bound(cfg: &Config) -> f64 {
+    q_value_bound(
+        cfg.learner.gamma,
+        MAX_STEP_REWARD as f64 + cfg.actor.novelty_bonus,
+    )
 }
 
 /// The DQN hyperparameters of a configuration.
@@ -485,6 +498,8 @@ pub fn run(
     };
     let (mut acc_loss, mut acc_q, mut acc_lag, mut acc_n) = (0.0f64, 0.0f64, 0.0f64, 0u64);
     let mut max_q = f64::NEG_INFINITY;
+    let mut divergence = DivergenceWatch::new(q_bound(cfg));
+    status.q_bound = divergence.bound();
     let mut window = (Instant::now(), dqn.updates());
     let mut waiting = Duration::ZERO;
 
@@ -539,6 +554,24 @@ pub fn run(
                 status.mean_q = acc_q / acc_n as f64;
                 status.max_q = max_q;
                 status.policy_lag = acc_lag / acc_n as f64;
+                match divergence.observe(max_q) {
+                    Some(Divergence::Crossed) => tracing::warn!(
+                        updates = status.updates,
+                        max_q,
+                        bound = divergence.bound(),
+                        "Q-values diverged: max Q is above the largest possible return \
+                         (1 + novelty bonus) / (1 - gamma); consider a lower gamma, \
+                         learner.huber or learner.max_grad_norm"
+                    ),
+                    Some(Divergence::Recovered) => tracing::info!(
+                        updates = status.updates,
+                        max_q,
+                        bound = divergence.bound(),
+                        "max Q is back under the return bound"
+                    ),
+                    None => {}
+                }
+                status.q_diverged = divergence.above();
             }
             status.weights_version = state.weights_version;
             status.waiting_for_samples_ms += waiting.as_millis() as u64;

@@ -4,7 +4,8 @@
 use latentdrive_common::Rng;
 use latentdrive_common::transition::{SampledTransition, Transition};
 use latentdrive_learner::dqn::{
-    Dqn, DqnConfig, DqnError, ONLINE_FILE, OPTIMIZER_FILE, STATE_FILE, random_batch,
+    Divergence, DivergenceWatch, Dqn, DqnConfig, DqnError, ONLINE_FILE, OPTIMIZER_FILE, STATE_FILE,
+    q_value_bound, random_batch,
 };
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -109,6 +110,51 @@ fn converges_to_q_star_on_a_chain_mdp() {
     assert!(worst < 0.05, "max |Q − Q*| = {worst:.4}, Q = {q:?}");
     // And the greedy policy heads right everywhere.
     assert_eq!(dqn.policy().greedy(&latents, GOAL), vec![2; GOAL]);
+    // A converged network stays under the return bound (rewards ≤ 1, γ 0.9: 10).
+    let mut watch = DivergenceWatch::new(q_value_bound(GAMMA, 1.0));
+    let top = q.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+    assert_eq!(watch.observe(top), None, "max Q {top}");
+}
+
+#[test]
+fn the_q_bound_is_the_largest_discounted_return_and_the_watch_reports_each_crossing_once() {
+    assert!((q_value_bound(0.999, 1.0) - 1000.0).abs() < 1e-6);
+    assert!((q_value_bound(0.99, 1.5) - 150.0).abs() < 1e-9);
+    assert_eq!(q_value_bound(1.0, 1.0), f64::INFINITY);
+    // The bound is the sum of γ^k for rewards of 1 at every step.
+    let sum: f64 = (0..200_000).map(|k| 0.999f64.powi(k)).sum();
+    assert!((sum - q_value_bound(0.999, 1.0)).abs() < 1e-3, "{sum}");
+
+    let mut w = DivergenceWatch::new(1000.0);
+    assert_eq!(w.bound(), 1000.0);
+    let seen: Vec<_> = [
+        500.0,
+        999.0,
+        1000.0,
+        1200.0,
+        9400.0,
+        800.0,
+        700.0,
+        f64::NAN,
+        f64::NAN,
+    ]
+    .into_iter()
+    .map(|q| (w.observe(q), w.above()))
+    .collect();
+    assert_eq!(
+        seen,
+        vec![
+            (None, false),
+            (None, false),
+            (None, false),
+            (Some(Divergence::Crossed), true),
+            (None, true),
+            (Some(Divergence::Recovered), false),
+            (None, false),
+            (Some(Divergence::Crossed), true),
+            (None, true),
+        ]
+    );
 }
 
 // (b)

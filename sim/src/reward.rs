@@ -6,6 +6,8 @@
 //! Beyond those points the formula would fall below the crash penalty; the reward is clipped
 //! at `R_r` there, so that nothing is worse than a crash.
 
+pub use latentdrive_common::transition::MAX_STEP_REWARD;
+
 /// The paper's `R_r`: the reward at the limit of the road, and of a crash.
 pub const CRASH_REWARD: f32 = -5.0;
 
@@ -18,7 +20,7 @@ pub fn paper_reward(l: f32, r: f32, crashed: bool) -> f32 {
         return CRASH_REWARD;
     }
     if l == 0.0 && r == 0.0 {
-        return 1.0;
+        return MAX_STEP_REWARD;
     }
     let alpha = (CRASH_REWARD - 1.0) * l;
     let beta = 4.0 * (CRASH_REWARD - 1.0) * r;
@@ -175,5 +177,30 @@ mod tests {
         assert!(terminates(0.5, false));
         assert!(terminates(0.7, false));
         assert!(!terminates(0.49, false));
+    }
+
+    /// The learner's divergence check bounds Q by `MAX_STEP_REWARD / (1 − γ)`: no reward, shaped
+    /// or not, may exceed it, and the in-lane reward reaches it.
+    #[test]
+    fn no_step_reward_exceeds_the_bound_the_learner_checks_q_against() {
+        assert_eq!(paper_reward(0.0, 0.0, false), MAX_STEP_REWARD);
+        let mut top = f32::NEG_INFINITY;
+        for i in 0..=20 {
+            let l = i as f32 / 20.0;
+            for j in 0..=10 {
+                let r = j as f32 / 20.0;
+                for gap in [None, Some(0.0), Some(0.3), Some(0.79), Some(5.0)] {
+                    for crashed in [false, true] {
+                        let base = barrier_aware_reward(l, r, crashed, gap, 0.8);
+                        for (offset, dsteer) in [(0.0, 0.0), (0.5, -0.3), (-1.7, 1.0)] {
+                            let v = shaped_reward(base, offset, 1.75, dsteer, 1.0, 1.0);
+                            assert!(v <= MAX_STEP_REWARD, "{v} at l {l} r {r} gap {gap:?}");
+                            top = top.max(v).max(paper_reward(l, r, crashed));
+                        }
+                    }
+                }
+            }
+        }
+        assert_eq!(top, MAX_STEP_REWARD);
     }
 }
