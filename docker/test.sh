@@ -8,6 +8,8 @@
 #   - `latentdrive monitor` (monitor user) shows 4 actors alive,
 #   - a client without credentials is refused,
 # then stops one actor container and asserts the monitor shows 3 and the rest go on.
+# Every wait is a retry within a stated bound, never one try: on a loaded 2-core CI machine the
+# whole stack was once seen to stall for over 30 s (sample replies arriving > 10 s late).
 # The stack is torn down on every exit, pass or fail. Needs docker, docker compose, curl, python3.
 set -euo pipefail
 repo="$(cd "$(dirname "$0")/.." && pwd)"
@@ -33,6 +35,8 @@ fail() {
   echo "compose test FAILED: $*" >&2
   dc ps >&2 || true
   dc logs --no-color --tail 15 >&2 || true
+  # Again after the logs, so that the last line of a CI log says which step failed.
+  echo "compose test FAILED ($(date -u +%H:%M:%S)): $*" >&2
   exit 1
 }
 
@@ -86,10 +90,15 @@ wait_for 300 "weights versions reaching all 4 actors" \
   check 'len(actors) >= 4 and all(a["policy_version"] >= 1 for a in actors.values())'
 
 echo "== REST and server-sent events"
-status_json | python3 -c 'import json,sys; v=json.load(sys.stdin); assert isinstance(v, list) and v, v; print("ok: REST GET returned", len(v), "JSON values")'
-sse="$(curl -s -N --max-time 5 -H 'Accept: text/event-stream' "$rest/latentdrive/$run/status/**" || true)"
-grep -q '^data:' <<<"$sse" || fail "no server-sent events: $sse"
-echo "ok: server-sent events stream ($(grep -c '^data:' <<<"$sse") events in 5 s)"
+rest_values() { status_json | python3 -c 'import json,sys; v=json.load(sys.stdin); sys.exit(0 if isinstance(v, list) and v else 1)'; }
+wait_for 60 "REST GET returning a non-empty JSON list" rest_values
+# sse_streams: a 5 s server-sent-events subscription gets at least one event (kept in sse.txt).
+sse_streams() {
+  curl -s -N --max-time 5 -H 'Accept: text/event-stream' "$rest/latentdrive/$run/status/**" >"$logs/sse.txt" || true
+  grep -q '^data:' "$logs/sse.txt"
+}
+wait_for 60 "server-sent events streaming status" sse_streams
+echo "   ($(grep -c '^data:' "$logs/sse.txt") events in 5 s)"
 
 net="${COMPOSE_PROJECT_NAME}_default"
 monitor() {
@@ -97,19 +106,22 @@ monitor() {
     -e LATENTDRIVE_ZENOH_PASSWORD=monitor-pw-change-me latentdrive:latest \
     --config /opt/latentdrive/config/compose.toml monitor --once-after 5
 }
-out="$(monitor)"; echo "$out" >"$logs/monitor-4.txt"
-grep -q "actors alive: 4" <<<"$out" || fail "monitor did not show 4 actors: $out"
-echo "ok: monitor shows 4 actors alive"
+# monitor_shows N: one `latentdrive monitor` run shows N actors alive (kept in monitor-N.txt).
+monitor_shows() { monitor >"$logs/monitor-$1.txt" 2>&1 && grep -q "actors alive: $1" "$logs/monitor-$1.txt"; }
+# (Each is one try per 2 s within a bound: on a loaded 2-core machine one 5 s view can miss.)
+wait_for 90 "monitor showing 4 actors alive" monitor_shows 4
 
 echo "== a client without credentials is refused"
 if docker run --rm --network "$net" latentdrive:latest --config /opt/latentdrive/config/compose.toml \
      status --role replay --timeout 3 >"$logs/refused.txt" 2>&1; then
   fail "a client without credentials got an answer: $(cat "$logs/refused.txt")"
 fi
-docker run --rm --network "$net" -e LATENTDRIVE_ZENOH_USER=monitor -e LATENTDRIVE_ZENOH_PASSWORD=monitor-pw-change-me \
-  latentdrive:latest --config /opt/latentdrive/config/compose.toml status --role replay --timeout 3 >/dev/null \
-  || fail "the monitor user got no answer"
-echo "ok: no credentials → no session; the monitor user is answered"
+echo "ok: no credentials → no session"
+monitor_status() {
+  docker run --rm --network "$net" -e LATENTDRIVE_ZENOH_USER=monitor -e LATENTDRIVE_ZENOH_PASSWORD=monitor-pw-change-me \
+    latentdrive:latest --config /opt/latentdrive/config/compose.toml status --role replay --timeout 5
+}
+wait_for 60 "the monitor user answered by the replay service" monitor_status
 
 echo "== stop one actor"
 # (no `| head` here: under pipefail, head closing the pipe early fails the test with SIGPIPE)
@@ -120,7 +132,5 @@ docker stop -t 10 "$victim" >/dev/null
 inserts="$(status_json | python3 -c 'import json,sys; print(next(r["value"]["table"]["inserts"] for r in json.load(sys.stdin) if r["key"].endswith("status/replay/0")))' 2>/dev/null || echo 0)"
 wait_for 30 "3 actor liveliness tokens after one stopped" check 'len(alive) == 3'
 wait_for 60 "the other actors going on (replay inserts past $inserts)" check "replay['table']['inserts'] > $inserts + 50"
-out="$(monitor)"; echo "$out" >"$logs/monitor-3.txt"
-grep -q "actors alive: 3" <<<"$out" || fail "monitor did not show 3 actors: $out"
-echo "ok: monitor shows 3 actors alive"
+wait_for 90 "monitor showing 3 actors alive" monitor_shows 3
 echo "compose test passed (logs in $logs)"

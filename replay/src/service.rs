@@ -41,6 +41,8 @@ fn zerr(e: impl std::fmt::Display) -> ReplayError {
 /// learner asks again).
 const QUERY_PATIENCE: Duration = Duration::from_secs(5);
 const FLOW_PERIOD: Duration = Duration::from_millis(100);
+/// A loop iteration or snapshot this long is logged as a stall (queries wait meanwhile).
+const SLOW: Duration = Duration::from_secs(2);
 
 enum Event {
     Transitions(Vec<u8>),
@@ -144,7 +146,17 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
         0.0,
     );
 
+    let mut iteration = Instant::now();
     while !shutdown.load(Ordering::SeqCst) {
+        let stalled = iteration.elapsed();
+        iteration = Instant::now();
+        if stalled >= SLOW {
+            tracing::warn!(
+                seconds = stalled.as_secs_f64(),
+                waiting = waiting.len(),
+                "the serving loop stalled"
+            );
+        }
         // Take every message that is there (waiting at most a few ms for the first).
         let mut first = true;
         loop {
@@ -247,6 +259,16 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
         if last_snapshot.elapsed().as_secs_f64() >= cfg.replay.snapshot_every_s {
             last_snapshot = Instant::now();
             ingest.snapshot()?;
+            let took = last_snapshot.elapsed();
+            if took >= SLOW {
+                // (fsync on a busy disk: nothing is served meanwhile, so say so.)
+                tracing::warn!(
+                    seconds = took.as_secs_f64(),
+                    size = ingest.table.len(),
+                    "slow snapshot"
+                );
+                iteration = Instant::now();
+            }
         }
         if rate.0.elapsed() >= Duration::from_secs(1) {
             let s = ingest.table.stats();
