@@ -133,9 +133,15 @@ pub fn q_value_bound(gamma: f64, max_reward: f64) -> f64 {
     }
 }
 
+/// How far above the bound max Q may go before [`DivergenceWatch`] calls it diverged: a policy
+/// that earns nearly the largest reward every step has Q close to the bound, and function
+/// approximation overestimates it a little (the study's `best` on the right turn, γ 0.99: max Q
+/// 100.7 against 100). Divergence is a runaway (seven steering values: 9 400 against 1 000).
+pub const DIVERGENCE_MARGIN: f64 = 0.1;
+
 /// Watches the largest Q-value of each reporting window against [`q_value_bound`] and says
-/// when it crosses the bound and when it comes back under it, once each way (so a diverging
-/// run logs one warning, not one per second).
+/// when it crosses the bound by more than [`DIVERGENCE_MARGIN`] and when it comes back under
+/// that, once each way (so a diverging run logs one warning, not one per second).
 #[derive(Clone, Debug, PartialEq)]
 pub struct DivergenceWatch {
     bound: f64,
@@ -164,14 +170,14 @@ impl DivergenceWatch {
         self.bound
     }
 
-    /// Whether the last observed max Q was above the bound.
+    /// Whether the last observed max Q was above the bound (by more than the margin).
     pub fn above(&self) -> bool {
         self.above
     }
 
     /// Takes one window's max Q (a NaN counts as above: the network is lost either way).
     pub fn observe(&mut self, max_q: f64) -> Option<Divergence> {
-        let above = max_q.is_nan() || max_q > self.bound;
+        let above = max_q.is_nan() || max_q > self.bound * (1.0 + DIVERGENCE_MARGIN);
         let change = match (self.above, above) {
             (false, true) => Some(Divergence::Crossed),
             (true, false) => Some(Divergence::Recovered),

@@ -255,7 +255,7 @@ pub struct LearnerStatus {
     pub max_q: f64,
     /// The largest Q a return can have, `(1 + novelty bonus) / (1 − γ)` (null for γ = 1).
     pub q_bound: f64,
-    /// The last second's max Q was above `q_bound`: the Q-values have diverged.
+    /// The last second's max Q was more than 10 % above `q_bound`: the Q-values have diverged.
     pub q_diverged: bool,
     /// Learner weights version minus the version that chose each sampled action (mean).
     pub policy_lag: f64,
@@ -559,15 +559,15 @@ pub fn run(
                         updates = status.updates,
                         max_q,
                         bound = divergence.bound(),
-                        "Q-values diverged: max Q is above the largest possible return \
-                         (1 + novelty bonus) / (1 - gamma); consider a lower gamma, \
+                        "Q-values diverged: max Q is more than 10 % above the largest possible \
+                         return (1 + novelty bonus) / (1 - gamma); consider a lower gamma, \
                          learner.huber or learner.max_grad_norm"
                     ),
                     Some(Divergence::Recovered) => tracing::info!(
                         updates = status.updates,
                         max_q,
                         bound = divergence.bound(),
-                        "max Q is back under the return bound"
+                        "max Q is back within 10 % of the return bound"
                     ),
                     None => {}
                 }

@@ -4,8 +4,8 @@
 use latentdrive_common::Rng;
 use latentdrive_common::transition::{SampledTransition, Transition};
 use latentdrive_learner::dqn::{
-    Divergence, DivergenceWatch, Dqn, DqnConfig, DqnError, ONLINE_FILE, OPTIMIZER_FILE, STATE_FILE,
-    q_value_bound, random_batch,
+    DIVERGENCE_MARGIN, Divergence, DivergenceWatch, Dqn, DqnConfig, DqnError, ONLINE_FILE,
+    OPTIMIZER_FILE, STATE_FILE, q_value_bound, random_batch,
 };
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -124,6 +124,13 @@ fn the_q_bound_is_the_largest_discounted_return_and_the_watch_reports_each_cross
     // The bound is the sum of γ^k for rewards of 1 at every step.
     let sum: f64 = (0..200_000).map(|k| 0.999f64.powi(k)).sum();
     assert!((sum - q_value_bound(0.999, 1.0)).abs() < 1e-3, "{sum}");
+
+    // Within the margin is overestimation near the bound, not divergence.
+    let mut near = DivergenceWatch::new(100.0);
+    assert_eq!(near.observe(100.7), None);
+    assert_eq!(near.observe(100.0 * (1.0 + DIVERGENCE_MARGIN)), None);
+    assert_eq!(near.observe(111.0), Some(Divergence::Crossed));
+    assert!(near.above());
 
     let mut w = DivergenceWatch::new(1000.0);
     assert_eq!(w.bound(), 1000.0);
