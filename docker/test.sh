@@ -108,7 +108,6 @@ monitor() {
 }
 # monitor_shows N: one `latentdrive monitor` run shows N actors alive (kept in monitor-N.txt).
 monitor_shows() { monitor >"$logs/monitor-$1.txt" 2>&1 && grep -q "actors alive: $1" "$logs/monitor-$1.txt"; }
-# (Each is one try per 2 s within a bound: on a loaded 2-core machine one 5 s view can miss.)
 wait_for 90 "monitor showing 4 actors alive" monitor_shows 4
 
 echo "== a client without credentials is refused"
