@@ -380,10 +380,15 @@ pub fn report(plan: &Plan) -> Result<Vec<RunResult>> {
 /// (configuration, training track, evaluation track, evaluation weather).
 type GroupKey = (String, String, String, String);
 
+/// Mean and sample standard deviation (n − 1: three seeds are a sample of the seeds one could
+/// run; 0 for a single value).
 fn mean_std(xs: &[f64]) -> (f64, f64) {
     let n = xs.len().max(1) as f64;
     let m = xs.iter().sum::<f64>() / n;
-    let v = xs.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n;
+    if xs.len() < 2 {
+        return (m, 0.0);
+    }
+    let v = xs.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0);
     (m, v.sqrt())
 }
 
@@ -396,7 +401,8 @@ fn csv_field(s: &str) -> String {
     }
 }
 
-/// `results.csv` (one row per run and evaluation) and `results.md` (means ± std over seeds).
+/// `results.csv` (one row per run and evaluation) and `results.md` (means ± sample standard
+/// deviation over seeds).
 pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
     let dir = Path::new(&plan.dir);
     std::fs::create_dir_all(dir)?;
@@ -610,6 +616,16 @@ fn check_plan(plan: &Plan) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_spread_over_seeds_is_the_sample_standard_deviation() {
+        // The paper's setting, own lane on the right turn, seeds 1–3 of the full study.
+        let (m, sd) = mean_std(&[58.93, 88.58, 76.35]);
+        assert!((m - 74.62).abs() < 1e-9, "{m}");
+        assert!((sd - 14.9005).abs() < 1e-4, "{sd}");
+        assert_eq!(mean_std(&[0.7]), (0.7, 0.0));
+        assert_eq!(mean_std(&[]), (0.0, 0.0));
+    }
 
     #[test]
     fn csv_fields_with_commas_are_quoted() {

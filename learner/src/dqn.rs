@@ -151,9 +151,9 @@ pub struct DivergenceWatch {
 /// What [`DivergenceWatch::observe`] saw change.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Divergence {
-    /// Max Q rose above the bound.
+    /// Max Q rose above [`DivergenceWatch::limit`].
     Crossed,
-    /// Max Q is back under the bound.
+    /// Max Q is back under [`DivergenceWatch::limit`].
     Recovered,
 }
 
@@ -170,14 +170,20 @@ impl DivergenceWatch {
         self.bound
     }
 
-    /// Whether the last observed max Q was above the bound (by more than the margin).
+    /// The max Q above which it calls the Q-values diverged: the bound plus
+    /// [`DIVERGENCE_MARGIN`] of it.
+    pub fn limit(&self) -> f64 {
+        self.bound * (1.0 + DIVERGENCE_MARGIN)
+    }
+
+    /// Whether the last observed max Q was above [`DivergenceWatch::limit`].
     pub fn above(&self) -> bool {
         self.above
     }
 
     /// Takes one window's max Q (a NaN counts as above: the network is lost either way).
     pub fn observe(&mut self, max_q: f64) -> Option<Divergence> {
-        let above = max_q.is_nan() || max_q > self.bound * (1.0 + DIVERGENCE_MARGIN);
+        let above = max_q.is_nan() || max_q > self.limit();
         let change = match (self.above, above) {
             (false, true) => Some(Divergence::Crossed),
             (true, false) => Some(Divergence::Recovered),

@@ -5,7 +5,9 @@
 //! Batches come from a [`SampleSource`]: the replay service over zenoh (several requests kept
 //! in flight to hide the round trip) or a table inside this process (`colocated_replay`).
 
-use crate::dqn::{Divergence, DivergenceWatch, Dqn, DqnConfig, DqnError, q_value_bound};
+use crate::dqn::{
+    DIVERGENCE_MARGIN, Divergence, DivergenceWatch, Dqn, DqnConfig, DqnError, q_value_bound,
+};
 use latentdrive_common::config::Config;
 use latentdrive_common::keys::{Keys, Role};
 use latentdrive_common::messages::JSON_VERSION;
@@ -255,7 +257,8 @@ pub struct LearnerStatus {
     pub max_q: f64,
     /// The largest Q a return can have, `(1 + novelty bonus) / (1 − γ)` (null for γ = 1).
     pub q_bound: f64,
-    /// The last second's max Q was more than 10 % above `q_bound`: the Q-values have diverged.
+    /// The last second's max Q was more than `DIVERGENCE_MARGIN` (10 %) above `q_bound`: the
+    /// Q-values have diverged.
     pub q_diverged: bool,
     /// Learner weights version minus the version that chose each sampled action (mean).
     pub policy_lag: f64,
@@ -559,15 +562,20 @@ pub fn run(
                         updates = status.updates,
                         max_q,
                         bound = divergence.bound(),
-                        "Q-values diverged: max Q is more than 10 % above the largest possible \
-                         return (1 + novelty bonus) / (1 - gamma); consider a lower gamma, \
-                         learner.huber or learner.max_grad_norm"
+                        limit = divergence.limit(),
+                        "Q-values diverged: max Q is {:.0} % above the largest possible return \
+                         (1 + novelty bonus) / (1 - gamma), more than the {:.0} % allowed; \
+                         consider a lower gamma, learner.huber or learner.max_grad_norm",
+                        (max_q / divergence.bound() - 1.0) * 100.0,
+                        DIVERGENCE_MARGIN * 100.0
                     ),
                     Some(Divergence::Recovered) => tracing::info!(
                         updates = status.updates,
                         max_q,
                         bound = divergence.bound(),
-                        "max Q is back within 10 % of the return bound"
+                        limit = divergence.limit(),
+                        "max Q is back within {:.0} % of the return bound",
+                        DIVERGENCE_MARGIN * 100.0
                     ),
                     None => {}
                 }

@@ -127,6 +127,7 @@ fn the_q_bound_is_the_largest_discounted_return_and_the_watch_reports_each_cross
 
     // Within the margin is overestimation near the bound, not divergence.
     let mut near = DivergenceWatch::new(100.0);
+    assert!((near.limit() - 110.0).abs() < 1e-9, "{}", near.limit());
     assert_eq!(near.observe(100.7), None);
     assert_eq!(near.observe(100.0 * (1.0 + DIVERGENCE_MARGIN)), None);
     assert_eq!(near.observe(111.0), Some(Divergence::Crossed));
