@@ -108,6 +108,11 @@ pub struct ExperimentArgs {
     /// finished (e.g. run folders gathered from other machines).
     #[arg(long)]
     pub report_only: bool,
+    /// Runs trained at once. Each run keeps about two cores busy (the actor's rendering and
+    /// the learner), so 1 on a 2-core machine and about half the cores on a larger one; more
+    /// runs at once make each slower, so their minutes no longer compare with a run alone.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    pub jobs: u64,
 }
 
 /// Where a role joins the network and which run it belongs to.

@@ -500,6 +500,7 @@ fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
     let opts = crate::train::TrainOptions {
         in_process: args.in_process,
         resume: args.resume,
+        label: None,
     };
     let summary = crate::train::train(config.clone(), opts, shutdown_flag())?;
     crate::progress!(
@@ -588,7 +589,7 @@ fn load_policy_and_encoder(
 }
 
 /// Greedy evaluation of a policy folder (checkpoint, run folder or shipped policy) with the
-/// encoder and action set it was trained with.
+/// encoder and action set it was trained with; `bar`: show a progress bar (on a terminal).
 pub fn evaluate_checkpoint(
     config: &Config,
     checkpoint: &std::path::Path,
@@ -596,11 +597,16 @@ pub fn evaluate_checkpoint(
     weather: latentdrive_common::config::Weather,
     episodes: usize,
     record: Option<&std::path::Path>,
+    bar: bool,
 ) -> Result<latentdrive_actor::eval::EvalReport> {
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     let (policy, encoder, cfg) = load_policy_and_encoder(config, checkpoint)?;
     let gpu = Gpu::new()?;
-    let bar = progress_bar(episodes as u64, "eval");
+    let bar = if bar {
+        progress_bar(episodes as u64, "eval")
+    } else {
+        ProgressBar::hidden()
+    };
     let report = latentdrive_actor::eval::evaluate(
         &cfg,
         &policy,
@@ -627,6 +633,7 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
         weather,
         episodes,
         args.record.as_deref(),
+        true,
     )?;
     if let Some(path) = &args.strip {
         write_eval_strip(
@@ -753,7 +760,7 @@ fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {
     let results = if args.report_only {
         crate::experiment::report(&plan)?
     } else {
-        crate::experiment::run(&config, &plan, shutdown_flag())?
+        crate::experiment::run(&config, &plan, args.jobs, shutdown_flag())?
     };
     crate::outln!(
         "{} runs; results in {}/results.md and results.csv",

@@ -11,8 +11,8 @@ use latentdrive_common::config::{Config, TrackKind, Weather};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
 
 /// An experiment plan (TOML).
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -242,110 +242,204 @@ fn keep_policy(checkpoint: &Path, to: &Path) -> Result<PathBuf> {
     Ok(to.to_path_buf())
 }
 
-/// Runs the plan (skipping finished runs), writing the results table and curves after each run.
-pub fn run(base: &Config, plan: &Plan, shutdown: Arc<AtomicBool>) -> Result<Vec<RunResult>> {
+/// Runs the plan (skipping finished runs), `jobs` runs at a time, writing the results table and
+/// curves after each run. The runs start in the plan's order (seed by seed); with `jobs` > 1
+/// each run's progress lines start with its `[i/n]`. A failed run stops new ones from starting;
+/// the runs in flight finish and keep their results, then the error is returned.
+pub fn run(
+    base: &Config,
+    plan: &Plan,
+    jobs: u64,
+    shutdown: Arc<AtomicBool>,
+) -> Result<Vec<RunResult>> {
     check_plan(plan)?;
-    let mut results = Vec::new();
+    anyhow::ensure!(jobs >= 1, "jobs must be at least 1");
     let runs = plan.runs();
     let n = runs.len();
-    for (i, (pc, track, seed)) in runs.into_iter().enumerate() {
-        if shutdown.load(std::sync::atomic::Ordering::SeqCst) {
-            anyhow::bail!("stopped; run the same command again to continue");
-        }
-        let dir = run_dir(plan, pc, track, seed);
-        let done = dir.join("result.json");
+    // Each run's result, in plan order: the finished ones now, the others as they finish.
+    let mut slots: Vec<Option<RunResult>> = Vec::with_capacity(n);
+    let mut todo = Vec::new();
+    for (i, &(pc, track, seed)) in runs.iter().enumerate() {
         let cfg = run_config(base, plan, pc, track, seed)?;
-        if let Some(before) = finished_result(&done, cfg.run.max_steps)? {
+        let done = run_dir(plan, pc, track, seed).join("result.json");
+        let before = finished_result(&done, cfg.run.max_steps)?;
+        if before.is_some() {
             crate::progress!(
                 "[{}/{n}] {} / {} / seed {seed}: done before",
                 i + 1,
                 pc.name,
                 track
             );
-            results.push(before);
-            continue;
-        }
-        if done.exists() {
-            // The plan's budget grew since: train on from the last checkpoint.
-            std::fs::remove_file(&done).with_context(|| format!("removing {}", done.display()))?;
-        }
-        let resume = dir.join("learner/checkpoints").exists();
-        crate::progress!(
-            "[{}/{n}] {} / {} / seed {seed}: training {} steps{}",
-            i + 1,
-            pc.name,
-            track,
-            cfg.run.max_steps,
-            if resume { " (resumed)" } else { "" }
-        );
-        let summary = train(
-            cfg.clone(),
-            TrainOptions {
-                in_process: false,
-                resume,
-            },
-            shutdown.clone(),
-        )?;
-        if shutdown.load(std::sync::atomic::Ordering::SeqCst) {
-            anyhow::bail!("stopped; run the same command again to continue");
-        }
-        let checkpoint = summary
-            .checkpoint
-            .clone()
-            .context("the run left no checkpoint")?;
-        // The final policy, kept beside the result in the folder shape of models/policy-*, so
-        // that a run's table entry can be re-evaluated once the checkpoints are gone.
-        let checkpoint = keep_policy(Path::new(&checkpoint), &dir.join("policy"))?
-            .display()
-            .to_string();
-        let eval_tracks = if plan.eval_tracks.is_empty() {
-            vec![track]
         } else {
-            plan.eval_tracks.clone()
-        };
-        let mut evals = Vec::new();
-        for &et in &eval_tracks {
-            for &ew in &plan.eval_weathers {
-                let report = crate::commands::evaluate_checkpoint(
-                    &cfg,
-                    Path::new(&checkpoint),
-                    et,
-                    ew,
-                    plan.eval_episodes,
-                    None,
-                )?;
-                crate::progress!(
-                    "  eval {} / {}: success {:.0}%",
-                    et,
-                    ew,
-                    report.success_rate * 100.0
-                );
-                evals.push(report);
-            }
+            todo.push((i, cfg));
         }
-        let (_, reached) = success_curve(&dir);
-        let result = RunResult {
-            config: pc.name.clone(),
-            track: track.to_string(),
-            seed,
-            env_steps: summary.env_steps,
-            max_steps: Some(cfg.run.max_steps),
-            seconds: summary.seconds,
-            steps_to_90: reached.map(|r| r.0),
-            seconds_to_90: reached.map(|r| r.1),
-            evals,
-            checkpoint,
-        };
-        std::fs::write(&done, serde_json::to_vec_pretty(&result)?)
-            .with_context(|| format!("writing {}", done.display()))?;
-        results.push(result);
-        // The tables and curves stay current: a plan stopped part way has them for what ran.
-        write_tables(plan, &results)?;
-        write_curves(plan)?;
+        slots.push(before);
     }
+    let parallel = jobs > 1 && todo.len() > 1;
+    let slots = Mutex::new(slots);
+    let next = AtomicUsize::new(0);
+    let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    let failed = AtomicBool::new(false);
+    let workers = (jobs as usize).min(todo.len());
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|| {
+                loop {
+                    if failed.load(Ordering::SeqCst) || shutdown.load(Ordering::SeqCst) {
+                        break;
+                    }
+                    let Some((i, cfg)) = todo.get(next.fetch_add(1, Ordering::SeqCst)) else {
+                        break;
+                    };
+                    let (pc, track, seed) = runs[*i];
+                    let tag = format!("[{}/{n}]", i + 1);
+                    let label = parallel.then(|| tag.clone());
+                    let outcome =
+                        run_one(plan, pc, track, seed, cfg.clone(), &tag, label, &shutdown)
+                            .and_then(|result| {
+                                let mut slots =
+                                    slots.lock().unwrap_or_else(PoisonError::into_inner);
+                                slots[*i] = Some(result);
+                                // The tables and curves stay current: a plan stopped part way has
+                                // them for what ran.
+                                let results: Vec<RunResult> =
+                                    slots.iter().flatten().cloned().collect();
+                                write_tables(plan, &results)?;
+                                write_curves(plan)
+                            });
+                    if let Err(e) = outcome {
+                        let e = e.context(format!("run {} / {track} / seed {seed}", pc.name));
+                        if !shutdown.load(Ordering::SeqCst) && workers > 1 {
+                            crate::progress!(
+                                "{tag} failed: {e:#}; the runs in flight finish, no new one starts"
+                            );
+                        }
+                        failed.store(true, Ordering::SeqCst);
+                        first_error
+                            .lock()
+                            .unwrap_or_else(PoisonError::into_inner)
+                            .get_or_insert(e);
+                        break;
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = first_error
+        .into_inner()
+        .unwrap_or_else(PoisonError::into_inner)
+    {
+        return Err(e);
+    }
+    if shutdown.load(Ordering::SeqCst) {
+        anyhow::bail!("stopped; run the same command again to continue");
+    }
+    let results: Vec<RunResult> = slots
+        .into_inner()
+        .unwrap_or_else(PoisonError::into_inner)
+        .into_iter()
+        .flatten()
+        .collect();
     write_tables(plan, &results)?;
     write_curves(plan)?;
     Ok(results)
+}
+
+/// One run: `train` (resumed from its checkpoint when it has one), the kept policy, the
+/// evaluations, and its `result.json`. `tag` is its `[i/n]`; `label` is set when several runs
+/// share the terminal.
+#[allow(clippy::too_many_arguments)]
+fn run_one(
+    plan: &Plan,
+    pc: &PlanConfig,
+    track: TrackKind,
+    seed: u64,
+    cfg: Config,
+    tag: &str,
+    label: Option<String>,
+    shutdown: &Arc<AtomicBool>,
+) -> Result<RunResult> {
+    let dir = run_dir(plan, pc, track, seed);
+    let done = dir.join("result.json");
+    if done.exists() {
+        // The plan's budget grew since: train on from the last checkpoint.
+        std::fs::remove_file(&done).with_context(|| format!("removing {}", done.display()))?;
+    }
+    let resume = dir.join("learner/checkpoints").exists();
+    crate::progress!(
+        "{tag} {} / {} / seed {seed}: training {} steps{}",
+        pc.name,
+        track,
+        cfg.run.max_steps,
+        if resume { " (resumed)" } else { "" }
+    );
+    let summary = train(
+        cfg.clone(),
+        TrainOptions {
+            in_process: false,
+            resume,
+            label: label.clone(),
+        },
+        shutdown.clone(),
+    )?;
+    if shutdown.load(Ordering::SeqCst) {
+        anyhow::bail!("stopped; run the same command again to continue");
+    }
+    let checkpoint = summary
+        .checkpoint
+        .clone()
+        .context("the run left no checkpoint")?;
+    // The final policy, kept beside the result in the folder shape of models/policy-*, so
+    // that a run's table entry can be re-evaluated once the checkpoints are gone.
+    let checkpoint = keep_policy(Path::new(&checkpoint), &dir.join("policy"))?
+        .display()
+        .to_string();
+    let eval_tracks = if plan.eval_tracks.is_empty() {
+        vec![track]
+    } else {
+        plan.eval_tracks.clone()
+    };
+    let prefix = label
+        .as_deref()
+        .map(|l| format!("{l} "))
+        .unwrap_or("  ".into());
+    let mut evals = Vec::new();
+    for &et in &eval_tracks {
+        for &ew in &plan.eval_weathers {
+            let report = crate::commands::evaluate_checkpoint(
+                &cfg,
+                Path::new(&checkpoint),
+                et,
+                ew,
+                plan.eval_episodes,
+                None,
+                label.is_none(),
+            )?;
+            crate::progress!(
+                "{prefix}eval {} / {}: success {:.0}%",
+                et,
+                ew,
+                report.success_rate * 100.0
+            );
+            evals.push(report);
+        }
+    }
+    let (_, reached) = success_curve(&dir);
+    let result = RunResult {
+        config: pc.name.clone(),
+        track: track.to_string(),
+        seed,
+        env_steps: summary.env_steps,
+        max_steps: Some(cfg.run.max_steps),
+        seconds: summary.seconds,
+        steps_to_90: reached.map(|r| r.0),
+        seconds_to_90: reached.map(|r| r.1),
+        evals,
+        checkpoint,
+    };
+    std::fs::write(&done, serde_json::to_vec_pretty(&result)?)
+        .with_context(|| format!("writing {}", done.display()))?;
+    Ok(result)
 }
 
 /// The run's `result.json` at `done` when it exists and covers `budget` environment steps

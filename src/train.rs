@@ -28,6 +28,9 @@ pub struct TrainOptions {
     pub in_process: bool,
     /// The learner resumes from its newest checkpoint, the replay service from its snapshot.
     pub resume: bool,
+    /// Set when several runs share the terminal (`experiment --jobs`): no progress bar, and
+    /// every progress line starts with this label.
+    pub label: Option<String>,
 }
 
 /// What a finished run reports.
@@ -135,8 +138,13 @@ pub fn train(
     let config_path = logs.join("roles.toml");
     std::fs::write(&config_path, cfg.to_toml())
         .with_context(|| format!("writing {}", config_path.display()))?;
+    let label = opts
+        .label
+        .as_deref()
+        .map(|l| format!("{l} "))
+        .unwrap_or_default();
     crate::progress!(
-        "run folder {}, network {}",
+        "{label}run folder {}, network {}",
         run_dir.display(),
         cfg.net.connect.join(", ")
     );
@@ -216,7 +224,11 @@ pub fn train(
     }
 
     // Progress, CSV, plots, supervision.
-    let bar = ProgressBar::new(cfg.run.max_steps.max(1));
+    let bar = if opts.label.is_some() {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(cfg.run.max_steps.max(1))
+    };
     bar.set_style(
         ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar())
@@ -240,8 +252,9 @@ pub fn train(
     }
     let started = Instant::now();
     let mut last_plot = Instant::now();
-    // Without a terminal (logs, CI, docker) the bar is hidden: print the line now and then.
-    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    // Without a terminal (logs, CI, docker) or with a label the bar is hidden: print the line
+    // now and then.
+    let tty = opts.label.is_none() && std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut last_line = Instant::now();
     let mut recent: VecDeque<bool> = VecDeque::new();
     let (mut env_steps, mut updates, mut episodes) = (0u64, 0u64, 0u64);
@@ -315,7 +328,7 @@ pub fn train(
         if !tty && last_line.elapsed() >= Duration::from_secs(10) {
             last_line = Instant::now();
             crate::progress!(
-                "[{:>5.0} s] {env_steps}/{} steps {line}",
+                "{label}[{:>5.0} s] {env_steps}/{} steps {line}",
                 started.elapsed().as_secs_f64(),
                 cfg.run.max_steps
             );

@@ -135,3 +135,70 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     assert!(result_path.exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `--jobs 2` trains two runs at once: each keeps its own folder, result and progress label,
+/// and the table has both.
+#[test]
+fn two_runs_at_once_each_keep_their_own_results() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = std::env::temp_dir().join(format!("latentdrive-jobs-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let plan = std::fs::read_to_string(root.join("config/plans/smoke.toml"))
+        .unwrap()
+        .replace(
+            "dir = \"runs/experiments/smoke\"",
+            &format!("dir = \"{}\"", dir.join("out").display()),
+        )
+        .replace("seeds = [1]", "seeds = [1, 2]")
+        .replace(
+            "eval_tracks = [\"right-turn\", \"left-turn\"]",
+            "eval_tracks = [\"right-turn\"]",
+        );
+    let plan_path = dir.join("plan.toml");
+    std::fs::write(&plan_path, plan).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
+        .current_dir(root)
+        .args(["experiment", "--jobs", "2", "--plan"])
+        .arg(&plan_path)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Both started before either finished: the second run's start comes before the first
+    // run's evaluation.
+    let started_2 = stdout
+        .find("[2/2] paper / right-turn / seed 2: training 400 steps")
+        .expect(&stdout);
+    let eval_1 = stdout.find("[1/2] eval right-turn / clear").expect(&stdout);
+    assert!(started_2 < eval_1, "{stdout}");
+    assert!(stdout.contains("[2/2] eval right-turn / clear"), "{stdout}");
+    for seed in [1u64, 2] {
+        let run = dir.join(format!("out/paper/right-turn/seed-{seed}"));
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("result.json")).unwrap())
+                .unwrap();
+        assert_eq!(r["seed"].as_u64(), Some(seed));
+        // Each run's replay counted its own actors' steps only (the runs' keys are apart).
+        let steps = r["env_steps"].as_u64().unwrap();
+        assert!((400..800).contains(&steps), "seed {seed}: {steps} steps");
+        assert!(run.join("policy/online.safetensors").exists());
+    }
+    let csv = std::fs::read_to_string(dir.join("out/results.csv")).unwrap();
+    let seeds: Vec<&str> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(2).unwrap())
+        .collect();
+    assert_eq!(seeds, ["1", "2"], "{csv}");
+    let md = std::fs::read_to_string(dir.join("out/results.md")).unwrap();
+    assert!(
+        md.contains("| paper | right-turn | right-turn | clear | 2 |"),
+        "{md}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
