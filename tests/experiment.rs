@@ -3,30 +3,46 @@
 //! larger budget, which trains the run on from its checkpoint. `--report-only` rewrites the
 //! tables from what finished.
 
-use std::process::Command;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// A fresh folder `latentdrive-<name>-<pid>` in the temp dir holding `plan.toml`: the smoke plan
+/// writing to `<folder>/out`, with each `(from, to)` edit applied (every `from` must be there).
+fn smoke_plan(name: &str, edits: &[(&str, &str)]) -> (PathBuf, PathBuf) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = std::env::temp_dir().join(format!("latentdrive-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = format!("dir = \"{}\"", dir.join("out").display());
+    let mut plan = std::fs::read_to_string(root.join("config/plans/smoke.toml")).unwrap();
+    for (from, to) in [("dir = \"runs/experiments/smoke\"", out.as_str())]
+        .iter()
+        .chain(edits)
+    {
+        assert!(plan.contains(from), "the smoke plan no longer has `{from}`");
+        plan = plan.replace(from, to);
+    }
+    let plan_path = dir.join("plan.toml");
+    std::fs::write(&plan_path, plan).unwrap();
+    (dir, plan_path)
+}
+
+/// `latentdrive experiment <args> --plan <plan>`, from the repository root.
+fn experiment(args: &[&str], plan: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_latentdrive"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("experiment")
+        .args(args)
+        .arg("--plan")
+        .arg(plan)
+        .output()
+        .unwrap()
+}
 
 #[test]
 fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let dir = std::env::temp_dir().join(format!("latentdrive-experiment-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let plan = std::fs::read_to_string(root.join("config/plans/smoke.toml"))
-        .unwrap()
-        .replace(
-            "dir = \"runs/experiments/smoke\"",
-            &format!("dir = \"{}\"", dir.join("out").display()),
-        );
-    let plan_path = dir.join("plan.toml");
-    std::fs::write(&plan_path, plan).unwrap();
-    let run = || {
-        Command::new(env!("CARGO_BIN_EXE_latentdrive"))
-            .current_dir(root)
-            .args(["experiment", "--plan"])
-            .arg(&plan_path)
-            .output()
-            .unwrap()
-    };
+    let (dir, plan_path) = smoke_plan("experiment", &[]);
+    let run = || experiment(&[], &plan_path);
     let out = run();
     assert!(
         out.status.success(),
@@ -61,7 +77,7 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     let result: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("result.json")).unwrap())
             .unwrap();
-    let policy = std::path::PathBuf::from(result["checkpoint"].as_str().unwrap());
+    let policy = PathBuf::from(result["checkpoint"].as_str().unwrap());
     assert_eq!(policy, run_dir.join("policy"));
     for f in ["online.safetensors", "config.toml", "learner_state.json"] {
         let len = std::fs::metadata(policy.join(f)).unwrap().len();
@@ -71,12 +87,7 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     let csv_path = dir.join("out/results.csv");
     std::fs::remove_file(&csv_path).unwrap();
     std::fs::remove_file(dir.join("out/curves-right-turn.png")).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
-        .current_dir(root)
-        .args(["experiment", "--report-only", "--plan"])
-        .arg(&plan_path)
-        .output()
-        .unwrap();
+    let out = experiment(&["--report-only"], &plan_path);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
     assert!(!stdout.contains("training"), "{stdout}");
@@ -92,7 +103,7 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     );
     // A larger budget continues the run from its checkpoint instead of starting over.
     let result_path = dir.join("out/paper/right-turn/seed-1/result.json");
-    let steps = |path: &std::path::Path| -> (u64, u64) {
+    let steps = |path: &Path| -> (u64, u64) {
         let r: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
         (
@@ -140,29 +151,17 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
 /// and the table has both.
 #[test]
 fn two_runs_at_once_each_keep_their_own_results() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let dir = std::env::temp_dir().join(format!("latentdrive-jobs-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let plan = std::fs::read_to_string(root.join("config/plans/smoke.toml"))
-        .unwrap()
-        .replace(
-            "dir = \"runs/experiments/smoke\"",
-            &format!("dir = \"{}\"", dir.join("out").display()),
-        )
-        .replace("seeds = [1]", "seeds = [1, 2]")
-        .replace(
-            "eval_tracks = [\"right-turn\", \"left-turn\"]",
-            "eval_tracks = [\"right-turn\"]",
-        );
-    let plan_path = dir.join("plan.toml");
-    std::fs::write(&plan_path, plan).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
-        .current_dir(root)
-        .args(["experiment", "--jobs", "2", "--plan"])
-        .arg(&plan_path)
-        .output()
-        .unwrap();
+    let (dir, plan_path) = smoke_plan(
+        "jobs",
+        &[
+            ("seeds = [1]", "seeds = [1, 2]"),
+            (
+                "eval_tracks = [\"right-turn\", \"left-turn\"]",
+                "eval_tracks = [\"right-turn\"]",
+            ),
+        ],
+    );
+    let out = experiment(&["--jobs", "2"], &plan_path);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
