@@ -511,8 +511,10 @@ pub struct ReplayConfig {
     pub alpha: f64,
     /// Importance-sampling exponent β at the start; it anneals linearly to 1.
     pub beta_start: f64,
-    /// Sampled batches over which β reaches 1.
+    /// Sampled batches over which β reaches 1 (0: 1 at once).
     pub beta_steps: u64,
+    /// Added to every updated priority, so that no transition becomes impossible to draw.
+    pub priority_epsilon: f64,
     /// Snapshot the table to the run folder this often, seconds (a write-ahead log covers
     /// the time between).
     pub snapshot_every_s: f64,
@@ -531,16 +533,27 @@ impl Default for ReplayConfig {
             alpha: 0.6,
             beta_start: 0.4,
             beta_steps: 100_000,
+            priority_epsilon: 1e-6,
             snapshot_every_s: 10.0,
             seed: 11,
         }
     }
 }
 
+/// The largest replay capacity (about 9 GB of transitions).
+pub const MAX_CAPACITY: usize = 1 << 24;
+
 impl ReplayConfig {
+    /// The checks that keep the table sound: a capacity in `1..=MAX_CAPACITY`, a minimum size
+    /// within it, `alpha` and `beta_start` in `[0, 1]`, a positive `priority_epsilon`, a
+    /// non-negative ratio and a tolerance of at least one insert (with less, inserts and
+    /// samples block each other once the minimum size is reached).
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.capacity == 0 {
-            return Err(invalid("replay.capacity", "must be at least 1"));
+        if !(1..=MAX_CAPACITY).contains(&self.capacity) {
+            return Err(invalid(
+                "replay.capacity",
+                format!("must be between 1 and {MAX_CAPACITY}"),
+            ));
         }
         if self.min_size == 0 || self.min_size > self.capacity {
             return Err(invalid(
@@ -557,10 +570,16 @@ impl ReplayConfig {
         if !(self.rate_tolerance >= 1.0 && self.rate_tolerance.is_finite()) {
             return Err(invalid("replay.rate_tolerance", "must be at least 1"));
         }
-        if !(0.0..=1.0).contains(&self.alpha) || !(0.0..=1.0).contains(&self.beta_start) {
+        if !(0.0..=1.0).contains(&self.alpha) {
+            return Err(invalid("replay.alpha", "must be in [0, 1]"));
+        }
+        if !(0.0..=1.0).contains(&self.beta_start) {
+            return Err(invalid("replay.beta_start", "must be in [0, 1]"));
+        }
+        if !(self.priority_epsilon > 0.0 && self.priority_epsilon.is_finite()) {
             return Err(invalid(
-                "replay.alpha",
-                "alpha and beta_start must be in [0, 1]",
+                "replay.priority_epsilon",
+                "must be positive and finite",
             ));
         }
         if self.snapshot_every_s.is_nan() || self.snapshot_every_s <= 0.0 {
@@ -588,6 +607,8 @@ pub struct LearnerConfig {
     pub double_dqn: bool,
     /// Huber instead of ½·td² loss (off in the paper).
     pub huber: bool,
+    /// Where the Huber loss turns from quadratic to linear.
+    pub huber_delta: f64,
     /// Clip each parameter's gradient to this L2 norm before Adam (0: off).
     pub max_grad_norm: f64,
     /// Save a checkpoint every this many updates.
@@ -612,6 +633,7 @@ impl Default for LearnerConfig {
             weights_period: 256,
             double_dqn: false,
             huber: false,
+            huber_delta: 1.0,
             max_grad_norm: 10.0,
             checkpoint_every: 5000,
             requests_in_flight: 4,
@@ -633,6 +655,12 @@ impl LearnerConfig {
         if !(self.learning_rate > 0.0 && self.learning_rate < 1.0) {
             return Err(invalid("learner.learning_rate", "must be in (0, 1)"));
         }
+        if !(self.huber_delta > 0.0 && self.huber_delta.is_finite()) {
+            return Err(invalid("learner.huber_delta", "must be positive and finite"));
+        }
+        if !(self.max_grad_norm >= 0.0 && self.max_grad_norm.is_finite()) {
+            return Err(invalid("learner.max_grad_norm", "must be 0 (off) or positive"));
+        }
         if self.target_update_period == 0 || self.weights_period == 0 || self.checkpoint_every == 0
         {
             return Err(invalid(
@@ -646,6 +674,9 @@ impl LearnerConfig {
                 "must be between 1 and 64",
             ));
         }
+        if self.threads == 0 || self.threads > 256 {
+            return Err(invalid("learner.threads", "must be between 1 and 256"));
+        }
         Ok(())
     }
 }
@@ -658,6 +689,9 @@ pub struct ActorConfig {
     pub envs: usize,
     /// Transitions per published message.
     pub publish_batch: usize,
+    /// Messages held while no replay service is alive; beyond this the oldest are dropped
+    /// (and counted in the actor's status).
+    pub outbox_batches: usize,
     /// Model folder of the perception encoder.
     pub encoder: String,
     /// ε at the start (the paper's 0.9).
@@ -686,6 +720,7 @@ impl Default for ActorConfig {
         ActorConfig {
             envs: 8,
             publish_batch: 64,
+            outbox_batches: 4096,
             encoder: "models/encoder-default".into(),
             epsilon_start: 0.9,
             epsilon_end: 0.05,
@@ -707,6 +742,12 @@ impl ActorConfig {
         }
         if self.publish_batch == 0 || self.publish_batch > 4096 {
             return Err(invalid("actor.publish_batch", "must be between 1 and 4096"));
+        }
+        if self.outbox_batches == 0 || self.outbox_batches > 1 << 20 {
+            return Err(invalid(
+                "actor.outbox_batches",
+                "must be between 1 and 1048576",
+            ));
         }
         for (key, v) in [
             ("actor.epsilon_start", self.epsilon_start),
@@ -743,6 +784,18 @@ pub struct EvalConfig {
     pub seed: u64,
     /// Environments evaluated together.
     pub envs: usize,
+}
+
+impl EvalConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.episodes == 0 {
+            return Err(invalid("eval.episodes", "must be at least 1"));
+        }
+        if self.envs == 0 || self.envs > 256 {
+            return Err(invalid("eval.envs", "must be between 1 and 256"));
+        }
+        Ok(())
+    }
 }
 
 impl Default for EvalConfig {
@@ -795,7 +848,46 @@ impl Config {
         self.replay.validate()?;
         self.learner.validate()?;
         self.collect.validate()?;
-        self.perception.validate()
+        self.perception.validate()?;
+        self.eval.validate()?;
+        self.validate_across_sections()
+    }
+
+    /// What no section can check alone: settings that would deadlock the rate limiter or can
+    /// never be sampled.
+    fn validate_across_sections(&self) -> Result<(), ConfigError> {
+        let (replay, learner) = (&self.replay, &self.learner);
+        if learner.batch_size > replay.capacity {
+            return Err(invalid(
+                "learner.batch_size",
+                format!(
+                    "{} is larger than replay.capacity ({}): no batch could ever be sampled",
+                    learner.batch_size, replay.capacity
+                ),
+            ));
+        }
+        // The limiter's window is two tolerances wide; it must hold one published batch of
+        // inserts and one sampled batch, or inserts and samples block each other for good.
+        let spi = replay.samples_per_insert;
+        let window = 2.0 * spi * replay.rate_tolerance;
+        let needed = spi * self.actor.publish_batch as f64 + learner.batch_size as f64;
+        if spi > 0.0 && window < needed {
+            return Err(invalid(
+                "replay.rate_tolerance",
+                format!(
+                    "{} inserts leave the rate limiter a window of {window} samples, less than \
+                     one published batch (actor.publish_batch = {}, {} samples) and one \
+                     learner batch ({}): inserts and samples would block each other; raise it \
+                     to at least {}",
+                    replay.rate_tolerance,
+                    self.actor.publish_batch,
+                    spi * self.actor.publish_batch as f64,
+                    learner.batch_size,
+                    (needed / (2.0 * spi)).ceil()
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// The configuration as TOML, for start-up logs and checkpoints.
@@ -874,6 +966,34 @@ mod tests {
         assert!(err.to_string().contains("sim.dt"), "{err}");
         let err = Config::from_toml("[sim]\ntrack = \"loop\"\n").unwrap_err();
         assert!(err.to_string().contains("unknown variant"), "{err}");
+    }
+
+    #[test]
+    fn settings_that_would_deadlock_or_never_sample_are_refused() {
+        let err = Config::from_toml("[learner]\nbatch_size = 8000\n").unwrap_err();
+        assert!(err.to_string().contains("learner.batch_size"), "{err}");
+        // One published batch of 64 at 512 samples per insert needs a window of 32 768 + 512
+        // samples: a tolerance of 32 inserts (window 32 768) is one short of it.
+        let err = Config::from_toml("[replay]\nrate_tolerance = 32.0\n").unwrap_err();
+        assert!(err.to_string().contains("replay.rate_tolerance"), "{err}");
+        assert!(err.to_string().contains("at least 33"), "{err}");
+        assert!(Config::from_toml("[replay]\nrate_tolerance = 33.0\n").is_ok());
+        // With the limiter off, any tolerance of at least one insert will do.
+        assert!(
+            Config::from_toml("[replay]\nsamples_per_insert = 0.0\nrate_tolerance = 1.0\n")
+                .is_ok()
+        );
+        for (text, key) in [
+            ("[replay]\ncapacity = 20000000\n", "replay.capacity"),
+            ("[replay]\npriority_epsilon = 0.0\n", "replay.priority_epsilon"),
+            ("[learner]\nhuber_delta = -1.0\n", "learner.huber_delta"),
+            ("[learner]\nthreads = 0\n", "learner.threads"),
+            ("[actor]\noutbox_batches = 0\n", "actor.outbox_batches"),
+            ("[eval]\nepisodes = 0\n", "eval.episodes"),
+        ] {
+            let err = Config::from_toml(text).unwrap_err();
+            assert!(err.to_string().contains(key), "{text}: {err}");
+        }
     }
 
     #[test]

@@ -18,8 +18,9 @@ use std::fmt;
 /// Root of every key.
 pub const ROOT: &str = "latentdrive";
 
-/// The roles of a run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+/// The roles of a run (in JSON: their names, `"actor"`, `"replay"`, …).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Role {
     Actor,
     Replay,

@@ -1,13 +1,17 @@
-//! Shared pieces of LatentDrive: the 13 semantic classes with their stable ids, the typed
-//! configuration and a small deterministic random number generator.
+//! Shared pieces of LatentDrive, where the roles meet: the 13 semantic classes, the one typed
+//! configuration, the zenoh keys, the wire format and the JSON messages (statuses included),
+//! the run-folder layout, the sequence-number layout, and a small deterministic RNG.
 
 pub mod classes;
 pub mod config;
 pub mod image;
 pub mod keys;
+pub mod layout;
 pub mod messages;
 pub mod net;
 pub mod rng;
+pub mod sequence;
+pub mod status;
 pub mod transition;
 pub mod wire;
 

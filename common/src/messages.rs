@@ -13,6 +13,10 @@ pub enum JsonError {
     Parse(#[from] serde_json::Error),
     #[error("message version {found}, this build reads {JSON_VERSION}")]
     Version { found: u32 },
+    #[error("no status message is published by the {0} role")]
+    Role(crate::keys::Role),
+    #[error("not a valid CSV row for this record: {0}")]
+    Csv(#[from] csv::Error),
 }
 
 /// `replay/flow`: the replay service's pace signal, published several times a second.
@@ -56,6 +60,109 @@ pub struct EpisodeSummary {
     pub t_ms: u64,
 }
 
+/// One row of a run's `episodes.csv`: an [`EpisodeSummary`] without its version and lane
+/// details, fractions rounded to four decimals and the return to three. Columns are read by
+/// their names in the header, so files with more or reordered columns read too.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    pub t_ms: u64,
+    pub actor: u32,
+    pub env: usize,
+    pub episode: u64,
+    pub track: String,
+    pub weather: String,
+    pub seed: u64,
+    #[serde(rename = "return")]
+    pub ret: f64,
+    pub length: u32,
+    pub crashed: bool,
+    pub success: bool,
+    pub own_lane_fraction: f64,
+    pub mean_abs_dsteer: f64,
+    pub epsilon: f64,
+    pub policy_version: u64,
+    pub env_steps: u64,
+}
+
+/// One row of `<run>/learner/metrics.csv`: one second of learning (means over its updates).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LearnerMetrics {
+    pub t_ms: u64,
+    pub updates: u64,
+    pub updates_per_sec: f64,
+    pub loss: f64,
+    pub mean_q: f64,
+    pub max_q: f64,
+    pub policy_lag: f64,
+    pub weights_version: u64,
+}
+
+fn round(x: f64, decimals: i32) -> f64 {
+    let k = 10f64.powi(decimals);
+    (x * k).round() / k
+}
+
+impl From<&EpisodeSummary> for EpisodeRecord {
+    fn from(e: &EpisodeSummary) -> Self {
+        EpisodeRecord {
+            t_ms: e.t_ms,
+            actor: e.actor,
+            env: e.env,
+            episode: e.episode,
+            track: e.track.clone(),
+            weather: e.weather.clone(),
+            seed: e.seed,
+            ret: round(e.ret, 3),
+            length: e.length,
+            crashed: e.crashed,
+            success: e.success,
+            own_lane_fraction: round(e.own_lane_fraction, 4),
+            mean_abs_dsteer: round(e.mean_abs_dsteer, 4),
+            epsilon: round(e.epsilon, 4),
+            policy_version: e.policy_version,
+            env_steps: e.env_steps,
+        }
+    }
+}
+
+/// Appends CSV rows of `T` to a file, with the header when the file is new.
+pub struct CsvLog<T> {
+    writer: csv::Writer<std::fs::File>,
+    _row: std::marker::PhantomData<T>,
+}
+
+impl<T: Serialize> CsvLog<T> {
+    /// Opens `path`: `append` keeps its rows (a resumed run), otherwise it starts over.
+    pub fn open(path: &std::path::Path, append: bool) -> std::io::Result<CsvLog<T>> {
+        let keep = append && std::fs::metadata(path).is_ok_and(|m| m.len() > 0);
+        let file = if keep {
+            std::fs::OpenOptions::new().append(true).open(path)?
+        } else {
+            std::fs::File::create(path)?
+        };
+        let writer = csv::WriterBuilder::new().has_headers(!keep).from_writer(file);
+        Ok(CsvLog {
+            writer,
+            _row: std::marker::PhantomData,
+        })
+    }
+
+    /// Writes one row and flushes it to the operating system.
+    pub fn push(&mut self, row: &T) -> std::io::Result<()> {
+        self.writer.serialize(row).map_err(std::io::Error::other)?;
+        self.writer.flush()
+    }
+}
+
+/// Every row of a CSV file of `T`, by column names; a row that does not read is an error naming
+/// its line.
+pub fn read_csv<T: for<'de> Deserialize<'de>>(text: &str) -> Result<Vec<T>, JsonError> {
+    csv::Reader::from_reader(text.as_bytes())
+        .deserialize()
+        .collect::<Result<Vec<T>, csv::Error>>()
+        .map_err(JsonError::Csv)
+}
+
 /// Parses a JSON message and checks its version field `v`.
 pub fn parse<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, JsonError> {
     #[derive(Deserialize)]
@@ -72,6 +179,31 @@ pub fn parse<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, JsonError>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn episode_rows_read_by_column_name() {
+        // The column order of the runs in results/ (2026-12), with one column added.
+        let text = "t_ms,actor,env,episode,track,weather,seed,return,length,crashed,success,own_lane_fraction,mean_abs_dsteer,epsilon,policy_version,env_steps,extra\n\
+                    1797365493441,0,2,8589934592,left-turn,clear,11217,1.998,8,true,false,0.6250,0.3429,0.8995,0,56,x\n";
+        let rows: Vec<EpisodeRecord> = read_csv(text).unwrap();
+        assert_eq!(rows.len(), 1);
+        assert_eq!((rows[0].env_steps, rows[0].success, rows[0].ret), (56, false, 1.998));
+        assert!(read_csv::<EpisodeRecord>("t_ms,success\n1,maybe\n").is_err());
+
+        let dir = std::env::temp_dir().join(format!("ld-csv-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("episodes.csv");
+        let mut row = rows[0].clone();
+        {
+            let mut log = CsvLog::open(&path, false).unwrap();
+            log.push(&row).unwrap();
+        }
+        row.env_steps = 99;
+        CsvLog::open(&path, true).unwrap().push(&row).unwrap();
+        let back: Vec<EpisodeRecord> = read_csv(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(back.iter().map(|r| r.env_steps).collect::<Vec<_>>(), vec![56, 99]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn flow_round_trips_and_versions_are_checked() {

@@ -13,7 +13,7 @@
 //! | 6      | 1    | kind        | u8, [`Kind`]                                  |
 //! | 7      | 1    | reserved    | must be 0                                     |
 //! | 8      | 4    | sender      | u32                                           |
-//! | 12     | 8    | sequence    | u64                                           |
+//! | 12     | 8    | sequence    | u64, bit layout in [`crate::sequence`]        |
 //! | 20     | 4    | payload_len | u32, must equal the bytes after the header    |
 //!
 //! Payloads by kind:
@@ -448,6 +448,13 @@ impl WireStats {
             .or_insert(0) += 1;
     }
 
+    /// Counts one message that decoded but cannot be used, under `reason` (e.g.
+    /// `actor_mismatch`, `stale_request`).
+    pub fn reject_as(&mut self, reason: &str) {
+        self.rejected += 1;
+        *self.rejected_by_reason.entry(reason.to_owned()).or_insert(0) += 1;
+    }
+
     /// Counts a decoding result: accepted if `Ok`, rejected by reason if `Err`.
     pub fn record<T>(&mut self, result: &Result<T, WireError>) {
         match result {
@@ -520,6 +527,28 @@ fn put_f32s(out: &mut Vec<u8>, xs: &[f32]) {
     for x in xs {
         out.extend_from_slice(&x.to_le_bytes());
     }
+}
+
+/// Appends one transition record ([`TRANSITION_BYTES`], the layout in the table above): the one
+/// definition of a transition's bytes, used on the wire and in the replay service's files.
+pub fn put_transition(out: &mut Vec<u8>, t: &Transition) {
+    write_transition(t, out);
+}
+
+/// Reads one transition record written by [`put_transition`]: exactly [`TRANSITION_BYTES`]
+/// bytes, checked as on the wire (flags, the action below `num_actions`, finite floats).
+pub fn read_transition_record(bytes: &[u8], num_actions: u8) -> Result<Transition, WireError> {
+    if bytes.len() != TRANSITION_BYTES {
+        return Err(WireError::LengthMismatch {
+            declared: TRANSITION_BYTES,
+            actual: bytes.len(),
+        });
+    }
+    let limits = Limits {
+        num_actions,
+        ..Limits::default()
+    };
+    read_transition(&mut Reader::new(bytes), &limits, 0)
 }
 
 fn write_transition(t: &Transition, out: &mut Vec<u8>) {
@@ -1588,7 +1617,7 @@ mod tests {
         t.step = 0x0506_0708;
         t.episode = 0x1112_1314_1516_1718;
         t.policy_version = 0x2122_2324_2526_2728;
-        let bytes = encode_transitions(0xAABB_CCDD, 0x0011_2233_4455_6677, &[t]);
+        let bytes = encode_transitions(0xAABB_CCDD, 0x0011_2233_4455_6677, &[t.clone()]);
         assert_eq!(bytes.len(), HEADER_BYTES + 4 + TRANSITION_BYTES);
         assert_eq!(&bytes[0..4], b"LDRV");
         assert_eq!(&bytes[4..6], &[1, 0]);
@@ -1611,6 +1640,19 @@ mod tests {
         assert_eq!(&r[524..528], &[0x08, 0x07, 0x06, 0x05]);
         assert_eq!(&r[528..536], &0x1112_1314_1516_1718u64.to_le_bytes());
         assert_eq!(&r[536..544], &0x2122_2324_2526_2728u64.to_le_bytes());
+        // The record alone, as the replay service's files hold it: the same bytes.
+        let mut record = Vec::new();
+        put_transition(&mut record, &t);
+        assert_eq!(record.as_slice(), r);
+        assert_eq!(read_transition_record(r, 3).unwrap(), t);
+        assert!(matches!(
+            read_transition_record(r, 2),
+            Err(WireError::ActionOutOfRange { .. })
+        ));
+        assert!(matches!(
+            read_transition_record(&r[..543], 3),
+            Err(WireError::LengthMismatch { .. })
+        ));
     }
 
     #[test]

@@ -1,4 +1,5 @@
-//! DQN updates per second at batch 512 (random finite transitions), printed as one JSON line
+//! DQN updates per second at batch 512 (random finite transitions) with the default
+//! configuration's learner (the paper's setting), printed as one JSON line
 //! `{"updates_per_sec": .., "threads": .., "batch": 512, "seconds": ..}`.
 //!
 //! The backend's rayon pool gets `RAYON_NUM_THREADS` threads (1 when unset, as the learner
@@ -12,7 +13,7 @@
 //! `BENCH_SECONDS` sets the timed duration (default 10). Under `cargo test` (no `--bench`
 //! argument) it runs a handful of updates as a smoke test.
 
-use latentdrive_learner::dqn::bench_updates;
+use latentdrive_learner::dqn::{DqnConfig, bench_updates};
 
 fn main() {
     let full = std::env::args().any(|a| a == "--bench");
@@ -37,7 +38,7 @@ fn main() {
         0.0
     };
     let batch = 512;
-    let rate = bench_updates(batch, seconds);
+    let rate = bench_updates(&DqnConfig::default(), batch, seconds);
     assert!(rate.is_finite() && rate > 0.0, "updates/s = {rate}");
     println!(
         "{}",

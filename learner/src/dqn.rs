@@ -2,90 +2,56 @@
 //! one-step (or n-step) TD loss, weighted by the importance-sampling weights of prioritized
 //! replay. [`Dqn::update`] follows CleanRL's `dqn.py` top to bottom.
 //!
-//! A checkpoint folder holds `online.safetensors`, `target.safetensors`, `optimizer.bin` (Adam's
-//! moments) and `dqn_state.json` (update count and configuration), each written through a
-//! temporary file and a rename, the state file last: a folder with a state file is complete.
+//! A checkpoint folder holds `online.safetensors` (the policy crate's weights file),
+//! `target.safetensors`, `optimizer.bin` (Adam's moments) and `dqn_state.json` (update count
+//! and configuration), each written atomically (synced, renamed), the state file last: a folder
+//! with a state file is complete.
 
-use crate::qnet::{MAX_ACTIONS, QNetError, QNetwork, QPolicy};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::tensor::Bytes;
 use latentdrive_common::Rng;
+use latentdrive_common::config::{Config, ConfigError, LearnerConfig};
 use latentdrive_common::transition::{LATENT_DIM, SampledTransition, Transition};
+use latentdrive_policy::folder::{WEIGHTS_FILE, write_atomic};
+use latentdrive_policy::qnet::{MAX_ACTIONS, QNetError, QNetwork, QPolicy};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Hyperparameters of the DQN.
+/// The DQN's hyperparameters: the `[learner]` section of the configuration and the size of the
+/// action set (`sim.actions`). It has no numbers of its own: [`DqnConfig::default`] is
+/// [`Config::default`]'s, and it is checked by the configuration's one validation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct DqnConfig {
     /// Size of the action set (3 in the paper; 5, 7 or 9 for finer steering).
     pub num_actions: usize,
-    /// Discount factor γ.
-    pub gamma: f64,
-    /// Adam's learning rate.
-    pub learning_rate: f64,
-    /// The target network is refreshed after every this many updates.
-    pub target_update_period: u64,
-    /// Double DQN targets: the online network picks the next action, the target network
-    /// values it.
-    pub double_dqn: bool,
-    /// Huber loss instead of ½·td².
-    pub huber: bool,
-    /// Where the Huber loss turns from quadratic to linear.
-    pub huber_delta: f64,
-    /// Seed of the weight initialization.
-    pub seed: u64,
-    /// Clip each parameter's gradient to this L2 norm before Adam (0: no clipping).
-    pub max_grad_norm: f64,
+    /// γ, the learning rate, target period, Double DQN, Huber loss and δ, clipping, seed.
+    pub learner: LearnerConfig,
 }
 
 impl Default for DqnConfig {
     fn default() -> Self {
-        DqnConfig {
-            num_actions: 3,
-            gamma: 0.999,
-            learning_rate: 1e-3,
-            target_update_period: 256,
-            double_dqn: false,
-            huber: false,
-            huber_delta: 1.0,
-            seed: 0,
-            max_grad_norm: 0.0,
-        }
+        DqnConfig::from_config(&Config::default())
     }
 }
 
 impl DqnConfig {
-    /// Checks the ranges of the hyperparameters.
+    /// The DQN of a configuration.
+    pub fn from_config(cfg: &Config) -> DqnConfig {
+        DqnConfig {
+            num_actions: cfg.sim.actions.len(),
+            learner: cfg.learner.clone(),
+        }
+    }
+
+    /// The configuration's own checks of `[learner]`, and the action count the network allows.
     pub fn validate(&self) -> Result<(), DqnError> {
-        let bad = |what: &str| Err(DqnError::Config(what.to_string()));
         if !(1..=MAX_ACTIONS).contains(&self.num_actions) {
-            return bad(&format!(
-                "num_actions = {} is outside 1..={MAX_ACTIONS}",
-                self.num_actions
-            ));
+            return Err(DqnError::Actions(self.num_actions));
         }
-        if !(0.0..=1.0).contains(&self.gamma) {
-            return bad(&format!("gamma = {} is outside [0, 1]", self.gamma));
-        }
-        if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) {
-            return bad(&format!(
-                "learning_rate = {} must be positive",
-                self.learning_rate
-            ));
-        }
-        if self.target_update_period == 0 {
-            return bad("target_update_period must be at least 1");
-        }
-        if !(self.huber_delta > 0.0 && self.huber_delta.is_finite()) {
-            return bad(&format!(
-                "huber_delta = {} must be positive",
-                self.huber_delta
-            ));
-        }
-        Ok(())
+        self.learner.validate().map_err(DqnError::Config)
     }
 }
 
@@ -93,8 +59,11 @@ impl DqnConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum DqnError {
     /// A hyperparameter is out of range.
-    #[error("invalid DQN configuration: {0}")]
-    Config(String),
+    #[error(transparent)]
+    Config(ConfigError),
+    /// The action count is outside what the network allows.
+    #[error("invalid action count {0} (expected 1..={MAX_ACTIONS})")]
+    Actions(usize),
     /// A batch that cannot be learned from (empty, an action out of range, a non-finite value).
     #[error("invalid batch: {0}")]
     Batch(String),
@@ -199,10 +168,14 @@ impl DivergenceWatch {
 struct DqnState {
     format: String,
     updates: u64,
-    config: DqnConfig,
+    /// Version 2: [`DqnConfig`]; version 1 held a flat list of hyperparameters, read only for
+    /// its `num_actions`.
+    config: serde_json::Value,
 }
 
-const STATE_FORMAT: &str = "latentdrive-dqn/1";
+const STATE_FORMAT: &str = "latentdrive-dqn/2";
+/// Checkpoints of the format before the hyperparameters became the configuration's.
+const STATE_FORMAT_1: &str = "latentdrive-dqn/1";
 
 /// A batch as tensors: what the online network learns from (`states`, `actions`, `weights`, on
 /// the autodiff device) and what the target is computed from (`rewards`, `next_states`,
@@ -229,11 +202,11 @@ pub struct Dqn {
 }
 
 impl Dqn {
-    /// A fresh DQN: online weights drawn with `cfg.seed`, the target a copy of them.
+    /// A fresh DQN: online weights drawn with `cfg.learner.seed`, the target a copy of them.
     pub fn new(cfg: DqnConfig) -> Result<Dqn, DqnError> {
         cfg.validate()?;
         let device = Device::default().autodiff();
-        device.seed(cfg.seed);
+        device.seed(cfg.learner.seed);
         let online = QNetwork::new(cfg.num_actions, &device);
         let target = online.valid();
         let optimizer = adam(&cfg);
@@ -272,8 +245,8 @@ impl Dqn {
             .gather(1, b.actions)
             .squeeze_dim::<1>(1);
         let td = td_target - old_val.clone();
-        let per_item = if self.cfg.huber {
-            huber(td.clone(), self.cfg.huber_delta)
+        let per_item = if self.cfg.learner.huber {
+            huber(td.clone(), self.cfg.learner.huber_delta)
         } else {
             td.clone().square().mul_scalar(0.5)
         };
@@ -284,11 +257,11 @@ impl Dqn {
         let grads = GradientsParams::from_grads(loss.backward(), &self.online);
         self.online = self
             .optimizer
-            .step(self.cfg.learning_rate, self.online.clone(), grads);
+            .step(self.cfg.learner.learning_rate, self.online.clone(), grads);
 
         // Update the target network.
         self.updates += 1;
-        if self.updates.is_multiple_of(self.cfg.target_update_period) {
+        if self.updates.is_multiple_of(self.cfg.learner.target_update_period) {
             self.target = self.online.valid();
         }
         Ok(stats)
@@ -298,7 +271,7 @@ impl Dqn {
     /// Double DQN its value of the online network's greedy action.
     fn td_target(&self, b: &BatchTensors) -> Tensor<1> {
         let target_q = self.target.forward(b.next_states.clone());
-        let next_value = if self.cfg.double_dqn {
+        let next_value = if self.cfg.learner.double_dqn {
             let greedy = self.online.valid().forward(b.next_states.clone()).argmax(1);
             target_q.gather(1, greedy)
         } else {
@@ -350,7 +323,7 @@ impl Dqn {
             discounts.push(if t.done {
                 0.0
             } else {
-                self.cfg.gamma.powi(t.bootstrap_steps as i32) as f32
+                self.cfg.learner.gamma.powi(t.bootstrap_steps as i32) as f32
             });
         }
         let plain = self.device.clone().inner();
@@ -404,25 +377,27 @@ impl Dqn {
             path: dir.to_path_buf(),
             source,
         })?;
-        write_atomic(&dir.join(ONLINE_FILE), &self.online.to_bytes())?;
-        write_atomic(&dir.join(TARGET_FILE), &self.target.to_bytes())?;
+        write_file(&dir.join(ONLINE_FILE), &self.online.to_bytes())?;
+        write_file(&dir.join(TARGET_FILE), &self.target.to_bytes())?;
         let optimizer_path = dir.join(OPTIMIZER_FILE);
         let optimizer = self.optimizer.into_bytes().map_err(|e| DqnError::File {
             path: optimizer_path.clone(),
             reason: format!("cannot serialize the optimizer state: {e}"),
         })?;
-        write_atomic(&optimizer_path, &optimizer)?;
+        write_file(&optimizer_path, &optimizer)?;
         // Written last: its presence says the checkpoint is complete.
-        let state = DqnState {
-            format: STATE_FORMAT.into(),
-            updates: self.updates,
-            config: self.cfg.clone(),
-        };
-        let text = serde_json::to_string_pretty(&state).map_err(|e| DqnError::File {
+        let state = serde_json::to_value(&self.cfg).and_then(|config| {
+            serde_json::to_string_pretty(&DqnState {
+                format: STATE_FORMAT.into(),
+                updates: self.updates,
+                config,
+            })
+        });
+        let text = state.map_err(|e| DqnError::File {
             path: dir.join(STATE_FILE),
             reason: e.to_string(),
         })?;
-        write_atomic(&dir.join(STATE_FILE), text.as_bytes())
+        write_file(&dir.join(STATE_FILE), text.as_bytes())
     }
 
     /// Restores a checkpoint written by [`save`](Self::save): weights, Adam state and update
@@ -436,23 +411,25 @@ impl Dqn {
             path: state_path.clone(),
             reason: format!("invalid state: {e}"),
         })?;
-        if state.format != STATE_FORMAT {
+        if state.format != STATE_FORMAT && state.format != STATE_FORMAT_1 {
             return Err(DqnError::File {
                 path: state_path,
                 reason: format!("format `{}`, expected `{STATE_FORMAT}`", state.format),
             });
         }
-        if state.config.num_actions != cfg.num_actions {
+        let saved_actions = state.config.get("num_actions").and_then(|n| n.as_u64());
+        if saved_actions != Some(cfg.num_actions as u64) {
             return Err(DqnError::File {
                 path: state_path,
                 reason: format!(
                     "the checkpoint has {} actions, the configuration {}",
-                    state.config.num_actions, cfg.num_actions
+                    saved_actions.map_or("no count of".to_string(), |n| n.to_string()),
+                    cfg.num_actions
                 ),
             });
         }
-        if state.config != cfg {
-            tracing::info!(saved = ?state.config, now = ?cfg, "DQN hyperparameters changed");
+        if serde_json::to_value(&cfg).ok().as_ref() != Some(&state.config) {
+            tracing::info!(saved = %state.config, now = ?cfg, "DQN hyperparameters changed");
         }
         let device = Device::default().autodiff();
         let plain = device.clone().inner();
@@ -475,8 +452,8 @@ impl Dqn {
     }
 }
 
-/// File names inside a checkpoint folder.
-pub const ONLINE_FILE: &str = "online.safetensors";
+/// File names inside a checkpoint folder: the online network is the policy's weights file.
+pub const ONLINE_FILE: &str = WEIGHTS_FILE;
 /// See [`ONLINE_FILE`].
 pub const TARGET_FILE: &str = "target.safetensors";
 /// See [`ONLINE_FILE`].
@@ -527,9 +504,9 @@ fn load_net(path: &Path, num_actions: usize, device: &Device) -> Result<QNetwork
 
 /// The configured Adam (with gradient clipping when `max_grad_norm` is set).
 fn adam(cfg: &DqnConfig) -> ModuleOptimizer {
-    let clip = (cfg.max_grad_norm > 0.0).then_some(
-        burn::grad_clipping::GradientClippingConfig::Norm(cfg.max_grad_norm as f32),
-    );
+    let norm = cfg.learner.max_grad_norm;
+    let clip =
+        (norm > 0.0).then_some(burn::grad_clipping::GradientClippingConfig::Norm(norm as f32));
     AdamConfig::new().with_grad_clipping(clip).init()
 }
 
@@ -545,17 +522,12 @@ fn load_optimizer(cfg: &DqnConfig, bytes: Vec<u8>) -> Result<ModuleOptimizer, St
     .unwrap_or_else(|_| Err("invalid optimizer state".into()))
 }
 
-/// Writes a file through a temporary one and a rename.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DqnError> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    let io = |source| DqnError::Io {
+/// Writes a file atomically (the policy crate's [`write_atomic`]: synced, renamed).
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DqnError> {
+    write_atomic(path, bytes).map_err(|source| DqnError::Io {
         path: path.to_path_buf(),
         source,
-    };
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    })
 }
 
 /// `n` random transitions with finite values (latents and rewards uniform in [−1, 1], 5 %
@@ -581,11 +553,11 @@ pub fn random_batch(n: usize, num_actions: usize, seed: u64) -> Vec<SampledTrans
         .collect()
 }
 
-/// Updates per second of the default DQN at `batch` (random transitions), timed over at least
-/// `seconds` after three warm-up updates (at least one timed update). Runs on whatever rayon
-/// pool the process has: set its size before calling.
-pub fn bench_updates(batch: usize, seconds: f64) -> f64 {
-    let cfg = DqnConfig::default();
+/// Updates per second of a DQN at `batch` (random transitions), timed over at least `seconds`
+/// after three warm-up updates (at least one timed update). Runs on whatever rayon pool the
+/// process has: set its size before calling.
+pub fn bench_updates(cfg: &DqnConfig, batch: usize, seconds: f64) -> f64 {
+    let cfg = cfg.clone();
     let mut dqn = Dqn::new(cfg.clone()).expect("the default configuration is valid");
     let data = random_batch(batch.max(1), cfg.num_actions, 1);
     for _ in 0..3 {

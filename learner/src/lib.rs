@@ -1,6 +1,14 @@
 //! The learner: the paper's DQN in burn (online and target networks, Adam, weight broadcasts
-//! every 256 updates, checkpoints), fed by the replay service.
+//! every 256 updates, checkpoints), fed by any [`source::SampleSource`].
+//!
+//! - [`dqn`]: the update, pure (no zenoh, no files but its checkpoint folder).
+//! - [`source`]: where batches come from; [`source::RemoteReplay`] is the replay service.
+//! - [`checkpoint`]: `<run>/learner/checkpoints`, policy folders with the DQN's state beside.
+//! - [`service`]: the process's loop and its zenoh traffic.
+//!
+//! The Q-network and the policy folder are the `latentdrive-policy` crate's.
 
+pub mod checkpoint;
 pub mod dqn;
-pub mod qnet;
 pub mod service;
+pub mod source;

@@ -7,34 +7,17 @@
 //! restarted actor is recognised and not mistaken for a duplicate.
 
 use crate::persist::{Durable, Meta, PersistError};
-use crate::table::{SampleError, Table, TableConfig};
+use crate::table::{SampleError, Table};
 use latentdrive_common::config::ReplayConfig;
+use latentdrive_common::sequence;
+use latentdrive_common::status::ActorRecord;
 use latentdrive_common::transition::{SampledTransition, Transition};
 use latentdrive_common::wire::{self, Limits, Message, WireStats};
-use serde::Serialize;
 use std::collections::{BTreeMap, VecDeque};
 use std::path::Path;
 
-/// Bits of a sequence number that count messages; the rest is the incarnation.
-pub const COUNTER_BITS: u32 = 40;
-
-/// One actor's delivery record.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct ActorRecord {
-    pub last_sequence: u64,
-    pub incarnation: u64,
-    pub batches: u64,
-    pub transitions: u64,
-    /// Messages missing between consecutive ones (counted by sequence number).
-    pub gaps: u64,
-    /// Messages seen twice (dropped).
-    pub duplicates: u64,
-    pub restarts: u64,
-    /// Newest weights version that chose an action in this actor's transitions.
-    pub max_policy_version: u64,
-}
-
-/// The table and everything around it.
+/// The table and everything around it. The checkpointer ([`Durable`], or none for a table in
+/// memory) is handed in: this module decides what is accepted, `persist` how it is written.
 pub struct Ingest {
     pub table: Table,
     durable: Option<Durable>,
@@ -43,21 +26,6 @@ pub struct Ingest {
     pending: VecDeque<(u32, u64, Vec<Transition>)>,
     pub wire: WireStats,
     limits: Limits,
-}
-
-/// The table configuration of `[replay]`.
-pub fn table_config(cfg: &ReplayConfig) -> TableConfig {
-    TableConfig {
-        capacity: cfg.capacity,
-        prioritized: cfg.prioritized,
-        alpha: cfg.alpha,
-        beta_start: cfg.beta_start,
-        beta_steps: cfg.beta_steps,
-        min_size: cfg.min_size,
-        samples_per_insert: cfg.samples_per_insert,
-        rate_tolerance: cfg.rate_tolerance,
-        ..TableConfig::default()
-    }
 }
 
 /// What happened to a transition batch.
@@ -77,14 +45,17 @@ impl Ingest {
         num_actions: u8,
         dir: Option<&Path>,
     ) -> Result<Ingest, PersistError> {
-        let tcfg = table_config(cfg);
-        let (durable, table, meta) = match dir {
+        Ok(match dir {
             Some(d) => {
-                let (durable, table, meta) = Durable::open(d, tcfg, cfg.seed)?;
-                (Some(durable), table, meta)
+                let (durable, table, meta) = Durable::open(d, cfg.clone())?;
+                Ingest::new(table, meta, Some(durable), num_actions)
             }
-            None => (None, Table::new(tcfg, cfg.seed)?, Meta::default()),
-        };
+            None => Ingest::new(Table::new(cfg.clone())?, Meta::default(), None, num_actions),
+        })
+    }
+
+    /// Ingest around a table and what was accepted into it, logging to `durable` if given.
+    pub fn new(table: Table, meta: Meta, durable: Option<Durable>, num_actions: u8) -> Ingest {
         let actors = meta
             .last_sequence
             .iter()
@@ -93,13 +64,13 @@ impl Ingest {
                     actor,
                     ActorRecord {
                         last_sequence: seq,
-                        incarnation: seq >> COUNTER_BITS,
+                        incarnation: sequence::incarnation(seq),
                         ..ActorRecord::default()
                     },
                 )
             })
             .collect();
-        Ok(Ingest {
+        Ingest {
             table,
             durable,
             meta,
@@ -110,7 +81,7 @@ impl Ingest {
                 num_actions,
                 ..Limits::default()
             },
-        })
+        }
     }
 
     /// Transitions accepted since the run began (survives restarts).
@@ -147,19 +118,14 @@ impl Ingest {
         let actor = header.sender;
         if batch.transitions.iter().any(|t| t.actor != actor) {
             // Well-formed but claiming another actor's transitions.
-            self.wire.rejected += 1;
-            *self
-                .wire
-                .rejected_by_reason
-                .entry("actor_mismatch".into())
-                .or_default() += 1;
+            self.wire.reject_as("actor_mismatch");
             return Ok(Accepted::Rejected);
         }
         self.wire.accept();
         let seq = header.sequence;
         let rec = self.actors.entry(actor).or_default();
-        let (incarnation, counter) = (seq >> COUNTER_BITS, seq & ((1 << COUNTER_BITS) - 1));
-        let last_counter = rec.last_sequence & ((1 << COUNTER_BITS) - 1);
+        let (incarnation, counter) = (sequence::incarnation(seq), sequence::counter(seq));
+        let last_counter = sequence::counter(rec.last_sequence);
         if rec.batches > 0 || rec.last_sequence > 0 {
             if incarnation != rec.incarnation {
                 rec.restarts += 1;
@@ -285,7 +251,7 @@ mod tests {
     #[test]
     fn gaps_duplicates_and_restarts_are_told_apart() {
         let mut ing = Ingest::open(&cfg(0.0), 3, None).unwrap();
-        let inc = 5u64 << COUNTER_BITS;
+        let inc = sequence::compose(5, 0);
         assert_eq!(
             ing.on_transitions(&encode_transitions(1, inc, &batch(1, 4, 0)))
                 .unwrap(),
@@ -307,7 +273,7 @@ mod tests {
             Accepted::Inserted(4)
         );
         // The actor restarts: a new incarnation begins at counter 0.
-        let inc2 = 6u64 << COUNTER_BITS;
+        let inc2 = sequence::compose(6, 0);
         assert_eq!(
             ing.on_transitions(&encode_transitions(1, inc2, &batch(1, 4, 3)))
                 .unwrap(),

@@ -2,12 +2,24 @@
 //! appended to a write-ahead log before it enters the table, and from time to time the whole
 //! table is written as a snapshot, after which the log starts over.
 //!
-//! Files in the service's directory:
-//! - `snapshot.bin`: the [`Meta`] (JSON) and the table ([`Table::to_bytes`]), checksummed;
-//!   written to `snapshot.bin.tmp` and renamed over, so it is always a whole snapshot.
-//! - `wal.bin`: a header (magic, version, generation), then one record per accepted batch:
-//!   payload length (u32), CRC32 of the payload (u32), payload (actor u32, sequence u64,
-//!   count u32, the transitions). All numbers little-endian.
+//! This module is the table's checkpointer (as Reverb passes one to its server): the table
+//! knows nothing of files, and hands its configuration, counters and items over
+//! ([`Table::counters`], [`Table::ring`]) to be written, and is rebuilt from them
+//! ([`Table::restore`]).
+//!
+//! Files in the service's directory (all numbers little-endian; every transition is the wire
+//! format's one 544-byte record, `latentdrive_common::wire::put_transition`):
+//! - `snapshot.bin` (version [`SNAPSHOT_VERSION`]): sealed (magic, version, CRC32 of the body)
+//!   `generation u64`, `meta length u32`, the [`Meta`] (JSON), `config length u32`, the table's
+//!   `[replay]` configuration (JSON), its [`Counters`] (ten u64/f64), `count u64`, then `count`
+//!   × (`key u64`, `priority f64`, transition record) in ring order. Written to
+//!   `snapshot.bin.tmp`, synced and renamed over, so it is always a whole snapshot.
+//! - `wal.bin` (version [`WAL_VERSION`]): a header (magic, version, generation), then one record
+//!   per accepted batch: payload length (u32), CRC32 of the payload (u32), payload (actor u32,
+//!   sequence u64, count u32, the transition records).
+//!
+//! A file of another version (version 1 stored transitions in a record of its own, 535 bytes
+//! in another field order) is refused with an error naming its version, never read as garbage.
 //!
 //! Each snapshot bumps a generation number, stored in the snapshot and in the header of the log
 //! it starts. A log older than the snapshot holds batches the snapshot already has (the process
@@ -17,8 +29,10 @@
 //! priorities updated and samples counted since the last snapshot revert to its values, and
 //! transitions replayed from the log get the largest priority of the snapshot.
 
-use crate::table::{ConfigError, Table, TableConfig};
-use latentdrive_common::transition::{LATENT_DIM, Transition};
+use crate::table::{Counters, Item, RestoreError, Table};
+use latentdrive_common::config::{ConfigError, ReplayConfig};
+use latentdrive_common::transition::Transition;
+use latentdrive_common::wire::{self, TRANSITION_BYTES};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fs::{self, File, OpenOptions};
@@ -50,6 +64,9 @@ pub enum PersistError {
     /// The table configuration given to [`Durable::open`] is invalid.
     #[error(transparent)]
     Config(#[from] ConfigError),
+    /// A snapshot whose table cannot be rebuilt.
+    #[error("snapshot's table: {0}")]
+    Restore(#[from] RestoreError),
     /// A batch too large for one log record.
     #[error("a batch of {0} transitions does not fit in one log record")]
     BatchTooLarge(usize),
@@ -92,13 +109,9 @@ impl Durable {
     /// cut short at the end of the log (the process died while writing it) is dropped and cut
     /// off the file; any other damage is an error naming the file.
     ///
-    /// A new table is built from `cfg` and `seed`. A restored table keeps its seed and takes
-    /// `cfg` (see [`Table::reconfigure`]).
-    pub fn open(
-        dir: &Path,
-        cfg: TableConfig,
-        seed: u64,
-    ) -> Result<(Durable, Table, Meta), PersistError> {
+    /// A new table is built from `cfg`. A restored table keeps its seed and takes `cfg` (see
+    /// [`Table::reconfigure`]).
+    pub fn open(dir: &Path, cfg: ReplayConfig) -> Result<(Durable, Table, Meta), PersistError> {
         fs::create_dir_all(dir).map_err(io_error(dir))?;
         let snapshot_path = dir.join(SNAPSHOT_FILE);
         let (mut table, mut meta, generation) = match read_if_exists(&snapshot_path)? {
@@ -108,7 +121,7 @@ impl Durable {
                 table.reconfigure(cfg)?;
                 (table, meta, generation)
             }
-            None => (Table::new(cfg, seed)?, Meta::default(), 0),
+            None => (Table::new(cfg)?, Meta::default(), 0),
         };
         let wal_path = dir.join(WAL_FILE);
         let mut wal = OpenOptions::new()
@@ -159,7 +172,7 @@ impl Durable {
         payload.extend_from_slice(&sequence.to_le_bytes());
         payload.extend_from_slice(&(batch.len() as u32).to_le_bytes());
         for transition in batch {
-            put_transition(&mut payload, transition);
+            wire::put_transition(&mut payload, transition);
         }
         let mut record = Vec::with_capacity(RECORD_HEADER_LEN + payload.len());
         record.extend_from_slice(&payload_len.to_le_bytes());
@@ -200,13 +213,17 @@ impl Durable {
     }
 }
 
-const SNAPSHOT_FILE: &str = "snapshot.bin";
+/// The snapshot file in the service's directory.
+pub const SNAPSHOT_FILE: &str = "snapshot.bin";
 const SNAPSHOT_TMP_FILE: &str = "snapshot.bin.tmp";
 const SNAPSHOT_MAGIC: &[u8; 8] = b"LDRSNAP\0";
-const SNAPSHOT_VERSION: u32 = 1;
-const WAL_FILE: &str = "wal.bin";
+/// Version of the snapshot format (2: the wire's transition record, the table inside).
+pub const SNAPSHOT_VERSION: u32 = 2;
+/// The write-ahead log in the service's directory.
+pub const WAL_FILE: &str = "wal.bin";
 const WAL_MAGIC: &[u8; 8] = b"LDRWAL\0\0";
-const WAL_VERSION: u32 = 1;
+/// Version of the log format (2: the wire's transition record).
+pub const WAL_VERSION: u32 = 2;
 /// Magic, version, generation.
 const WAL_HEADER_LEN: usize = 8 + 4 + 8;
 /// Payload length and CRC32.
@@ -214,17 +231,43 @@ const RECORD_HEADER_LEN: usize = 4 + 4;
 /// Actor, sequence and count at the start of each payload.
 const RECORD_FIXED_LEN: usize = 4 + 8 + 4;
 
-/// Snapshot file: sealed `generation u64, meta length u32, meta JSON, table bytes`.
+/// Snapshot file: sealed generation, meta, configuration, counters and items (module docs).
 fn encode_snapshot(generation: u64, meta: &Meta, table: &Table) -> Vec<u8> {
     let meta = serde_json::to_vec(meta).expect("integers and a map with integer keys serialize");
-    let table = table.to_bytes();
-    let mut body = Vec::with_capacity(12 + meta.len() + table.len());
+    let cfg = serde_json::to_vec(table.config()).expect("a configuration of numbers serializes");
+    let ring = table.ring();
+    let mut body = Vec::with_capacity(128 + meta.len() + cfg.len() + ring.len() * ITEM_BYTES);
     body.extend_from_slice(&generation.to_le_bytes());
-    body.extend_from_slice(&(meta.len() as u32).to_le_bytes());
-    body.extend_from_slice(&meta);
-    body.extend_from_slice(&table);
+    for json in [&meta, &cfg] {
+        body.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        body.extend_from_slice(json);
+    }
+    let c = table.counters();
+    for n in [
+        c.seed,
+        c.next_key,
+        c.inserts,
+        c.samples,
+        c.sampled_batches,
+        c.evictions,
+        c.stale_priority_updates,
+        c.non_finite_priorities,
+    ] {
+        body.extend_from_slice(&n.to_le_bytes());
+    }
+    body.extend_from_slice(&c.max_priority.to_le_bytes());
+    body.extend_from_slice(&(c.oldest as u64).to_le_bytes());
+    body.extend_from_slice(&(ring.len() as u64).to_le_bytes());
+    for item in ring {
+        body.extend_from_slice(&item.key.to_le_bytes());
+        body.extend_from_slice(&item.priority.to_le_bytes());
+        wire::put_transition(&mut body, &item.transition);
+    }
     seal(SNAPSHOT_MAGIC, SNAPSHOT_VERSION, &body)
 }
+
+/// Bytes of one item in a snapshot: key, priority, transition record.
+const ITEM_BYTES: usize = 8 + 8 + TRANSITION_BYTES;
 
 fn decode_snapshot(bytes: &[u8]) -> Result<(u64, Meta, Table), PersistError> {
     let mut r = Reader::new(open_sealed(
@@ -237,7 +280,42 @@ fn decode_snapshot(bytes: &[u8]) -> Result<(u64, Meta, Table), PersistError> {
     let meta_len = r.u32("meta length")? as usize;
     let meta = serde_json::from_slice(r.take(meta_len, "meta")?)
         .map_err(|e| PersistError::Corrupt(format!("snapshot meta: {e}")))?;
-    let table = Table::from_bytes(r.take(r.remaining(), "table")?)?;
+    let cfg_len = r.u32("configuration length")? as usize;
+    let cfg: ReplayConfig = serde_json::from_slice(r.take(cfg_len, "configuration")?)
+        .map_err(|e| PersistError::Corrupt(format!("snapshot configuration: {e}")))?;
+    let counters = Counters {
+        seed: r.u64("seed")?,
+        next_key: r.u64("next key")?,
+        inserts: r.u64("inserts")?,
+        samples: r.u64("samples")?,
+        sampled_batches: r.u64("sampled batches")?,
+        evictions: r.u64("evictions")?,
+        stale_priority_updates: r.u64("stale priority updates")?,
+        non_finite_priorities: r.u64("non-finite priorities")?,
+        max_priority: r.f64("max priority")?,
+        oldest: usize::try_from(r.u64("oldest position")?).unwrap_or(usize::MAX),
+    };
+    let count = r.u64("item count")?;
+    // Checked against the bytes present before anything is allocated.
+    if count.checked_mul(ITEM_BYTES as u64) != Some(r.remaining() as u64) {
+        return Err(PersistError::Corrupt(format!(
+            "snapshot declares {count} items in {} bytes",
+            r.remaining()
+        )));
+    }
+    let mut ring = Vec::with_capacity(count as usize);
+    for _ in 0..count {
+        let key = r.u64("item key")?;
+        let priority = r.f64("item priority")?;
+        let transition = r.transition()?;
+        ring.push(Item {
+            key,
+            priority,
+            transition,
+        });
+    }
+    r.finish("snapshot")?;
+    let table = Table::restore(cfg, counters, ring)?;
     Ok((generation, meta, table))
 }
 
@@ -324,7 +402,8 @@ fn replay_wal(
         }
         let batch = (0..count)
             .map(|_| p.transition())
-            .collect::<Result<Vec<_>, _>>()?;
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| PersistError::Corrupt(format!("record at byte {start}: {e}")))?;
         table.insert_batch(&batch);
         meta.record(actor, sequence, count);
     }
@@ -367,31 +446,8 @@ fn in_file(path: &Path) -> impl FnOnce(PersistError) -> PersistError + '_ {
     }
 }
 
-/// Bytes of one transition in the binary formats: state, action, reward, next state, done,
-/// bootstrap steps, actor, episode, step, policy version.
-pub(crate) const TRANSITION_BYTES: usize =
-    LATENT_DIM * 4 + 1 + 4 + LATENT_DIM * 4 + 1 + 1 + 4 + 8 + 4 + 8;
-
-/// Appends `t` field by field, little-endian.
-pub(crate) fn put_transition(out: &mut Vec<u8>, t: &Transition) {
-    for x in &t.state {
-        out.extend_from_slice(&x.to_le_bytes());
-    }
-    out.push(t.action);
-    out.extend_from_slice(&t.reward.to_le_bytes());
-    for x in &t.next_state {
-        out.extend_from_slice(&x.to_le_bytes());
-    }
-    out.push(t.done as u8);
-    out.push(t.bootstrap_steps);
-    out.extend_from_slice(&t.actor.to_le_bytes());
-    out.extend_from_slice(&t.episode.to_le_bytes());
-    out.extend_from_slice(&t.step.to_le_bytes());
-    out.extend_from_slice(&t.policy_version.to_le_bytes());
-}
-
 /// `magic (8 bytes), version u32, CRC32 of the body u32, body`.
-pub(crate) fn seal(magic: &[u8; 8], version: u32, body: &[u8]) -> Vec<u8> {
+fn seal(magic: &[u8; 8], version: u32, body: &[u8]) -> Vec<u8> {
     let mut out = Vec::with_capacity(SEAL_LEN + body.len());
     out.extend_from_slice(magic);
     out.extend_from_slice(&version.to_le_bytes());
@@ -401,7 +457,7 @@ pub(crate) fn seal(magic: &[u8; 8], version: u32, body: &[u8]) -> Vec<u8> {
 }
 
 /// The body of bytes made by [`seal`] with this magic and version, once its checksum matches.
-pub(crate) fn open_sealed<'a>(
+fn open_sealed<'a>(
     bytes: &'a [u8],
     magic: &[u8; 8],
     version: u32,
@@ -432,26 +488,26 @@ pub(crate) fn open_sealed<'a>(
 const SEAL_LEN: usize = 8 + 4 + 4;
 
 /// Reads little-endian values from a byte slice; running out is an error.
-pub(crate) struct Reader<'a> {
+struct Reader<'a> {
     bytes: &'a [u8],
     position: usize,
 }
 
 impl<'a> Reader<'a> {
-    pub(crate) fn new(bytes: &'a [u8]) -> Self {
+    fn new(bytes: &'a [u8]) -> Self {
         Reader { bytes, position: 0 }
     }
 
-    pub(crate) fn position(&self) -> usize {
+    fn position(&self) -> usize {
         self.position
     }
 
-    pub(crate) fn remaining(&self) -> usize {
+    fn remaining(&self) -> usize {
         self.bytes.len() - self.position
     }
 
     /// The next `n` bytes; `what` names them in the error.
-    pub(crate) fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], PersistError> {
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], PersistError> {
         if n > self.remaining() {
             return Err(PersistError::Corrupt(format!(
                 "truncated: {what} needs {n} bytes at byte {}, {} left",
@@ -470,58 +526,30 @@ impl<'a> Reader<'a> {
         Ok(array)
     }
 
-    fn u8(&mut self, what: &str) -> Result<u8, PersistError> {
-        Ok(self.array::<1>(what)?[0])
-    }
 
-    pub(crate) fn bool(&mut self, what: &str) -> Result<bool, PersistError> {
-        match self.u8(what)? {
-            0 => Ok(false),
-            1 => Ok(true),
-            other => Err(PersistError::Corrupt(format!(
-                "{what}: {other} is not a boolean"
-            ))),
-        }
-    }
 
-    pub(crate) fn u32(&mut self, what: &str) -> Result<u32, PersistError> {
+    fn u32(&mut self, what: &str) -> Result<u32, PersistError> {
         self.array(what).map(u32::from_le_bytes)
     }
 
-    pub(crate) fn u64(&mut self, what: &str) -> Result<u64, PersistError> {
+    fn u64(&mut self, what: &str) -> Result<u64, PersistError> {
         self.array(what).map(u64::from_le_bytes)
     }
 
-    fn f32(&mut self, what: &str) -> Result<f32, PersistError> {
-        self.array(what).map(f32::from_le_bytes)
-    }
 
-    pub(crate) fn f64(&mut self, what: &str) -> Result<f64, PersistError> {
+    fn f64(&mut self, what: &str) -> Result<f64, PersistError> {
         self.array(what).map(f64::from_le_bytes)
     }
 
-    /// A transition written by [`put_transition`].
-    pub(crate) fn transition(&mut self) -> Result<Transition, PersistError> {
-        let mut t = Transition::zeroed();
-        for x in &mut t.state {
-            *x = self.f32("state")?;
-        }
-        t.action = self.u8("action")?;
-        t.reward = self.f32("reward")?;
-        for x in &mut t.next_state {
-            *x = self.f32("next state")?;
-        }
-        t.done = self.bool("done")?;
-        t.bootstrap_steps = self.u8("bootstrap steps")?;
-        t.actor = self.u32("actor")?;
-        t.episode = self.u64("episode")?;
-        t.step = self.u32("step")?;
-        t.policy_version = self.u64("policy version")?;
-        Ok(t)
+    /// A transition record (the wire format's).
+    fn transition(&mut self) -> Result<Transition, PersistError> {
+        let bytes = self.take(TRANSITION_BYTES, "transition")?;
+        wire::read_transition_record(bytes, u8::MAX)
+            .map_err(|e| PersistError::Corrupt(format!("transition: {e}")))
     }
 
     /// Checks that everything was read.
-    pub(crate) fn finish(&self, what: &str) -> Result<(), PersistError> {
+    fn finish(&self, what: &str) -> Result<(), PersistError> {
         match self.remaining() {
             0 => Ok(()),
             n => Err(PersistError::Corrupt(format!(
@@ -534,6 +562,7 @@ impl<'a> Reader<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use latentdrive_common::transition::LATENT_DIM;
 
     /// A directory removed when dropped.
     struct TempDir(PathBuf);
@@ -553,14 +582,18 @@ mod tests {
         }
     }
 
-    fn cfg(capacity: usize) -> TableConfig {
-        TableConfig {
+    fn cfg(capacity: usize) -> ReplayConfig {
+        ReplayConfig {
             capacity,
-            min_size: 0,
+            min_size: 1,
             samples_per_insert: 0.0,
-            rate_tolerance: 0.0,
-            ..TableConfig::default()
+            rate_tolerance: 1.0,
+            ..ReplayConfig::default()
         }
+    }
+
+    fn seeded(cfg: ReplayConfig, seed: u64) -> ReplayConfig {
+        ReplayConfig { seed, ..cfg }
     }
 
     /// Batch `sequence` of `actor`: `len` transitions with distinct contents.
@@ -604,7 +637,7 @@ mod tests {
     #[test]
     fn reopen_without_snapshot_replays_the_log() {
         let dir = TempDir::new("wal-only");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 1).unwrap();
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 1)).unwrap();
         assert!(table.is_empty());
         assert_eq!(meta, Meta::default());
         for sequence in 0..5 {
@@ -612,7 +645,7 @@ mod tests {
             accept(&mut durable, &mut table, &mut meta, 2, sequence, 3);
         }
         drop(durable);
-        let (_, recovered, recovered_meta) = Durable::open(&dir.0, cfg(100), 1).unwrap();
+        let (_, recovered, recovered_meta) = Durable::open(&dir.0, seeded(cfg(100), 1)).unwrap();
         assert_eq!(contents(&recovered), contents(&table));
         assert_eq!(recovered.stats(), table.stats());
         assert_eq!(recovered_meta, meta);
@@ -623,12 +656,12 @@ mod tests {
     #[test]
     fn snapshot_then_more_batches_recovers_everything() {
         let dir = TempDir::new("snapshot");
-        let prioritized = TableConfig {
+        let prioritized = ReplayConfig {
             prioritized: true,
             ..cfg(100)
         };
         let (mut durable, mut table, mut meta) =
-            Durable::open(&dir.0, prioritized.clone(), 2).unwrap();
+            Durable::open(&dir.0, seeded(prioritized.clone(), 2)).unwrap();
         for sequence in 0..4 {
             accept(&mut durable, &mut table, &mut meta, 1, sequence, 5);
         }
@@ -641,13 +674,13 @@ mod tests {
         accept(&mut durable, &mut table, &mut meta, 9, 0, 2);
         drop(durable);
         let (mut durable, recovered, recovered_meta) =
-            Durable::open(&dir.0, prioritized.clone(), 2).unwrap();
+            Durable::open(&dir.0, seeded(prioritized.clone(), 2)).unwrap();
         assert_eq!(contents(&recovered), contents(&table));
         assert_eq!(recovered_meta, meta);
         // And once more, after another snapshot and nothing else.
         durable.snapshot(&recovered, &recovered_meta).unwrap();
         drop(durable);
-        let (_, again, again_meta) = Durable::open(&dir.0, prioritized, 2).unwrap();
+        let (_, again, again_meta) = Durable::open(&dir.0, seeded(prioritized, 2)).unwrap();
         assert_eq!(again, recovered);
         assert_eq!(again_meta, meta);
     }
@@ -655,7 +688,7 @@ mod tests {
     #[test]
     fn torn_last_record_is_dropped_and_cut_off() {
         let dir = TempDir::new("torn");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 3).unwrap();
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 3)).unwrap();
         for sequence in 0..3 {
             accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
         }
@@ -675,7 +708,7 @@ mod tests {
                 .set_len(len - cut as u64)
                 .unwrap();
             let (mut durable, mut recovered, mut recovered_meta) =
-                Durable::open(&dir.0, cfg(100), 3).unwrap();
+                Durable::open(&dir.0, seeded(cfg(100), 3)).unwrap();
             assert_eq!(contents(&recovered), whole_contents, "cut {cut}");
             assert_eq!(recovered_meta, whole_meta, "cut {cut}");
             assert_eq!(durable.wal_bytes(), whole_len);
@@ -688,10 +721,10 @@ mod tests {
             accept(&mut durable, &mut recovered, &mut recovered_meta, 1, 3, 4);
         }
         // Appending after a cut tail gives a log that reads back whole.
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 3).unwrap();
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 3)).unwrap();
         accept(&mut durable, &mut table, &mut meta, 2, 0, 6);
         drop(durable);
-        let (_, recovered, recovered_meta) = Durable::open(&dir.0, cfg(100), 3).unwrap();
+        let (_, recovered, recovered_meta) = Durable::open(&dir.0, seeded(cfg(100), 3)).unwrap();
         assert_eq!(contents(&recovered), contents(&table));
         assert_eq!(recovered_meta.accepted_batches, 5);
     }
@@ -699,7 +732,7 @@ mod tests {
     #[test]
     fn corrupt_middle_record_is_an_error_naming_the_file() {
         let dir = TempDir::new("corrupt");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 4).unwrap();
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 4)).unwrap();
         for sequence in 0..5 {
             accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
         }
@@ -716,7 +749,7 @@ mod tests {
             let mut log = original.clone();
             log[at] ^= 0x40;
             fs::write(&wal_path, &log).unwrap();
-            let message = Durable::open(&dir.0, cfg(100), 4).unwrap_err().to_string();
+            let message = Durable::open(&dir.0, seeded(cfg(100), 4)).unwrap_err().to_string();
             assert!(message.contains("wal.bin"), "byte {at}: {message}");
             assert_eq!(
                 fs::read(&wal_path).unwrap(),
@@ -729,7 +762,7 @@ mod tests {
     #[test]
     fn corrupt_snapshot_is_an_error_naming_the_file() {
         let dir = TempDir::new("bad-snapshot");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(10), 5).unwrap();
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(10), 5)).unwrap();
         accept(&mut durable, &mut table, &mut meta, 1, 0, 4);
         durable.snapshot(&table, &meta).unwrap();
         drop(durable);
@@ -738,14 +771,14 @@ mod tests {
         let middle = bytes.len() / 2;
         bytes[middle] ^= 1;
         fs::write(&path, &bytes).unwrap();
-        let message = Durable::open(&dir.0, cfg(10), 5).unwrap_err().to_string();
+        let message = Durable::open(&dir.0, seeded(cfg(10), 5)).unwrap_err().to_string();
         assert!(message.contains("snapshot.bin"), "{message}");
     }
 
     #[test]
     fn recovery_respects_the_capacity() {
         let dir = TempDir::new("capacity");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(10), 6).unwrap();
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(10), 6)).unwrap();
         for sequence in 0..3 {
             accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
         }
@@ -754,7 +787,7 @@ mod tests {
             accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
         }
         drop(durable);
-        let (_, recovered, _) = Durable::open(&dir.0, cfg(10), 6).unwrap();
+        let (_, recovered, _) = Durable::open(&dir.0, seeded(cfg(10), 6)).unwrap();
         assert_eq!(recovered.len(), 10);
         assert_eq!(
             recovered.items().map(|(k, _, _)| k).collect::<Vec<_>>(),
@@ -763,7 +796,7 @@ mod tests {
         assert_eq!(contents(&recovered), contents(&table));
         assert_eq!(recovered.stats().evictions, 14);
         // A smaller capacity on restart keeps the newest.
-        let (_, smaller, _) = Durable::open(&dir.0, cfg(4), 6).unwrap();
+        let (_, smaller, _) = Durable::open(&dir.0, seeded(cfg(4), 6)).unwrap();
         assert_eq!(
             smaller.items().map(|(k, _, _)| k).collect::<Vec<_>>(),
             vec![20, 21, 22, 23]
@@ -773,7 +806,7 @@ mod tests {
     #[test]
     fn log_older_than_the_snapshot_is_not_replayed_twice() {
         let dir = TempDir::new("stale");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, cfg(100), 7).unwrap();
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 7)).unwrap();
         for sequence in 0..3 {
             accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
         }
@@ -784,24 +817,24 @@ mod tests {
         // The process died after the rename, before the log was emptied.
         fs::write(&wal_path, &log_before_snapshot).unwrap();
         let (mut durable, mut recovered, mut recovered_meta) =
-            Durable::open(&dir.0, cfg(100), 7).unwrap();
+            Durable::open(&dir.0, seeded(cfg(100), 7)).unwrap();
         assert_eq!(contents(&recovered), contents(&table));
         assert_eq!(recovered_meta, meta);
         // The log was started over for the snapshot's generation and takes new batches.
         accept(&mut durable, &mut recovered, &mut recovered_meta, 1, 3, 4);
         drop(durable);
-        let (_, again, _) = Durable::open(&dir.0, cfg(100), 7).unwrap();
+        let (_, again, _) = Durable::open(&dir.0, seeded(cfg(100), 7)).unwrap();
         assert_eq!(again.len(), 16);
     }
 
     #[test]
     fn log_newer_than_the_snapshot_is_an_error() {
         let dir = TempDir::new("missing-snapshot");
-        let (mut durable, table, meta) = Durable::open(&dir.0, cfg(10), 8).unwrap();
+        let (mut durable, table, meta) = Durable::open(&dir.0, seeded(cfg(10), 8)).unwrap();
         durable.snapshot(&table, &meta).unwrap();
         drop(durable);
         fs::remove_file(dir.0.join(SNAPSHOT_FILE)).unwrap();
-        let message = Durable::open(&dir.0, cfg(10), 8).unwrap_err().to_string();
+        let message = Durable::open(&dir.0, seeded(cfg(10), 8)).unwrap_err().to_string();
         assert!(
             message.contains("wal.bin") && message.contains("newer"),
             "{message}"
@@ -809,13 +842,14 @@ mod tests {
     }
 
     #[test]
-    fn transitions_round_trip_field_by_field() {
+    fn transitions_are_the_wire_record() {
         let mut t = batch(3, 9, 2).pop().unwrap();
         t.bootstrap_steps = 3;
         t.reward = f32::MIN_POSITIVE;
         let mut bytes = Vec::new();
-        put_transition(&mut bytes, &t);
+        wire::put_transition(&mut bytes, &t);
         assert_eq!(bytes.len(), TRANSITION_BYTES);
+        assert_eq!(TRANSITION_BYTES, 544);
         let mut r = Reader::new(&bytes);
         assert_eq!(r.transition().unwrap(), t);
         r.finish("transition").unwrap();
@@ -824,5 +858,69 @@ mod tests {
                 .transition()
                 .is_err()
         );
+    }
+
+    #[test]
+    fn files_of_the_first_format_are_refused_naming_their_version() {
+        let dir = TempDir::new("version-1");
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(10), 1)).unwrap();
+        accept(&mut durable, &mut table, &mut meta, 1, 0, 4);
+        durable.snapshot(&table, &meta).unwrap();
+        accept(&mut durable, &mut table, &mut meta, 1, 1, 4);
+        drop(durable);
+        // The version field follows the 8-byte magic in both files.
+        for (file, what) in [(SNAPSHOT_FILE, "snapshot"), (WAL_FILE, "replay log")] {
+            let path = dir.0.join(file);
+            let good = fs::read(&path).unwrap();
+            let mut old = good.clone();
+            old[8..12].copy_from_slice(&1u32.to_le_bytes());
+            fs::write(&path, &old).unwrap();
+            let message = Durable::open(&dir.0, seeded(cfg(10), 1))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                message.contains(file)
+                    && message.contains(&format!("unsupported {what} format version 1"))
+                    && message.contains("reads version 2"),
+                "{message}"
+            );
+            fs::write(&path, &good).unwrap();
+        }
+        let (_, recovered, _) = Durable::open(&dir.0, seeded(cfg(10), 1)).unwrap();
+        assert_eq!(recovered.len(), 8);
+    }
+
+    #[test]
+    fn garbage_and_truncated_snapshots_are_rejected() {
+        let dir = TempDir::new("garbage");
+        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(4), 10)).unwrap();
+        for sequence in 0..3 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 2);
+        }
+        let bytes = encode_snapshot(3, &meta, &table);
+        let (generation, back_meta, back) = decode_snapshot(&bytes).unwrap();
+        assert_eq!((generation, &back_meta, &back), (3, &meta, &table));
+        assert!(decode_snapshot(&[]).is_err());
+        assert!(decode_snapshot(b"definitely not a replay snapshot").is_err());
+        let mut rng = latentdrive_common::Rng::new(1);
+        let noise: Vec<u8> = (0..bytes.len()).map(|_| rng.next_u64() as u8).collect();
+        assert!(decode_snapshot(&noise).is_err());
+        for len in (0..bytes.len()).step_by(7).chain([bytes.len() - 1]) {
+            assert!(decode_snapshot(&bytes[..len]).is_err(), "truncated to {len} bytes");
+        }
+        for i in (0..bytes.len()).step_by(13) {
+            let mut flipped = bytes.clone();
+            flipped[i] ^= 0x10;
+            assert!(decode_snapshot(&flipped).is_err(), "byte {i} flipped");
+        }
+        let mut longer = bytes.clone();
+        longer.push(0);
+        assert!(decode_snapshot(&longer).is_err(), "trailing bytes");
+        // A checksummed body that lies about its item count.
+        let body = open_sealed(&bytes, SNAPSHOT_MAGIC, SNAPSHOT_VERSION, "snapshot").unwrap();
+        let count_at = body.len() - table.len() * ITEM_BYTES - 8;
+        let mut lying = body.to_vec();
+        lying[count_at..count_at + 8].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(decode_snapshot(&seal(SNAPSHOT_MAGIC, SNAPSHOT_VERSION, &lying)).is_err());
     }
 }

@@ -4,17 +4,16 @@
 //! Zenoh callbacks only forward messages into a channel; one thread owns the table, so the
 //! table needs no lock and every decision (insert, hold back, sample) is made in one place.
 
-use crate::ingest::{Accepted, ActorRecord, Ingest};
+use crate::ingest::{Accepted, Ingest};
 use crate::persist::PersistError;
-use crate::table::TableStats;
 use latentdrive_common::config::Config;
 use latentdrive_common::keys::{Keys, Role};
+use latentdrive_common::layout::RunDir;
 use latentdrive_common::messages::{Flow, JSON_VERSION};
 use latentdrive_common::net::{self, NetError, Presence, unix_ms};
-use latentdrive_common::wire::{self, Limits, Message, SampleBatch, WireStats};
-use serde::Serialize;
-use std::collections::{BTreeMap, VecDeque};
-use std::path::{Path, PathBuf};
+use latentdrive_common::wire::{self, Limits, Message, SampleBatch};
+use std::collections::VecDeque;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
@@ -50,26 +49,7 @@ enum Event {
     Sample(zenoh::query::Query),
 }
 
-/// `status/replay/<id>`.
-#[derive(Clone, Debug, Serialize)]
-pub struct ReplayStatus {
-    pub v: u32,
-    pub role: &'static str,
-    pub id: String,
-    pub table: TableStats,
-    pub env_steps: u64,
-    pub inserts_per_sec: f64,
-    pub samples_per_sec: f64,
-    pub batches_served: u64,
-    pub pending_batches: usize,
-    pub waiting_queries: usize,
-    pub dropped_queries: u64,
-    pub insert_blocked: bool,
-    pub actors: BTreeMap<u32, ActorRecord>,
-    pub rejected: WireStats,
-    pub memory_bytes: u64,
-    pub t_ms: u64,
-}
+pub use latentdrive_common::status::ReplayStatus;
 
 /// Resident memory of this process, bytes (0 where /proc is not there).
 pub fn resident_bytes() -> u64 {
@@ -85,7 +65,7 @@ pub fn resident_bytes() -> u64 {
 
 /// Where the replay service keeps its table: `<run dir>/replay`.
 pub fn replay_dir(cfg: &Config) -> PathBuf {
-    Path::new(&cfg.run.dir).join("replay")
+    RunDir::new(&cfg.run.dir).replay()
 }
 
 /// Runs the replay service until `shutdown` is set.
@@ -301,7 +281,7 @@ fn build_status(
 ) -> ReplayStatus {
     ReplayStatus {
         v: JSON_VERSION,
-        role: "replay",
+        role: Role::Replay,
         id: id.to_string(),
         table: ingest.table.stats(),
         env_steps: ingest.accepted_transitions(),

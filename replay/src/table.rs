@@ -2,128 +2,17 @@
 //! first (FIFO), uniform or prioritized sampling with replacement, and a samples-per-insert rate
 //! limiter.
 
-use crate::persist::{PersistError, Reader, TRANSITION_BYTES, open_sealed, put_transition, seal};
 use crate::rate_limiter::RateLimiter;
 use crate::sum_tree::SumTree;
 use latentdrive_common::Rng;
+use latentdrive_common::config::{ConfigError, ReplayConfig};
+use latentdrive_common::status::TableStats;
 use latentdrive_common::transition::{SampledTransition, Transition};
-use serde::{Deserialize, Serialize};
 
-/// The largest capacity a table accepts (about 9 GB of transitions).
-pub const MAX_CAPACITY: usize = 1 << 24;
+pub use latentdrive_common::config::MAX_CAPACITY;
 
-/// How a table stores and hands out transitions.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct TableConfig {
-    /// Most items held; beyond it the oldest is removed.
-    pub capacity: usize,
-    /// Sample in proportion to `priority^alpha` instead of uniformly.
-    pub prioritized: bool,
-    /// Exponent that turns priorities into sampling weights (0: uniform, 1: proportional).
-    pub alpha: f64,
-    /// Importance-sampling exponent of the first batch.
-    pub beta_start: f64,
-    /// Sampled batches over which beta grows linearly from `beta_start` to 1 (0: 1 at once).
-    pub beta_steps: u64,
-    /// Added to every updated priority so that no item becomes impossible to draw.
-    pub priority_epsilon: f64,
-    /// Items that must have been inserted before the first sample.
-    pub min_size: usize,
-    /// Target sampled items per inserted item (0: no ratio, only `min_size`).
-    pub samples_per_insert: f64,
-    /// How many inserts the learner may lead or lag the target pace by.
-    pub rate_tolerance: f64,
-}
-
-impl Default for TableConfig {
-    fn default() -> Self {
-        TableConfig {
-            capacity: 7500,
-            prioritized: false,
-            alpha: 0.6,
-            beta_start: 0.4,
-            beta_steps: 100_000,
-            priority_epsilon: 1e-6,
-            min_size: 1000,
-            samples_per_insert: 512.0,
-            rate_tolerance: 2000.0,
-        }
-    }
-}
-
-/// A table configuration that cannot work, and why.
-#[derive(Clone, Debug, PartialEq, thiserror::Error)]
-#[error("invalid replay table config: {field} {reason}")]
-pub struct ConfigError {
-    /// The offending field.
-    pub field: &'static str,
-    /// What it must be.
-    pub reason: String,
-}
-
-impl TableConfig {
-    /// Checks the ranges that keep the table sound: a capacity in `1..=MAX_CAPACITY`, `alpha` in
-    /// `[0, 1]`, `beta_start` in `[0, 1]`, a positive `priority_epsilon`, a non-negative ratio
-    /// and, when the ratio is on, a tolerance of at least one insert (with less, inserts and
-    /// samples block each other once the minimum size is reached).
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        let check = |ok: bool, field: &'static str, reason: &str| {
-            if ok {
-                Ok(())
-            } else {
-                Err(ConfigError {
-                    field,
-                    reason: reason.to_string(),
-                })
-            }
-        };
-        check(
-            (1..=MAX_CAPACITY).contains(&self.capacity),
-            "capacity",
-            &format!("must be in 1..={MAX_CAPACITY}, is {}", self.capacity),
-        )?;
-        check(
-            (0.0..=1.0).contains(&self.alpha),
-            "alpha",
-            &format!("must be in [0, 1], is {}", self.alpha),
-        )?;
-        check(
-            (0.0..=1.0).contains(&self.beta_start),
-            "beta_start",
-            &format!("must be in [0, 1], is {}", self.beta_start),
-        )?;
-        check(
-            self.priority_epsilon.is_finite() && self.priority_epsilon > 0.0,
-            "priority_epsilon",
-            &format!("must be positive and finite, is {}", self.priority_epsilon),
-        )?;
-        check(
-            self.samples_per_insert.is_finite() && self.samples_per_insert >= 0.0,
-            "samples_per_insert",
-            &format!(
-                "must be non-negative and finite, is {}",
-                self.samples_per_insert
-            ),
-        )?;
-        let min_tolerance = if self.samples_per_insert > 0.0 {
-            1.0
-        } else {
-            0.0
-        };
-        check(
-            self.rate_tolerance.is_finite() && self.rate_tolerance >= min_tolerance,
-            "rate_tolerance",
-            &format!(
-                "must be finite and at least {min_tolerance}, is {}",
-                self.rate_tolerance
-            ),
-        )
-    }
-
-    fn rate_limiter(&self) -> RateLimiter {
-        RateLimiter::new(self.samples_per_insert, self.min_size, self.rate_tolerance)
-    }
+fn rate_limiter(cfg: &ReplayConfig) -> RateLimiter {
+    RateLimiter::new(cfg.samples_per_insert, cfg.min_size, cfg.rate_tolerance)
 }
 
 /// Why a sample was refused.
@@ -138,41 +27,43 @@ pub enum SampleError {
     RateLimited,
 }
 
-/// Counters for status reports.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct TableStats {
-    pub size: usize,
-    pub capacity: usize,
-    pub prioritized: bool,
-    /// Items inserted since the table was created (across restarts).
-    pub inserts: u64,
-    /// Items sampled, counting every item of every batch.
-    pub samples: u64,
-    pub sampled_batches: u64,
-    /// Items removed to make room.
-    pub evictions: u64,
-    /// Key of the oldest item held.
-    pub oldest_key: Option<u64>,
-    /// Key of the newest item held.
-    pub newest_key: Option<u64>,
-    /// `samples_per_insert * inserts - samples` (see [`RateLimiter::diff`]).
-    pub rate_diff: f64,
-    /// Priority given to new items: the largest seen so far.
-    pub max_priority: f64,
-    /// Importance-sampling exponent of the next batch.
-    pub beta: f64,
-    /// Priority updates for keys no longer (or never) in the table.
-    pub stale_priority_updates: u64,
-    /// Priority updates refused because the priority was NaN or infinite.
-    pub non_finite_priorities: u64,
-}
-
 /// One stored transition with its key and priority.
 #[derive(Clone, Debug, PartialEq)]
-struct Item {
-    key: u64,
-    priority: f64,
-    transition: Transition,
+pub struct Item {
+    pub key: u64,
+    pub priority: f64,
+    pub transition: Transition,
+}
+
+/// A table's counters: with its configuration and its items in ring order, everything a
+/// checkpointer needs to write it and [`Table::restore`] to rebuild it exactly (the same items
+/// at the same ring positions, so that the same random numbers draw the same items).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Counters {
+    /// Seed of the sampling streams.
+    pub seed: u64,
+    /// Key of the next insert.
+    pub next_key: u64,
+    /// The rate limiter's items inserted and sampled.
+    pub inserts: u64,
+    pub samples: u64,
+    pub sampled_batches: u64,
+    pub evictions: u64,
+    pub stale_priority_updates: u64,
+    pub non_finite_priorities: u64,
+    /// Priority given to new items.
+    pub max_priority: f64,
+    /// Ring position of the oldest item.
+    pub oldest: usize,
+}
+
+/// A table state that cannot be restored (a damaged or hand-made snapshot), and why.
+#[derive(Debug, thiserror::Error)]
+pub enum RestoreError {
+    #[error("its configuration is invalid: {0}")]
+    Config(#[from] ConfigError),
+    #[error("{0}")]
+    Inconsistent(String),
 }
 
 /// A replay table. Every inserted item gets the next key of a counter that never goes back, so
@@ -182,7 +73,7 @@ struct Item {
 /// the whole state (and everything sampled next) is captured by the counters a snapshot stores.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Table {
-    cfg: TableConfig,
+    cfg: ReplayConfig,
     seed: u64,
     /// A ring buffer: grows to the capacity, then `oldest` is overwritten and moves on.
     items: Vec<Item>,
@@ -199,14 +90,14 @@ pub struct Table {
 }
 
 impl Table {
-    /// An empty table.
-    pub fn new(cfg: TableConfig, seed: u64) -> Result<Table, ConfigError> {
+    /// An empty table of `[replay]`, sampling from `cfg.seed`.
+    pub fn new(cfg: ReplayConfig) -> Result<Table, ConfigError> {
         cfg.validate()?;
         Ok(Table {
             tree: cfg.prioritized.then(|| SumTree::new(cfg.capacity)),
-            limiter: cfg.rate_limiter(),
+            limiter: rate_limiter(&cfg),
+            seed: cfg.seed,
             cfg,
-            seed,
             items: Vec::new(),
             oldest: 0,
             next_key: 0,
@@ -219,7 +110,7 @@ impl Table {
     }
 
     /// The configuration.
-    pub fn config(&self) -> &TableConfig {
+    pub fn config(&self) -> &ReplayConfig {
         &self.cfg
     }
 
@@ -357,13 +248,14 @@ impl Table {
     }
 
     /// Applies a new configuration, keeping the items (the newest ones, if the capacity
-    /// shrinks), their keys and priorities, and every counter. Used when a snapshot taken under
-    /// one configuration is restored under another.
-    pub fn reconfigure(&mut self, cfg: TableConfig) -> Result<(), ConfigError> {
+    /// shrinks), their keys and priorities, the seed and every counter. Used when a snapshot
+    /// taken under one configuration is restored under another.
+    pub fn reconfigure(&mut self, cfg: ReplayConfig) -> Result<(), ConfigError> {
         if cfg == self.cfg {
             return Ok(());
         }
-        let mut table = Table::new(cfg, self.seed)?;
+        let mut table = Table::new(cfg)?;
+        table.seed = self.seed;
         table.limiter = table
             .limiter
             .with_counts(self.limiter.inserts(), self.limiter.samples());
@@ -381,111 +273,80 @@ impl Table {
         Ok(())
     }
 
-    /// The whole state as a versioned, checksummed binary snapshot (see [`Table::from_bytes`]).
-    pub fn to_bytes(&self) -> Vec<u8> {
-        let cfg = &self.cfg;
-        let mut body = Vec::with_capacity(128 + self.items.len() * (16 + TRANSITION_BYTES));
-        body.extend_from_slice(&(cfg.capacity as u64).to_le_bytes());
-        body.push(cfg.prioritized as u8);
-        body.extend_from_slice(&cfg.alpha.to_le_bytes());
-        body.extend_from_slice(&cfg.beta_start.to_le_bytes());
-        body.extend_from_slice(&cfg.beta_steps.to_le_bytes());
-        body.extend_from_slice(&cfg.priority_epsilon.to_le_bytes());
-        body.extend_from_slice(&(cfg.min_size as u64).to_le_bytes());
-        body.extend_from_slice(&cfg.samples_per_insert.to_le_bytes());
-        body.extend_from_slice(&cfg.rate_tolerance.to_le_bytes());
-        for counter in [
-            self.seed,
-            self.next_key,
-            self.limiter.inserts(),
-            self.limiter.samples(),
-            self.sampled_batches,
-            self.evictions,
-            self.stale_priority_updates,
-            self.non_finite_priorities,
-        ] {
-            body.extend_from_slice(&counter.to_le_bytes());
+    /// The counters, for a checkpointer.
+    pub fn counters(&self) -> Counters {
+        Counters {
+            seed: self.seed,
+            next_key: self.next_key,
+            inserts: self.limiter.inserts(),
+            samples: self.limiter.samples(),
+            sampled_batches: self.sampled_batches,
+            evictions: self.evictions,
+            stale_priority_updates: self.stale_priority_updates,
+            non_finite_priorities: self.non_finite_priorities,
+            max_priority: self.max_priority,
+            oldest: self.oldest,
         }
-        body.extend_from_slice(&self.max_priority.to_le_bytes());
-        // In ring order, with the position of the oldest, so that the restored table maps the
-        // same random numbers to the same items.
-        body.extend_from_slice(&(self.oldest as u64).to_le_bytes());
-        body.extend_from_slice(&(self.items.len() as u64).to_le_bytes());
-        for item in &self.items {
-            body.extend_from_slice(&item.key.to_le_bytes());
-            body.extend_from_slice(&item.priority.to_le_bytes());
-            put_transition(&mut body, &item.transition);
-        }
-        seal(TABLE_MAGIC, TABLE_VERSION, &body)
     }
 
-    /// Restores a table from [`Table::to_bytes`]. Truncated, corrupted or inconsistent input is
-    /// an error, never a panic.
-    pub fn from_bytes(bytes: &[u8]) -> Result<Table, PersistError> {
-        let mut r = Reader::new(open_sealed(
-            bytes,
-            TABLE_MAGIC,
-            TABLE_VERSION,
-            "replay table",
-        )?);
-        let cfg = TableConfig {
-            capacity: usize::try_from(r.u64("capacity")?).unwrap_or(usize::MAX),
-            prioritized: r.bool("prioritized")?,
-            alpha: r.f64("alpha")?,
-            beta_start: r.f64("beta_start")?,
-            beta_steps: r.u64("beta_steps")?,
-            priority_epsilon: r.f64("priority_epsilon")?,
-            min_size: usize::try_from(r.u64("min_size")?).unwrap_or(usize::MAX),
-            samples_per_insert: r.f64("samples_per_insert")?,
-            rate_tolerance: r.f64("rate_tolerance")?,
-        };
-        let seed = r.u64("seed")?;
-        let mut table = Table::new(cfg, seed)
-            .map_err(|e| PersistError::Corrupt(format!("snapshot has an {e}")))?;
-        let next_key = r.u64("next key")?;
-        let inserts = r.u64("inserts")?;
-        let samples = r.u64("samples")?;
-        table.limiter = table.limiter.with_counts(inserts, samples);
-        table.sampled_batches = r.u64("sampled batches")?;
-        table.evictions = r.u64("evictions")?;
-        table.stale_priority_updates = r.u64("stale priority updates")?;
-        table.non_finite_priorities = r.u64("non-finite priorities")?;
-        table.max_priority = positive_priority(r.f64("max priority")?)?;
-        let oldest = r.u64("oldest position")?;
-        let count = r.u64("item count")?;
-        if count > table.capacity() as u64 || count > inserts || count > next_key {
-            return Err(PersistError::Corrupt(format!(
-                "snapshot holds {count} items, beyond its capacity {}, its {inserts} inserts or its next key {next_key}",
-                table.capacity()
+    /// The items in ring order (position 0 first; the oldest is at [`Counters::oldest`]), for
+    /// a checkpointer.
+    pub fn ring(&self) -> &[Item] {
+        &self.items
+    }
+
+    /// Rebuilds a table from what [`Table::config`], [`Table::counters`] and [`Table::ring`]
+    /// gave. Anything inconsistent (more items than the capacity or the inserts, a ring that
+    /// wraps before it is full, keys out of order, a priority that is not positive) is an
+    /// error, never a panic.
+    pub fn restore(
+        cfg: ReplayConfig,
+        counters: Counters,
+        ring: Vec<Item>,
+    ) -> Result<Table, RestoreError> {
+        let mut table = Table::new(cfg)?;
+        let c = counters;
+        let count = ring.len() as u64;
+        if count > table.capacity() as u64 || count > c.inserts || count > c.next_key {
+            return Err(RestoreError::Inconsistent(format!(
+                "{count} items, beyond the capacity {}, the {} inserts or the next key {}",
+                table.capacity(),
+                c.inserts,
+                c.next_key
             )));
         }
         // The ring wraps only once full.
-        if oldest != 0 && (count != table.capacity() as u64 || oldest >= count) {
-            return Err(PersistError::Corrupt(format!(
-                "snapshot's oldest item at position {oldest} of {count}"
+        if c.oldest != 0 && (ring.len() != table.capacity() || c.oldest >= ring.len()) {
+            return Err(RestoreError::Inconsistent(format!(
+                "the oldest item at ring position {} of {count}",
+                c.oldest
             )));
         }
-        let first_key = next_key - count;
-        for position in 0..count {
-            let key = r.u64("item key")?;
-            let expected = first_key + (position + count - oldest) % count;
-            if key != expected {
-                return Err(PersistError::Corrupt(format!(
-                    "snapshot item at position {position} has key {key}, expected {expected}"
+        positive_priority(c.max_priority)?;
+        let first_key = c.next_key - count;
+        for (position, item) in ring.iter().enumerate() {
+            let expected = first_key + (position as u64 + count - c.oldest as u64) % count;
+            if item.key != expected {
+                return Err(RestoreError::Inconsistent(format!(
+                    "the item at ring position {position} has key {}, expected {expected}",
+                    item.key
                 )));
             }
-            let priority = positive_priority(r.f64("item priority")?)?;
-            let transition = r.transition()?;
-            table.items.push(Item {
-                key,
-                priority,
-                transition,
-            });
-            table.set_priority(position as usize, priority);
+            positive_priority(item.priority)?;
         }
-        table.oldest = oldest as usize;
-        table.next_key = next_key;
-        r.finish("replay table")?;
+        table.seed = c.seed;
+        table.limiter = table.limiter.with_counts(c.inserts, c.samples);
+        table.sampled_batches = c.sampled_batches;
+        table.evictions = c.evictions;
+        table.stale_priority_updates = c.stale_priority_updates;
+        table.non_finite_priorities = c.non_finite_priorities;
+        table.max_priority = c.max_priority;
+        table.items = ring;
+        for position in 0..table.items.len() {
+            table.set_priority(position, table.items[position].priority);
+        }
+        table.oldest = c.oldest;
+        table.next_key = c.next_key;
         Ok(table)
     }
 
@@ -592,15 +453,12 @@ impl Table {
     }
 }
 
-const TABLE_MAGIC: &[u8; 8] = b"LDRTABLE";
-const TABLE_VERSION: u32 = 1;
-
-fn positive_priority(priority: f64) -> Result<f64, PersistError> {
+fn positive_priority(priority: f64) -> Result<f64, RestoreError> {
     if priority.is_finite() && priority > 0.0 {
         Ok(priority)
     } else {
-        Err(PersistError::Corrupt(format!(
-            "snapshot has priority {priority}, not positive and finite"
+        Err(RestoreError::Inconsistent(format!(
+            "priority {priority} is not positive and finite"
         )))
     }
 }
@@ -610,14 +468,18 @@ mod tests {
     use super::*;
 
     /// A table that samples as soon as it holds anything, without a ratio.
-    fn open_cfg(capacity: usize) -> TableConfig {
-        TableConfig {
+    fn open_cfg(capacity: usize) -> ReplayConfig {
+        ReplayConfig {
             capacity,
-            min_size: 0,
+            min_size: 1,
             samples_per_insert: 0.0,
-            rate_tolerance: 0.0,
-            ..TableConfig::default()
+            rate_tolerance: 1.0,
+            ..ReplayConfig::default()
         }
+    }
+
+    fn seeded(cfg: ReplayConfig, seed: u64) -> ReplayConfig {
+        ReplayConfig { seed, ..cfg }
     }
 
     fn transition(episode: u64) -> Transition {
@@ -651,7 +513,7 @@ mod tests {
     #[test]
     fn capacity_is_never_exceeded_and_the_oldest_goes_first() {
         let capacity = 10;
-        let mut table = Table::new(open_cfg(capacity), 1).unwrap();
+        let mut table = Table::new(seeded(open_cfg(capacity), 1)).unwrap();
         for i in 0..3 * capacity as u64 {
             assert_eq!(table.insert(transition(i)), i);
             assert!(table.len() <= capacity);
@@ -677,7 +539,7 @@ mod tests {
 
     #[test]
     fn insert_batch_returns_consecutive_keys_and_counts_items() {
-        let mut table = Table::new(open_cfg(4), 1).unwrap();
+        let mut table = Table::new(seeded(open_cfg(4), 1)).unwrap();
         assert_eq!(
             table.insert_batch(&[transition(0), transition(1), transition(2)]),
             vec![0, 1, 2]
@@ -695,7 +557,7 @@ mod tests {
 
     #[test]
     fn uniform_sampling_is_flat() {
-        let mut table = Table::new(open_cfg(8), 2).unwrap();
+        let mut table = Table::new(seeded(open_cfg(8), 2)).unwrap();
         for i in 0..8 {
             table.insert(transition(i));
         }
@@ -721,12 +583,12 @@ mod tests {
 
     #[test]
     fn prioritized_frequencies_follow_p_to_the_alpha() {
-        let cfg = TableConfig {
+        let cfg = ReplayConfig {
             prioritized: true,
             alpha: 0.6,
             ..open_cfg(5)
         };
-        let mut table = Table::new(cfg, 3).unwrap();
+        let mut table = Table::new(seeded(cfg, 3)).unwrap();
         for i in 0..5 {
             table.insert(transition(i));
         }
@@ -760,14 +622,14 @@ mod tests {
     fn importance_weights_match_hand_computation() {
         // 80 items each of priorities 1, 3 and 4 (by key modulo 3): a batch as large as the
         // table then surely holds one of the least likely.
-        let cfg = TableConfig {
+        let cfg = ReplayConfig {
             prioritized: true,
             alpha: 1.0,
             beta_start: 0.5,
             beta_steps: 2,
             ..open_cfg(240)
         };
-        let mut table = Table::new(cfg, 4).unwrap();
+        let mut table = Table::new(seeded(cfg, 4)).unwrap();
         let raw = [1.0, 3.0, 4.0];
         for i in 0..240 {
             let key = table.insert(transition(i));
@@ -802,11 +664,11 @@ mod tests {
 
     #[test]
     fn new_items_get_the_largest_priority_seen() {
-        let cfg = TableConfig {
+        let cfg = ReplayConfig {
             prioritized: true,
             ..open_cfg(10)
         };
-        let mut table = Table::new(cfg, 5).unwrap();
+        let mut table = Table::new(seeded(cfg, 5)).unwrap();
         let first = table.insert(transition(0));
         assert_eq!(table.priority(first), Some(1.0));
         table.update_priorities(&[(first, -5.0)]);
@@ -824,11 +686,11 @@ mod tests {
 
     #[test]
     fn update_priorities_ignores_evicted_unknown_and_non_finite() {
-        let cfg = TableConfig {
+        let cfg = ReplayConfig {
             prioritized: true,
             ..open_cfg(3)
         };
-        let mut table = Table::new(cfg, 6).unwrap();
+        let mut table = Table::new(seeded(cfg, 6)).unwrap();
         for i in 0..5 {
             table.insert(transition(i));
         }
@@ -854,14 +716,14 @@ mod tests {
 
     #[test]
     fn sampling_waits_for_min_size_and_the_rate_limiter() {
-        let cfg = TableConfig {
+        let cfg = ReplayConfig {
             capacity: 100,
             min_size: 10,
             samples_per_insert: 4.0,
             rate_tolerance: 2.0,
-            ..TableConfig::default()
+            ..ReplayConfig::default()
         };
-        let mut table = Table::new(cfg, 7).unwrap();
+        let mut table = Table::new(seeded(cfg, 7)).unwrap();
         for i in 0..9 {
             table.insert(transition(i));
         }
@@ -892,69 +754,65 @@ mod tests {
     }
 
     #[test]
-    fn snapshot_round_trip_gives_an_equal_table() {
-        let cfg = TableConfig {
+    fn restoring_its_parts_gives_an_equal_table() {
+        let cfg = ReplayConfig {
             prioritized: true,
             ..open_cfg(6)
         };
-        let mut table = Table::new(cfg, 8).unwrap();
+        let mut table = Table::new(seeded(cfg, 8)).unwrap();
         for i in 0..9 {
             table.insert(transition(i));
         }
         table.update_priorities(&[(4, 3.0), (7, 0.25), (1, 9.0), (5, f64::NAN)]);
         table.sample(6).unwrap();
-        let restored = Table::from_bytes(&table.to_bytes()).unwrap();
+        let parts = |t: &Table| (t.config().clone(), t.counters(), t.ring().to_vec());
+        let (c, n, r) = parts(&table);
+        let mut restored = Table::restore(c, n, r).unwrap();
         assert_eq!(restored, table);
         assert_eq!(restored.stats(), table.stats());
         // The next batches are the same too.
-        let mut restored = restored;
         assert_eq!(restored.sample(6).unwrap(), table.sample(6).unwrap());
-        let empty = Table::new(TableConfig::default(), 9).unwrap();
-        assert_eq!(Table::from_bytes(&empty.to_bytes()).unwrap(), empty);
+        let empty = Table::new(seeded(ReplayConfig::default(), 9)).unwrap();
+        let (c, n, r) = parts(&empty);
+        assert_eq!(Table::restore(c, n, r).unwrap(), empty);
     }
 
     #[test]
-    fn garbage_and_truncated_snapshots_are_rejected() {
-        let mut table = Table::new(open_cfg(4), 10).unwrap();
+    fn inconsistent_parts_are_refused() {
+        let mut table = Table::new(seeded(open_cfg(4), 10)).unwrap();
         for i in 0..6 {
             table.insert(transition(i));
         }
-        let bytes = table.to_bytes();
-        assert!(Table::from_bytes(&[]).is_err());
-        assert!(Table::from_bytes(b"definitely not a replay table").is_err());
-        let mut rng = Rng::new(1);
-        let noise: Vec<u8> = (0..bytes.len()).map(|_| rng.next_u64() as u8).collect();
-        assert!(Table::from_bytes(&noise).is_err());
-        for len in (0..bytes.len()).step_by(7).chain([bytes.len() - 1]) {
-            assert!(
-                Table::from_bytes(&bytes[..len]).is_err(),
-                "truncated to {len} bytes"
-            );
-        }
-        for i in (0..bytes.len()).step_by(13) {
-            let mut flipped = bytes.clone();
-            flipped[i] ^= 0x10;
-            assert!(Table::from_bytes(&flipped).is_err(), "byte {i} flipped");
-        }
-        let mut longer = bytes.clone();
-        longer.push(0);
-        assert!(Table::from_bytes(&longer).is_err(), "trailing bytes");
-        let mut newer = bytes.clone();
-        newer[8] = 2;
+        let (cfg, counters, ring) = (table.config().clone(), table.counters(), table.ring().to_vec());
+        let restore = |c: Counters, r: Vec<Item>| Table::restore(cfg.clone(), c, r);
+        assert!(restore(counters.clone(), ring.clone()).is_ok());
+        // More items than inserts, a ring that wraps before it is full, keys out of order, a
+        // priority that is not positive, a configuration that is not valid.
+        assert!(restore(Counters { inserts: 3, ..counters.clone() }, ring.clone()).is_err());
+        assert!(restore(counters.clone(), ring[..3].to_vec()).is_err());
+        assert!(restore(Counters { oldest: 3, ..counters.clone() }, ring.clone()).is_err());
+        let mut swapped = ring.clone();
+        swapped.swap(0, 1);
+        assert!(restore(counters.clone(), swapped).is_err());
+        let mut negative = ring.clone();
+        negative[2].priority = -1.0;
+        assert!(restore(counters.clone(), negative).is_err());
+        assert!(restore(Counters { max_priority: f64::NAN, ..counters.clone() }, ring.clone()).is_err());
+        let bad = ReplayConfig { capacity: 0, ..cfg.clone() };
         assert!(matches!(
-            Table::from_bytes(&newer),
-            Err(PersistError::UnsupportedVersion { found: 2, .. })
+            Table::restore(bad, counters, ring),
+            Err(RestoreError::Config(_))
         ));
     }
 
     #[test]
     fn reconfigure_keeps_the_newest_items_keys_and_counters() {
-        let mut table = Table::new(open_cfg(6), 11).unwrap();
+        let mut table = Table::new(seeded(open_cfg(6), 11)).unwrap();
         for i in 0..8 {
             table.insert(transition(i));
         }
         table.update_priorities(&[(7, 4.0)]);
-        let cfg = TableConfig {
+        let cfg = ReplayConfig {
             prioritized: true,
             ..open_cfg(3)
         };
@@ -973,7 +831,7 @@ mod tests {
         assert_eq!(table.insert(transition(8)), 8);
         assert!(
             table
-                .reconfigure(TableConfig { capacity: 0, ..cfg })
+                .reconfigure(ReplayConfig { capacity: 0, ..cfg })
                 .is_err()
         );
     }
@@ -981,39 +839,43 @@ mod tests {
     #[test]
     fn invalid_configs_are_rejected() {
         let bad = [
-            TableConfig {
+            ReplayConfig {
                 capacity: 0,
-                ..TableConfig::default()
+                ..ReplayConfig::default()
             },
-            TableConfig {
+            ReplayConfig {
                 capacity: MAX_CAPACITY + 1,
-                ..TableConfig::default()
+                ..ReplayConfig::default()
             },
-            TableConfig {
+            ReplayConfig {
                 alpha: 1.5,
-                ..TableConfig::default()
+                ..ReplayConfig::default()
             },
-            TableConfig {
+            ReplayConfig {
                 beta_start: f64::NAN,
-                ..TableConfig::default()
+                ..ReplayConfig::default()
             },
-            TableConfig {
+            ReplayConfig {
                 priority_epsilon: 0.0,
-                ..TableConfig::default()
+                ..ReplayConfig::default()
             },
-            TableConfig {
+            ReplayConfig {
                 samples_per_insert: -1.0,
-                ..TableConfig::default()
+                ..ReplayConfig::default()
             },
-            TableConfig {
+            ReplayConfig {
                 rate_tolerance: 0.5,
-                ..TableConfig::default()
+                ..ReplayConfig::default()
+            },
+            ReplayConfig {
+                min_size: 0,
+                ..ReplayConfig::default()
             },
         ];
         for cfg in bad {
-            assert!(Table::new(cfg.clone(), 0).is_err(), "{cfg:?}");
+            assert!(Table::new(cfg.clone()).is_err(), "{cfg:?}");
         }
-        assert!(TableConfig::default().validate().is_ok());
+        assert!(ReplayConfig::default().validate().is_ok());
         assert!(open_cfg(1).validate().is_ok());
     }
 }

@@ -3,7 +3,7 @@
 
 use burn::prelude::*;
 use latentdrive_common::Rng;
-use latentdrive_learner::qnet::{QNetError, QNetwork, QPolicy};
+use latentdrive_policy::qnet::{QNetError, QNetwork, QPolicy};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use std::collections::BTreeMap;
 
