@@ -5,9 +5,11 @@ use anyhow::{Context, Result};
 use latentdrive_common::config::{Config, NetMode};
 use latentdrive_common::keys::Keys;
 use latentdrive_common::net;
+use latentdrive_common::status::ReplayStatus;
 use latentdrive_common::transition::Transition;
 use latentdrive_common::wire::{self, Limits, Message, WeightsMsg};
-use latentdrive_learner::service::{RemoteReplay, SampleSource};
+use latentdrive_learner::dqn::{Dqn, DqnConfig, bench_updates};
+use latentdrive_learner::source::{RemoteReplay, SampleSource};
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, mpsc};
@@ -20,13 +22,14 @@ struct LearnerRun {
     updates_per_sec: f64,
 }
 
-/// DQN updates/s at batch 512. The thread count of the network backend is fixed per process,
-/// so each count runs in a child process (`LATENTDRIVE_BENCH_THREADS`).
-pub fn learner(json: bool) -> Result<()> {
+/// DQN updates/s at batch 512 with the configuration's learner (the paper's setting by
+/// default: gradient clipping included). The thread count of the network backend is fixed per
+/// process, so each count runs in a child process (`LATENTDRIVE_BENCH_THREADS`).
+pub fn learner(config: &Config, json: bool) -> Result<()> {
     if let Ok(t) = std::env::var("LATENTDRIVE_BENCH_THREADS") {
         let threads: usize = t.parse().context("LATENTDRIVE_BENCH_THREADS")?;
         latentdrive_perception::encoder::set_threads(threads);
-        let ups = latentdrive_learner::dqn::bench_updates(512, 4.0);
+        let ups = bench_updates(&DqnConfig::from_config(config), 512, 4.0);
         crate::outln!(
             "{}",
             serde_json::to_string(&LearnerRun {
@@ -39,8 +42,9 @@ pub fn learner(json: bool) -> Result<()> {
     let exe = std::env::current_exe()?;
     let mut runs = Vec::new();
     for threads in [1usize, 2] {
+        // This very command line (its --config included), once per thread count.
         let out = std::process::Command::new(&exe)
-            .args(["bench", "learner", "--json"])
+            .args(std::env::args().skip(1))
             .env("LATENTDRIVE_BENCH_THREADS", threads.to_string())
             .output()
             .context("running the learner bench")?;
@@ -126,8 +130,8 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     let _st = observer
         .declare_subscriber(keys.status(latentdrive_common::keys::Role::Replay, "0"))
         .callback(move |s| {
-            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes()) {
-                acc.store(v["env_steps"].as_u64().unwrap_or(0), Ordering::SeqCst);
+            if let Ok(status) = serde_json::from_slice::<ReplayStatus>(&s.payload().to_bytes()) {
+                acc.store(status.env_steps, Ordering::SeqCst);
             }
         })
         .wait()
@@ -262,7 +266,7 @@ pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
             .callback(move |sample| {
                 if let Ok((_, Message::Weights(w))) =
                     wire::decode(&sample.payload().to_bytes(), &limits)
-                    && latentdrive_learner::qnet::QPolicy::from_bytes(
+                    && latentdrive_policy::QPolicy::from_bytes(
                         &w.safetensors,
                         w.num_actions as usize,
                     )
@@ -276,7 +280,7 @@ pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
         subs.push((s, sub));
     }
     std::thread::sleep(Duration::from_secs(2));
-    let dqn = latentdrive_learner::dqn::Dqn::new(latentdrive_learner::dqn::DqnConfig::default())?;
+    let dqn = Dqn::new(DqnConfig::default())?;
     let publisher = learner
         .declare_publisher(keys.weights())
         .congestion_control(zenoh::qos::CongestionControl::Block)

@@ -13,9 +13,13 @@ pub struct Cli {
     /// built-in defaults apply, which are the values in config/default.toml.
     #[arg(long, global = true, env = "LATENTDRIVE_CONFIG")]
     pub config: Option<PathBuf>,
-    /// Log at debug level (RUST_LOG overrides).
+    /// Verbose: LatentDrive's debug logs and the libraries' (zenoh, wgpu) info logs; without
+    /// it only LatentDrive's own info and everyone's warnings show (RUST_LOG overrides both).
     #[arg(long, short, global = true)]
     pub verbose: bool,
+    /// Print the whole configuration in force at start-up (it is also saved in the run folder).
+    #[arg(long, global = true)]
+    pub print_config: bool,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -90,6 +94,8 @@ pub struct RouterArgs {
     pub connect: Vec<String>,
 }
 
+/// Without --connect (and no endpoint in the configuration) the monitor and `status` connect to
+/// the local `latentdrive train` on tcp/127.0.0.1:7447.
 #[derive(Debug, Args)]
 pub struct MonitorArgs {
     #[command(flatten)]

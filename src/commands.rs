@@ -6,35 +6,52 @@ use crate::cli::{
     PolicyEvalArgs, RenderArgs, RoleArgs, RouterArgs, SimCommand, StatusArgs, TrainArgs,
     TrainCmdArgs, WorldArgs,
 };
+use crate::evaluate::{Driver, write_strip};
+use crate::progress::Progress;
+use crate::roles::RoleSpec;
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use latentdrive_common::classes::colorize;
 use latentdrive_common::config::NetMode;
 use latentdrive_common::config::{Config, TrackKind};
 use latentdrive_common::image::{hstack, vstack, write_rgb_png};
+use latentdrive_common::keys::Role;
+use latentdrive_common::status::RoleStatus;
 use latentdrive_perception::Preset;
 use latentdrive_sim::tools::{self, pursuit_action};
 use latentdrive_sim::{Gpu, IMAGE_SIZE, Scenario, VecEnv};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
+/// How the command line asked to be told things.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Telling {
+    /// `--print-config`: the whole configuration at start-up.
+    pub print_config: bool,
+    /// `-v`: debug logs (child processes too).
+    pub verbose: bool,
+}
+
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
     let config = load_config(&cli)?;
+    let tell = Telling {
+        print_config: cli.print_config,
+        verbose: cli.verbose,
+    };
     match cli.command {
         Command::Sim(SimCommand::Render(args)) => sim_render(config, args),
         Command::Sim(SimCommand::Bench(args)) => sim_bench(config, args),
-        Command::Demo(args) => demo(config, args),
+        Command::Demo(args) => demo(config, args, tell),
         Command::Collect(args) => collect(config, args),
-        Command::Perception(PerceptionCommand::Train(args)) => perception_train(config, args),
+        Command::Perception(PerceptionCommand::Train(args)) => perception_train(config, args, tell),
         Command::Perception(PerceptionCommand::Eval(args)) => perception_eval(config, args),
         Command::Perception(PerceptionCommand::Bench(args)) => perception_bench(config, args),
-        Command::Train(args) => train(config, args),
-        Command::Replay(args) => replay(config, args),
-        Command::Learner(args) => learner(config, args),
-        Command::Actor(args) => actor(config, args),
+        Command::Train(args) => train(config, args, tell),
+        Command::Replay(args) => replay(config, args, tell),
+        Command::Learner(args) => learner(config, args, tell),
+        Command::Actor(args) => actor(config, args, tell),
         Command::Eval(args) => eval(config, args),
-        Command::Bench(BenchCommand::Learner(args)) => crate::bench::learner(args.json),
+        Command::Bench(BenchCommand::Learner(args)) => crate::bench::learner(&config, args.json),
         Command::Bench(BenchCommand::Replay(args)) => crate::bench::replay(config, args),
         Command::Bench(BenchCommand::Weights(args)) => crate::bench::weights(config, args),
         Command::Experiment(args) => experiment(config, args),
@@ -61,28 +78,16 @@ fn apply_world(config: &mut Config, world: &WorldArgs) {
     }
 }
 
-/// A progress bar on standard error (hidden when it is not a terminal).
-pub fn progress_bar(len: u64, what: &str) -> ProgressBar {
-    let bar = ProgressBar::new(len);
-    bar.set_style(
-        ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} ({per_sec}, {eta} left)")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    bar.set_message(what.to_string());
-    bar
-}
-
 fn sim_render(mut config: Config, args: RenderArgs) -> Result<()> {
     apply_world(&mut config, &args.world);
     let gpu = Gpu::new()?;
     let scenario = Scenario::from_config(&config.sim, args.seed);
-    let bar = progress_bar(args.frames as u64, "render");
+    let bar = Progress::new(args.frames as u64, "render");
     let written = tools::render_drive(&config.sim, scenario, args.frames, &args.out, gpu, |k| {
-        bar.set_position(k as u64)
+        bar.set(k as u64)
     })
     .with_context(|| format!("rendering into {}", args.out.display()))?;
-    bar.finish_and_clear();
+    bar.finish();
     crate::outln!(
         "wrote {} frames of {} / {} / seed {} to {}",
         written.len() / 2,
@@ -101,11 +106,11 @@ fn sim_bench(mut config: Config, args: BenchArgs) -> Result<()> {
     );
     apply_world(&mut config, &args.world);
     let gpu = Gpu::new()?;
-    let bar = progress_bar(args.steps as u64, "bench");
+    let bar = Progress::new(args.steps as u64, "bench");
     let report = tools::bench(&config.sim, args.envs, args.steps, gpu, |k| {
-        bar.set_position(k as u64)
+        bar.set(k as u64)
     })?;
-    bar.finish_and_clear();
+    bar.finish();
     if args.json {
         crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
@@ -122,11 +127,13 @@ fn sim_bench(mut config: Config, args: BenchArgs) -> Result<()> {
     Ok(())
 }
 
-fn demo(mut config: Config, args: DemoArgs) -> Result<()> {
+fn demo(mut config: Config, args: DemoArgs, tell: Telling) -> Result<()> {
     if let Some(w) = args.weather {
         config.sim.weather = w;
     }
-    crate::progress!("configuration:\n{}", config.to_toml());
+    if tell.print_config {
+        crate::progress!("configuration:\n{}", config.to_toml());
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let gpu = Gpu::new()?;
@@ -134,7 +141,7 @@ fn demo(mut config: Config, args: DemoArgs) -> Result<()> {
     let steps = cfg.max_episode_steps as usize;
     let snapshots = 8;
     let every = steps.div_ceil(snapshots);
-    let bar = progress_bar((steps * TrackKind::ALL.len()) as u64, "drive");
+    let bar = Progress::new((steps * TrackKind::ALL.len()) as u64, "drive");
     let mut rows = Vec::new();
     for (k, &track) in TrackKind::ALL.iter().enumerate() {
         let scenario = Scenario {
@@ -160,7 +167,7 @@ fn demo(mut config: Config, args: DemoArgs) -> Result<()> {
             let action = pursuit_action(env.episode(0), cfg, 5.0);
             let info = env.step(&[action])?[0];
             ret += info.reward;
-            bar.set_position((k * steps + t + 1) as u64);
+            bar.set((k * steps + t + 1) as u64);
             if info.done() {
                 break;
             }
@@ -179,7 +186,7 @@ fn demo(mut config: Config, args: DemoArgs) -> Result<()> {
         let path = args.out.join(format!("{}.png", track.name()));
         write_rgb_png(&path, width, IMAGE_SIZE * 2 + 2, &img)?;
     }
-    bar.finish_and_clear();
+    bar.finish();
     crate::outln!(
         "{:<11} {:>6} {:>8} {:>8} {:>9}",
         "track",
@@ -207,17 +214,17 @@ fn collect(mut config: Config, args: CollectArgs) -> Result<()> {
     }
     config.validate()?;
     let gpu = Gpu::new()?;
-    let bar = progress_bar(config.collect.episodes as u64, "episodes");
+    let bar = Progress::new(config.collect.episodes as u64, "collect");
     let summary = latentdrive_perception::collect::collect(
         &config.sim,
         &config.collect,
         &config.perception.held_out_weather,
         &args.out,
         gpu,
-        |done| bar.set_position(done),
+        |done| bar.set(done),
     )
     .with_context(|| format!("collecting into {}", args.out.display()))?;
-    bar.finish_and_clear();
+    bar.finish();
     let s = &summary.stats;
     crate::outln!(
         "recorded {} frames ({} of training weather) from {} episodes, {} steps, into {}",
@@ -240,7 +247,7 @@ fn collect(mut config: Config, args: CollectArgs) -> Result<()> {
     Ok(())
 }
 
-fn perception_train(mut config: Config, args: TrainArgs) -> Result<()> {
+fn perception_train(mut config: Config, args: TrainArgs, tell: Telling) -> Result<()> {
     if let Some(p) = args.preset {
         config.perception.preset = p;
     }
@@ -249,23 +256,20 @@ fn perception_train(mut config: Config, args: TrainArgs) -> Result<()> {
     }
     config.validate()?;
     latentdrive_perception::encoder::set_threads(config.perception.threads);
-    crate::progress!(
-        "configuration:\n{}",
-        toml_section("perception", &config.perception)
-    );
-    let bar = progress_bar(config.perception.train_steps, "train");
+    if tell.print_config {
+        crate::progress!(
+            "configuration:\n{}",
+            toml_section("perception", &config.perception)
+        );
+    }
+    let bar = Progress::new(config.perception.train_steps, "train");
     let report = latentdrive_perception::train::train(
         &config.perception,
         &args.data,
         &args.out,
         args.resume,
         args.init.as_deref(),
-        |p| {
-            bar.set_position(p.step);
-            if p.step % 10 == 0 {
-                bar.set_message(format!("loss {:.4}", p.loss));
-            }
-        },
+        |p| bar.set(p.step),
     )
     .with_context(|| {
         format!(
@@ -274,7 +278,7 @@ fn perception_train(mut config: Config, args: TrainArgs) -> Result<()> {
             args.out.display()
         )
     })?;
-    bar.finish_and_clear();
+    bar.finish();
     // The configuration goes with the model.
     std::fs::write(args.out.join("config.toml"), config.to_toml())
         .with_context(|| format!("writing {}", args.out.join("config.toml").display()))?;
@@ -314,7 +318,12 @@ fn perception_eval(config: Config, args: EvalArgs) -> Result<()> {
             s.held_out_weather.clone()
         });
     let device = latentdrive_perception::encoder::device();
-    let report = latentdrive_perception::eval::evaluate(&model, &data.frames, &held_out, &device);
+    let bar = Progress::new(data.frames.len() as u64, "frames");
+    let report =
+        latentdrive_perception::eval::evaluate(&model, &data.frames, &held_out, &device, |k| {
+            bar.set(k as u64)
+        });
+    bar.finish();
     if args.json {
         crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
@@ -410,55 +419,71 @@ fn apply_net(config: &mut Config, net: &NetArgs) -> Result<()> {
     Ok(())
 }
 
-fn print_start(role: &str, config: &Config) {
-    tracing::info!(role, run = %config.run.name, "starting");
-    eprintln!("configuration:\n{}", config.to_toml());
+/// One line saying what starts; the whole configuration with `--print-config`.
+fn print_start(spec: &RoleSpec, config: &Config, tell: Telling) {
+    let net = if config.net.connect.is_empty() {
+        format!("{:?}", config.net.mode).to_lowercase()
+    } else {
+        format!("connecting to {}", config.net.connect.join(", "))
+    };
+    eprintln!(
+        "{} {} of run `{}` ({net}), run folder {}",
+        spec.role, spec.id, config.run.name, config.run.dir
+    );
+    if tell.print_config {
+        eprintln!("configuration:\n{}", config.to_toml());
+    }
 }
 
-fn replay(mut config: Config, args: RoleArgs) -> Result<()> {
+fn replay(mut config: Config, args: RoleArgs, tell: Telling) -> Result<()> {
     apply_net(&mut config, &args.net)?;
-    print_start("replay", &config);
-    let status = latentdrive_replay::service::run(&config, &args.id, shutdown_flag())?;
-    eprintln!(
-        "replay stopped: {} transitions held, {} accepted",
-        status.table.size, status.env_steps
-    );
+    let spec = RoleSpec::new(Role::Replay, &args.id);
+    print_start(&spec, &config, tell);
+    if let RoleStatus::Replay(status) = spec.run(&config, shutdown_flag())? {
+        eprintln!(
+            "replay stopped: {} transitions held, {} accepted",
+            status.table.size, status.env_steps
+        );
+    }
     Ok(())
 }
 
-fn learner(mut config: Config, args: LearnerArgs) -> Result<()> {
+fn learner(mut config: Config, args: LearnerArgs, tell: Telling) -> Result<()> {
     apply_net(&mut config, &args.net)?;
     latentdrive_perception::encoder::set_threads(config.learner.threads);
-    print_start("learner", &config);
-    let status = latentdrive_learner::service::run(
-        &config,
-        &args.id,
-        args.resume,
-        args.max_updates,
-        shutdown_flag(),
-    )?;
-    eprintln!(
-        "learner stopped after {} updates (weights version {})",
-        status.updates, status.weights_version
-    );
+    let spec = RoleSpec {
+        resume: args.resume,
+        limit: args.max_updates,
+        ..RoleSpec::new(Role::Learner, &args.id)
+    };
+    print_start(&spec, &config, tell);
+    if let RoleStatus::Learner(status) = spec.run(&config, shutdown_flag())? {
+        eprintln!(
+            "learner stopped after {} updates (weights version {})",
+            status.updates, status.weights_version
+        );
+    }
     Ok(())
 }
 
-fn actor(mut config: Config, args: ActorArgs) -> Result<()> {
+fn actor(mut config: Config, args: ActorArgs, tell: Telling) -> Result<()> {
     apply_net(&mut config, &args.net)?;
     if let Some(n) = args.envs {
         config.actor.envs = n;
         config.validate()?;
     }
-    latentdrive_perception::encoder::set_threads(config.perception.threads);
-    let id = actor_id(&args.id)?;
-    print_start("actor", &config);
-    let status =
-        latentdrive_actor::service::run(&config, id, args.actors, args.max_steps, shutdown_flag())?;
-    eprintln!(
-        "actor {} stopped after {} steps, {} episodes",
-        id, status.env_steps, status.episodes
-    );
+    let spec = RoleSpec {
+        actors: args.actors,
+        limit: args.max_steps,
+        ..RoleSpec::new(Role::Actor, actor_id(&args.id)?)
+    };
+    print_start(&spec, &config, tell);
+    if let RoleStatus::Actor(status) = spec.run(&config, shutdown_flag())? {
+        eprintln!(
+            "actor {} stopped after {} steps, {} episodes",
+            spec.id, status.env_steps, status.episodes
+        );
+    }
     Ok(())
 }
 
@@ -487,7 +512,7 @@ pub fn hostname_actor_id(host: &str) -> u32 {
     h & 0x7fff_ffff
 }
 
-fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
+fn train(mut config: Config, args: TrainCmdArgs, tell: Telling) -> Result<()> {
     apply_net(&mut config, &args.net)?;
     if let Some(k) = args.actors {
         config.run.actors = k;
@@ -496,11 +521,14 @@ fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
         config.run.max_steps = n;
     }
     config.validate()?;
-    crate::progress!("configuration:\n{}", config.to_toml());
+    if tell.print_config {
+        crate::progress!("configuration:\n{}", config.to_toml());
+    }
     let opts = crate::train::TrainOptions {
         in_process: args.in_process,
         resume: args.resume,
         label: None,
+        verbose: tell.verbose,
     };
     let summary = crate::train::train(config.clone(), opts, shutdown_flag())?;
     crate::progress!(
@@ -514,6 +542,12 @@ fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
     if let Some(ck) = &summary.checkpoint {
         crate::progress!("final checkpoint: {ck}");
         if args.eval_episodes > 0 {
+            crate::progress!(
+                "greedy evaluation of the final policy: {} episodes on {} / {}",
+                args.eval_episodes,
+                config.sim.track,
+                config.sim.weather
+            );
             eval(
                 config,
                 PolicyEvalArgs {
@@ -534,116 +568,15 @@ fn train(mut config: Config, args: TrainCmdArgs) -> Result<()> {
     Ok(())
 }
 
-/// A policy folder's Q-network and the configuration it was trained with.
-fn load_policy(
-    path: &std::path::Path,
-    fallback: &Config,
-) -> Result<(latentdrive_learner::qnet::QPolicy, Config)> {
-    let mut dir = path.to_path_buf();
-    if !dir.join("online.safetensors").exists() {
-        // A run folder: its newest checkpoint.
-        let mut run_cfg = fallback.clone();
-        run_cfg.run.dir = path.display().to_string();
-        dir = latentdrive_learner::service::checkpoints(&run_cfg)
-            .pop()
-            .with_context(|| {
-                format!(
-                    "{}: no online.safetensors and no checkpoint under learner/checkpoints",
-                    path.display()
-                )
-            })?;
-    }
-    let cfg = match Config::load(&dir.join("config.toml")) {
-        Ok(c) => c,
-        Err(_) => fallback.clone(),
-    };
-    let weights = dir.join("online.safetensors");
-    let bytes =
-        std::fs::read(&weights).with_context(|| format!("reading {}", weights.display()))?;
-    let policy = latentdrive_learner::qnet::QPolicy::from_bytes(&bytes, cfg.sim.actions.len())
-        .with_context(|| format!("loading {}", weights.display()))?;
-    Ok((policy, cfg))
-}
-
-/// A policy folder's policy, the encoder it was trained with, and its configuration (its own
-/// action set, reward and encoder, with the caller's `[eval]` section).
-fn load_policy_and_encoder(
-    config: &Config,
-    checkpoint: &std::path::Path,
-) -> Result<(
-    latentdrive_learner::qnet::QPolicy,
-    latentdrive_perception::LatentEncoder,
-    Config,
-)> {
-    let (policy, mut cfg) = load_policy(checkpoint, config)?;
-    cfg.eval = config.eval.clone();
-    latentdrive_perception::encoder::set_threads(config.perception.threads);
-    let encoder_dir = std::path::Path::new(&cfg.actor.encoder);
-    let encoder = latentdrive_perception::LatentEncoder::load(encoder_dir).with_context(|| {
-        format!(
-            "loading the encoder the policy was trained with ({})",
-            encoder_dir.display()
-        )
-    })?;
-    Ok((policy, encoder, cfg))
-}
-
-/// Greedy evaluation of a policy folder (checkpoint, run folder or shipped policy) with the
-/// encoder and action set it was trained with; `bar`: show a progress bar (on a terminal).
-pub fn evaluate_checkpoint(
-    config: &Config,
-    checkpoint: &std::path::Path,
-    track: latentdrive_common::config::TrackKind,
-    weather: latentdrive_common::config::Weather,
-    episodes: usize,
-    record: Option<&std::path::Path>,
-    bar: bool,
-) -> Result<latentdrive_actor::eval::EvalReport> {
-    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-    let (policy, encoder, cfg) = load_policy_and_encoder(config, checkpoint)?;
-    let gpu = Gpu::new()?;
-    let bar = if bar {
-        progress_bar(episodes as u64, "eval")
-    } else {
-        ProgressBar::hidden()
-    };
-    let report = latentdrive_actor::eval::evaluate(
-        &cfg,
-        &policy,
-        &encoder,
-        track,
-        weather,
-        episodes,
-        record,
-        gpu,
-        |k| bar.set_position(k as u64),
-    )?;
-    bar.finish_and_clear();
-    Ok(report)
-}
-
 fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
     let track = args.world.track.unwrap_or(config.sim.track);
     let weather = args.world.weather.unwrap_or(config.sim.weather);
     let episodes = args.episodes.unwrap_or(config.eval.episodes as usize);
-    let report = evaluate_checkpoint(
-        &config,
-        &args.checkpoint,
-        track,
-        weather,
-        episodes,
-        args.record.as_deref(),
-        true,
-    )?;
+    let driver = Driver::load(&config, &args.checkpoint)?;
+    let progress = Progress::new(episodes as u64, "eval");
+    let report = driver.evaluate(track, weather, episodes, args.record.as_deref(), &progress)?;
     if let Some(path) = &args.strip {
-        write_eval_strip(
-            &config,
-            &args.checkpoint,
-            track,
-            weather,
-            args.strip_frames,
-            path,
-        )?;
+        write_strip(&driver, track, weather, args.strip_frames, path)?;
         eprintln!(
             "picture strip of episode seed {} in {}",
             config.eval.seed,
@@ -668,93 +601,6 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// Height of the steering gauge under each frame of a picture strip.
-const GAUGE_HEIGHT: u32 = 20;
-
-/// A `width × GAUGE_HEIGHT` RGB gauge: a grey track, a centre tick, and a blue bar from the
-/// centre to `steer / full_scale` of the half-width (right of centre: steering right).
-fn steering_gauge(steer: f32, full_scale: f32, width: u32) -> Vec<u8> {
-    let mut img = vec![235u8; (width * GAUGE_HEIGHT * 3) as usize];
-    let centre = width as f32 / 2.0;
-    let end = centre + (steer / full_scale.max(1e-6)).clamp(-1.0, 1.0) * (centre - 2.0);
-    let (lo, hi) = if end < centre {
-        (end, centre)
-    } else {
-        (centre, end)
-    };
-    for y in 4..GAUGE_HEIGHT - 4 {
-        for x in 0..width {
-            let xf = x as f32 + 0.5;
-            let colour = if (xf - centre).abs() < 1.0 {
-                [40, 40, 40]
-            } else if xf >= lo && xf <= hi {
-                [30, 90, 200]
-            } else {
-                continue;
-            };
-            let at = ((y * width + x) * 3) as usize;
-            img[at..at + 3].copy_from_slice(&colour);
-        }
-    }
-    img
-}
-
-/// The picture strip of `latentdrive eval --strip`: the first evaluation episode, `frames`
-/// evenly spaced frames, each RGB above labels above its steering gauge.
-fn write_eval_strip(
-    config: &Config,
-    checkpoint: &std::path::Path,
-    track: TrackKind,
-    weather: latentdrive_common::config::Weather,
-    frames: u32,
-    path: &std::path::Path,
-) -> Result<()> {
-    let (policy, encoder, cfg) = load_policy_and_encoder(config, checkpoint)?;
-    let every = cfg.sim.max_episode_steps.div_ceil(frames);
-    let (shots, last) = latentdrive_actor::eval::drive_snapshots(
-        &cfg,
-        &policy,
-        &encoder,
-        track,
-        weather,
-        cfg.eval.seed,
-        every,
-        Gpu::new()?,
-    )?;
-    let full_scale = cfg.sim.actions.iter().fold(0.0f32, |m, a| m.max(a.abs()));
-    let columns: Vec<Vec<u8>> = shots
-        .iter()
-        .map(|s| {
-            let labels = colorize(&s.labels);
-            let gauge = steering_gauge(s.steer, full_scale, IMAGE_SIZE);
-            vstack(
-                &[
-                    (&s.rgb, IMAGE_SIZE),
-                    (&labels, IMAGE_SIZE),
-                    (&gauge, GAUGE_HEIGHT),
-                ],
-                IMAGE_SIZE,
-                2,
-            )
-            .0
-        })
-        .collect();
-    let height = IMAGE_SIZE * 2 + GAUGE_HEIGHT + 4;
-    let refs: Vec<(&[u8], u32)> = columns.iter().map(|c| (c.as_slice(), IMAGE_SIZE)).collect();
-    let (img, width) = hstack(&refs, height, 2);
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    write_rgb_png(path, width, height, &img)?;
-    tracing::info!(
-        steps = last.step,
-        crashed = last.crashed,
-        "picture strip: {} frames",
-        shots.len()
-    );
-    Ok(())
-}
-
 fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {
     let plan = crate::experiment::load_plan(&args.plan)?;
     let results = if args.report_only {
@@ -773,8 +619,18 @@ fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {
     Ok(())
 }
 
+/// With no endpoint on the command line or in the configuration: a client of the local
+/// `latentdrive train`'s router on zenoh's usual port.
+fn local_by_default(config: &mut Config) {
+    if config.net.connect.is_empty() && config.net.mode == NetMode::Peer {
+        config.net.mode = NetMode::Client;
+        config.net.connect = vec![format!("tcp/127.0.0.1:{}", crate::train::USUAL_PORT)];
+    }
+}
+
 fn monitor(mut config: Config, args: MonitorArgs) -> Result<()> {
     apply_net(&mut config, &args.net)?;
+    local_by_default(&mut config);
     let once = args.once_after.map(std::time::Duration::from_secs_f64);
     crate::monitor::run(&config, once, shutdown_flag())
 }
@@ -806,9 +662,10 @@ fn router(mut config: Config, args: RouterArgs) -> Result<()> {
 }
 
 fn status(mut config: Config, args: StatusArgs) -> Result<()> {
-    use latentdrive_common::keys::{Keys, Role};
+    use latentdrive_common::keys::Keys;
     use zenoh::Wait;
     apply_net(&mut config, &args.net)?;
+    local_by_default(&mut config);
     let role = Role::from_name(&args.role)
         .filter(|r| *r != Role::Monitor)
         .with_context(|| {

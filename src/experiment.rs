@@ -3,11 +3,15 @@
 //! (CSV and Markdown) and learning curves with the seeds' spread. A killed experiment resumes
 //! where it stopped: finished runs are skipped, an unfinished one resumes from its checkpoint.
 
+use crate::evaluate::Driver;
 use crate::plots::{Series, line_chart, moving_average};
+use crate::progress::Progress;
 use crate::train::{TrainOptions, train};
 use anyhow::{Context, Result};
 use latentdrive_actor::eval::EvalReport;
 use latentdrive_common::config::{Config, TrackKind, Weather};
+use latentdrive_common::layout::RunDir;
+use latentdrive_common::messages::{EpisodeRecord, read_csv_lossy};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -118,7 +122,7 @@ pub struct RunResult {
     /// Environment steps at which training success (mean of 100 episodes) first reached 90 %.
     pub steps_to_90: Option<u64>,
     pub seconds_to_90: Option<f64>,
-    pub evals: Vec<latentdrive_actor::eval::EvalReport>,
+    pub evals: Vec<EvalReport>,
     pub checkpoint: String,
 }
 
@@ -196,50 +200,26 @@ pub type Curve = Vec<(f64, f64)>;
 /// Training success over episodes.csv: (env steps, success mean of 100) points, and when it
 /// first reached 90 % (steps, seconds since the first episode).
 pub fn success_curve(run: &Path) -> (Curve, Option<(u64, f64)>) {
-    let Ok(text) = std::fs::read_to_string(run.join("episodes.csv")) else {
+    let Ok(text) = std::fs::read_to_string(RunDir::new(run).episodes()) else {
         return (Vec::new(), None);
     };
-    let mut pts = Vec::new();
-    let mut first_t = None;
-    for line in text.lines().skip(1) {
-        let f: Vec<&str> = line.split(',').collect();
-        if f.len() < 16 {
-            continue;
-        }
-        let (Ok(t), Ok(steps)) = (f[0].parse::<u64>(), f[15].parse::<f64>()) else {
-            continue;
-        };
-        first_t.get_or_insert(t);
-        pts.push((steps, (f[10] == "true") as u8 as f64, t));
-    }
-    let xy: Vec<(f64, f64)> = pts.iter().map(|p| (p.0, p.1)).collect();
+    let (rows, _) = read_csv_lossy::<EpisodeRecord>(&text);
+    let first_t = rows.first().map(|r| r.t_ms);
+    let xy: Vec<(f64, f64)> = rows
+        .iter()
+        .map(|r| (r.env_steps as f64, r.success as u8 as f64))
+        .collect();
     let curve = moving_average(&xy, 100);
     let reached = curve
         .iter()
-        .zip(&pts)
+        .zip(&rows)
         .enumerate()
         .find(|(i, (c, _))| *i >= 99 && c.1 >= 0.9)
-        .map(|(_, (c, p))| (c.0 as u64, (p.2 - first_t.unwrap_or(p.2)) as f64 / 1000.0));
+        .map(|(_, (c, r))| {
+            let since = r.t_ms - first_t.unwrap_or(r.t_ms);
+            (c.0 as u64, since as f64 / 1000.0)
+        });
     (curve, reached)
-}
-
-/// The files of a policy folder (`latentdrive eval --checkpoint` reads them), the state file last.
-const POLICY_FILES: [&str; 3] = [
-    latentdrive_learner::dqn::ONLINE_FILE,
-    "config.toml",
-    "learner_state.json",
-];
-
-/// Copies a checkpoint's policy files (weights, configuration, learner state: tens of kB, not
-/// the target network or the optimizer's moments) to `to`.
-fn keep_policy(checkpoint: &Path, to: &Path) -> Result<PathBuf> {
-    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
-    for name in POLICY_FILES {
-        let (from, dest) = (checkpoint.join(name), to.join(name));
-        std::fs::copy(&from, &dest)
-            .with_context(|| format!("copying {} to {}", from.display(), dest.display()))?;
-    }
-    Ok(to.to_path_buf())
 }
 
 /// Runs the plan (skipping finished runs), `jobs` runs at a time, writing the results table and
@@ -379,6 +359,7 @@ fn run_one(
             in_process: false,
             resume,
             label: label.clone(),
+            verbose: false,
         },
         shutdown.clone(),
     )?;
@@ -391,9 +372,9 @@ fn run_one(
         .context("the run left no checkpoint")?;
     // The final policy, kept beside the result in the folder shape of models/policy-*, so
     // that a run's table entry can be re-evaluated once the checkpoints are gone.
-    let checkpoint = keep_policy(Path::new(&checkpoint), &dir.join("policy"))?
-        .display()
-        .to_string();
+    let kept = dir.join("policy");
+    latentdrive_policy::folder::copy(Path::new(&checkpoint), &kept)?;
+    let checkpoint = kept.display().to_string();
     let eval_tracks = if plan.eval_tracks.is_empty() {
         vec![track]
     } else {
@@ -404,17 +385,15 @@ fn run_one(
         .map(|l| format!("{l} "))
         .unwrap_or("  ".into());
     let mut evals = Vec::new();
+    let driver = Driver::load(&cfg, Path::new(&checkpoint))?;
     for &et in &eval_tracks {
         for &ew in &plan.eval_weathers {
-            let report = crate::commands::evaluate_checkpoint(
-                &cfg,
-                Path::new(&checkpoint),
-                et,
-                ew,
-                plan.eval_episodes,
-                None,
-                label.is_none(),
-            )?;
+            let progress = if label.is_none() {
+                Progress::new(plan.eval_episodes as u64, "eval")
+            } else {
+                Progress::hidden()
+            };
+            let report = driver.evaluate(et, ew, plan.eval_episodes, None, &progress)?;
             crate::progress!(
                 "{prefix}eval {} / {}: success {:.0}%",
                 et,
@@ -544,7 +523,7 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
         "| config | trained on | evaluated on | weather | seeds | success | own lane | mean \\|Δsteer\\| | return | train time | steps to 90 % | time to 90 % |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for ((c, t, et, ew), rows) in &groups {
-        let col = |f: &dyn Fn(&latentdrive_actor::eval::EvalReport) -> f64| {
+        let col = |f: &dyn Fn(&EvalReport) -> f64| {
             mean_std(&rows.iter().map(|(_, e)| f(e)).collect::<Vec<_>>())
         };
         let (s, ss) = col(&|e| e.success_rate * 100.0);

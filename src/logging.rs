@@ -1,14 +1,23 @@
-//! Process setup: `tracing` to standard error, filtered by `RUST_LOG` (default `info`).
+//! Process setup: `tracing` to standard error, filtered by `RUST_LOG`; by default LatentDrive's
+//! own info logs and every library's warnings (zenoh's info lines only with `-v`).
 
 use std::io::IsTerminal;
 use tracing_subscriber::EnvFilter;
 
-/// Installs the global subscriber; `verbose` raises the default level to `debug`.
+/// The filter without `RUST_LOG`: LatentDrive's crates (targets `latentdrive*`) at info and
+/// everything else at warn; `verbose`: LatentDrive's at debug and the libraries' at info.
+pub fn default_filter(verbose: bool) -> &'static str {
+    if verbose {
+        "info,latentdrive=debug,wgpu_core=warn,wgpu_hal=warn,naga=warn"
+    } else {
+        "warn,latentdrive=info"
+    }
+}
+
+/// Installs the global subscriber.
 pub fn init(verbose: bool) {
-    let default = if verbose { "debug" } else { "info" };
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        EnvFilter::new(format!("{default},wgpu_core=warn,wgpu_hal=warn,naga=warn"))
-    });
+    let filter = EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| EnvFilter::new(default_filter(verbose)));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)

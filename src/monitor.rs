@@ -6,6 +6,7 @@ use latentdrive_common::config::Config;
 use latentdrive_common::keys::Keys;
 use latentdrive_common::messages::{self, EpisodeSummary};
 use latentdrive_common::net;
+use latentdrive_common::status::{ActorStatus, LearnerStatus, ReplayStatus, RoleStatus};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -15,111 +16,118 @@ use zenoh::Wait;
 /// What the monitor has seen.
 #[derive(Default)]
 pub struct View {
-    pub status: BTreeMap<String, serde_json::Value>,
+    /// The latest status on each key.
+    pub status: BTreeMap<String, RoleStatus>,
+    /// Status messages that did not read (another version, damaged).
+    pub rejected: u64,
     pub alive: BTreeSet<String>,
     pub recent: VecDeque<bool>,
 }
 
-fn f(v: &serde_json::Value, k: &str) -> f64 {
-    v.get(k).and_then(|x| x.as_f64()).unwrap_or(0.0)
+impl View {
+    /// Takes a status message published on `key`.
+    pub fn take(&mut self, key: &str, bytes: &[u8]) {
+        match RoleStatus::parse(bytes) {
+            Ok(s) => {
+                self.status.insert(key.to_string(), s);
+            }
+            Err(e) => {
+                self.rejected += 1;
+                tracing::debug!(key, error = %e, "rejected a status message");
+            }
+        }
+    }
 }
 
 /// The table, as text.
 pub fn render(keys: &Keys, view: &View) -> String {
-    let mut out = String::new();
-    let role_of = |k: &str| {
-        keys.parse_role_key(k)
-            .map(|(r, i)| (r.to_string(), i.to_string()))
-    };
-    let alive_actors: Vec<String> = view
+    let alive_actors: Vec<&str> = view
         .alive
         .iter()
-        .filter_map(|k| role_of(k))
-        .filter(|(r, _)| r == "actor")
+        .filter_map(|k| keys.parse_role_key(k))
+        .filter(|(r, _)| *r == "actor")
         .map(|(_, i)| i)
         .collect();
-    out.push_str(&format!(
+    let mut out = format!(
         "run {}   actors alive: {}\n\n",
         keys.prefix(),
         alive_actors.len()
-    ));
+    );
     out.push_str(&format!(
         "{:<12} {:>10} {:>10} {:>8} {:>8} {:>9} {:>8}\n",
         "actor", "steps/s", "steps", "ε", "version", "success", "outbox"
     ));
     let mut total = 0.0;
-    for (k, v) in &view.status {
-        if let Some((r, id)) = role_of(k)
-            && r == "actor"
-        {
-            let gone = if alive_actors.contains(&id) {
-                ""
-            } else {
-                " (gone)"
-            };
-            total += if gone.is_empty() {
-                f(v, "steps_per_sec")
-            } else {
-                0.0
-            };
-            out.push_str(&format!(
-                "{:<12} {:>10.0} {:>10.0} {:>8.3} {:>8.0} {:>8.0}% {:>8.0}{gone}\n",
-                id,
-                f(v, "steps_per_sec"),
-                f(v, "env_steps"),
-                f(v, "epsilon"),
-                f(v, "policy_version"),
-                f(v, "recent_success_rate") * 100.0,
-                f(v, "outbox_batches")
-            ));
+    for (k, s) in &view.status {
+        if let (Some((_, id)), RoleStatus::Actor(a)) = (keys.parse_role_key(k), s) {
+            let alive = alive_actors.contains(&id);
+            if alive {
+                total += a.steps_per_sec;
+            }
+            out.push_str(&actor_line(id, a, alive));
         }
     }
     out.push_str(&format!("{:<12} {:>10.0}\n\n", "total", total));
-    for (k, v) in &view.status {
-        match role_of(k).map(|(r, _)| r).as_deref() {
-            Some("replay") => {
-                let gaps: f64 = v["actors"].as_object().map_or(0.0, |a| a.values().map(|x| f(x, "gaps")).sum());
-                out.push_str(&format!(
-                    "replay   size {:>5.0}/{:<5.0} ingest {:>7.0}/s  samples {:>8.0}/s  accepted {:>9.0}  gaps {:.0}  rejected {:.0}  pending {:.0}\n",
-                    f(&v["table"], "size"),
-                    f(&v["table"], "capacity"),
-                    f(v, "inserts_per_sec"),
-                    f(v, "samples_per_sec"),
-                    f(v, "env_steps"),
-                    gaps,
-                    f(&v["rejected"], "rejected"),
-                    f(v, "pending_batches")
-                ));
-            }
-            Some("learner") => out.push_str(&format!(
-                "learner  updates {:>9.0} ({:>5.0}/s)  loss {:>9.4}  mean Q {:>8.2}  max Q {:>8.2}  policy lag {:>6.2}  version {:.0}{}\n",
-                f(v, "updates"),
-                f(v, "updates_per_sec"),
-                f(v, "loss"),
-                f(v, "mean_q"),
-                f(v, "max_q"),
-                f(v, "policy_lag"),
-                f(v, "weights_version"),
-                if v["q_diverged"].as_bool() == Some(true) {
-                    format!("  DIVERGED: max Q above the return bound {:.0}", f(v, "q_bound"))
-                } else {
-                    String::new()
-                }
-            )),
+    for (k, s) in &view.status {
+        match (keys.parse_role_key(k), s) {
+            (Some(_), RoleStatus::Replay(r)) => out.push_str(&replay_line(r)),
+            (Some(_), RoleStatus::Learner(l)) => out.push_str(&learner_line(l)),
             _ => {}
         }
     }
     let n = view.recent.len();
-    let s = view.recent.iter().filter(|x| **x).count();
+    let ok = view.recent.iter().filter(|x| **x).count();
     out.push_str(&format!(
         "\nrecent episodes: {n}, success {:.0}%\n",
-        if n > 0 {
-            100.0 * s as f64 / n as f64
-        } else {
-            0.0
-        }
+        100.0 * ok as f64 / n.max(1) as f64
     ));
+    if view.rejected > 0 {
+        out.push_str(&format!(
+            "status messages not read: {} (another version?)\n",
+            view.rejected
+        ));
+    }
     out
+}
+
+fn actor_line(id: &str, a: &ActorStatus, alive: bool) -> String {
+    format!(
+        "{:<12} {:>10.0} {:>10} {:>8.3} {:>8} {:>8.0}% {:>8}{}\n",
+        id,
+        a.steps_per_sec,
+        a.env_steps,
+        a.epsilon,
+        a.policy_version,
+        a.recent_success_rate * 100.0,
+        a.outbox_batches,
+        if alive { "" } else { " (gone)" }
+    )
+}
+
+fn replay_line(r: &ReplayStatus) -> String {
+    format!(
+        "replay   size {:>5}/{:<5} ingest {:>7.0}/s  samples {:>8.0}/s  accepted {:>9}  gaps {}  rejected {}  pending {}\n",
+        r.table.size,
+        r.table.capacity,
+        r.inserts_per_sec,
+        r.samples_per_sec,
+        r.env_steps,
+        r.gaps(),
+        r.rejected.rejected,
+        r.pending_batches
+    )
+}
+
+fn learner_line(l: &LearnerStatus) -> String {
+    let diverged = if l.q_diverged {
+        format!("  DIVERGED: max Q above the return bound {:.0}", l.q_bound)
+    } else {
+        String::new()
+    };
+    format!(
+        "learner  updates {:>9} ({:>5.0}/s)  loss {:>9.4}  mean Q {:>8.2}  max Q {:>8.2}  policy lag {:>6.2}  version {}{diverged}\n",
+        l.updates, l.updates_per_sec, l.loss, l.mean_q, l.max_q, l.policy_lag, l.weights_version
+    )
 }
 
 /// Shows the live table until `shutdown` (or, with `once`, prints it once after `wait`).
@@ -131,10 +139,8 @@ pub fn run(cfg: &Config, once: Option<Duration>, shutdown: Arc<AtomicBool>) -> R
     let _status = session
         .declare_subscriber(keys.status_all())
         .callback(move |s| {
-            if let Ok(j) = serde_json::from_slice(&s.payload().to_bytes())
-                && let Ok(mut v) = v1.lock()
-            {
-                v.status.insert(s.key_expr().as_str().to_string(), j);
+            if let Ok(mut v) = v1.lock() {
+                v.take(s.key_expr().as_str(), &s.payload().to_bytes());
             }
         })
         .wait()
@@ -178,10 +184,9 @@ pub fn run(cfg: &Config, once: Option<Duration>, shutdown: Arc<AtomicBool>) -> R
     {
         while let Ok(Some(r)) = replies.recv_timeout(Duration::from_secs(2)) {
             if let Ok(s) = r.result()
-                && let Ok(j) = serde_json::from_slice(&s.payload().to_bytes())
                 && let Ok(mut v) = view.lock()
             {
-                v.status.insert(s.key_expr().as_str().to_string(), j);
+                v.take(s.key_expr().as_str(), &s.payload().to_bytes());
             }
         }
     }
@@ -216,10 +221,13 @@ mod tests {
     use super::*;
     use latentdrive_common::keys::Role;
 
-    fn learner_line(status: serde_json::Value) -> String {
+    fn learner_row(status: &LearnerStatus) -> String {
         let keys = Keys::new("t").expect("valid run name");
         let mut view = View::default();
-        view.status.insert(keys.status(Role::Learner, "0"), status);
+        view.take(
+            &keys.status(Role::Learner, "0"),
+            &serde_json::to_vec(status).unwrap(),
+        );
         let table = render(&keys, &view);
         table
             .lines()
@@ -230,20 +238,28 @@ mod tests {
 
     #[test]
     fn a_learner_above_its_q_bound_is_flagged_and_one_under_it_is_not() {
-        let healthy = learner_line(serde_json::json!({
-            "updates": 100_000, "max_q": 770.0, "q_bound": 1000.0, "q_diverged": false
-        }));
+        let mut status = LearnerStatus::new("0");
+        (status.updates, status.max_q, status.q_bound) = (100_000, 770.0, 1000.0);
+        let healthy = learner_row(&status);
         assert!(healthy.contains("max Q   770.00"), "{healthy}");
         assert!(!healthy.contains("DIVERGED"), "{healthy}");
-        let diverged = learner_line(serde_json::json!({
-            "updates": 113_000, "max_q": 9400.0, "q_bound": 1000.0, "q_diverged": true
-        }));
+        (status.updates, status.max_q, status.q_diverged) = (113_000, 9400.0, true);
+        let diverged = learner_row(&status);
         assert!(
             diverged.ends_with("DIVERGED: max Q above the return bound 1000"),
             "{diverged}"
         );
-        // A learner older than the flag shows as before.
-        let old = learner_line(serde_json::json!({ "updates": 5, "max_q": 1.0 }));
-        assert!(!old.contains("DIVERGED"), "{old}");
+    }
+
+    #[test]
+    fn a_status_of_another_version_is_counted_not_shown() {
+        let keys = Keys::new("t").expect("valid run name");
+        let mut view = View::default();
+        let key = keys.status(Role::Learner, "0");
+        view.take(&key, br#"{"v": 0, "role": "learner", "updates": 5}"#);
+        view.take(&key, b"not json");
+        assert!(view.status.is_empty());
+        assert_eq!(view.rejected, 2);
+        assert!(render(&keys, &view).contains("status messages not read: 2"));
     }
 }

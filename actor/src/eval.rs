@@ -2,13 +2,13 @@
 //! fraction of steps wholly in the own lane, mean |Δsteer| per step, mean return; optionally
 //! recorded to MCAP (RGB, labels, and per step the steering, reward and pose) for Foxglove.
 
-use crate::service::is_success;
+use crate::agent::{EpisodeTally, is_success};
 use latentdrive_common::config::{Config, TrackKind, Weather};
 use latentdrive_common::transition::LATENT_DIM;
-use latentdrive_learner::qnet::QPolicy;
 use latentdrive_perception::LatentEncoder;
 use latentdrive_perception::dataset::{DatasetError, DatasetWriter};
-use latentdrive_sim::{Gpu, Scenario, SimError, VecEnv};
+use latentdrive_policy::QPolicy;
+use latentdrive_sim::{Gpu, Scenario, SimError, StepInfo, VecEnv};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::sync::Arc;
@@ -52,130 +52,176 @@ struct StepRecord {
     crashed: bool,
 }
 
-#[derive(Default)]
-struct Tally {
-    steps: u32,
-    in_lane: u32,
-    dsteer: f64,
-    last_steer: f32,
-    ret: f64,
+/// What a policy, an encoder and a world an evaluation drives in.
+pub struct Evaluation<'a> {
+    pub cfg: &'a Config,
+    pub policy: &'a QPolicy,
+    pub encoder: &'a LatentEncoder,
+    pub track: TrackKind,
+    pub weather: Weather,
+    pub gpu: Arc<Gpu>,
 }
 
-/// Runs `episodes` greedy episodes on `track` in `weather`, `cfg.eval.envs` at a time, with
-/// track seeds `cfg.eval.seed + k`.
-#[allow(clippy::too_many_arguments)]
+/// Sums over finished episodes.
+#[derive(Default)]
+struct Totals {
+    episodes: usize,
+    successes: usize,
+    crashes: usize,
+    lane: f64,
+    dsteer: f64,
+    ret: f64,
+    length: f64,
+}
+
+impl Totals {
+    fn add(&mut self, tally: &EpisodeTally, last: &StepInfo, cfg: &Config) {
+        self.episodes += 1;
+        self.successes += is_success(last, &cfg.sim) as usize;
+        self.crashes += last.crashed as usize;
+        self.lane += tally.own_lane_fraction();
+        self.dsteer += tally.mean_abs_dsteer();
+        self.ret += tally.ret;
+        self.length += tally.steps as f64;
+    }
+
+    fn report(&self, episodes: usize, track: TrackKind, weather: Weather) -> EvalReport {
+        let k = episodes.max(1) as f64;
+        EvalReport {
+            episodes,
+            success_rate: self.successes as f64 / k,
+            own_lane_fraction: self.lane / k,
+            mean_abs_dsteer: self.dsteer / k,
+            mean_return: self.ret / k,
+            crash_rate: self.crashes as f64 / k,
+            mean_length: self.length / k,
+            track: track.to_string(),
+            weather: weather.to_string(),
+        }
+    }
+}
+
+/// Runs `episodes` greedy episodes, `cfg.eval.envs` at a time, with track seeds
+/// `cfg.eval.seed + k`; `progress` hears the count of finished episodes.
 pub fn evaluate(
-    cfg: &Config,
-    policy: &QPolicy,
-    encoder: &LatentEncoder,
-    track: TrackKind,
-    weather: Weather,
+    e: &Evaluation<'_>,
     episodes: usize,
     record: Option<&Path>,
-    gpu: Arc<Gpu>,
     mut progress: impl FnMut(usize),
 ) -> Result<EvalReport, EvalError> {
     let mut recorder = record
         .map(|p| DatasetWriter::create_with_info(p, "latentdrive.EvalStep", STEP_SCHEMA))
         .transpose()?;
-    let wave = cfg.eval.envs.clamp(1, episodes.max(1));
-    let scenario = |k: usize| Scenario {
-        track,
-        weather,
-        seed: cfg.eval.seed + k as u64,
-    };
-    let (mut successes, mut crashes, mut lane, mut dsteer, mut ret, mut length) =
-        (0usize, 0usize, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
-    let mut done_episodes = 0usize;
+    let wave = e.cfg.eval.envs.clamp(1, episodes.max(1));
+    let mut totals = Totals::default();
     let mut env: Option<VecEnv> = None;
     let mut start = 0;
     while start < episodes {
         let n = wave.min(episodes - start);
-        let scenarios: Vec<Scenario> = (start..start + n).map(scenario).collect();
-        let e = match env.as_mut() {
-            Some(e) if e.len() == n => {
-                e.reset(&scenarios.iter().copied().enumerate().collect::<Vec<_>>())?;
-                e
+        let scenarios: Vec<Scenario> = (start..start + n)
+            .map(|k| Scenario {
+                track: e.track,
+                weather: e.weather,
+                seed: e.cfg.eval.seed + k as u64,
+            })
+            .collect();
+        let venv = match env.as_mut() {
+            Some(v) if v.len() == n => {
+                v.reset(&scenarios.iter().copied().enumerate().collect::<Vec<_>>())?;
+                v
             }
-            _ => env.insert(VecEnv::new(cfg.sim.clone(), &scenarios, Some(gpu.clone()))?),
+            _ => env.insert(VecEnv::new(
+                e.cfg.sim.clone(),
+                &scenarios,
+                Some(e.gpu.clone()),
+            )?),
         };
-        let mut tallies: Vec<Tally> = (0..n).map(|_| Tally::default()).collect();
-        let mut active = vec![true; n];
-        while active.iter().any(|a| *a) {
-            let latents = encoder.encode(e.rgb_batch(), n);
-            debug_assert_eq!(latents.len(), n * LATENT_DIM);
-            let actions = policy.greedy(&latents, n);
-            // Finished episodes are parked on a fresh copy of their scenario (ignored).
-            let parked: Vec<(usize, Scenario)> = (0..n)
-                .filter(|&i| !active[i] && e.infos()[i].done())
-                .map(|i| (i, scenarios[i]))
-                .collect();
-            if !parked.is_empty() {
-                e.reset(&parked)?;
-            }
-            let infos = e.step(&actions)?.to_vec();
-            for i in 0..n {
-                if !active[i] {
-                    continue;
-                }
-                let info = &infos[i];
-                let t = &mut tallies[i];
-                if t.steps > 0 {
-                    t.dsteer += (info.steer - t.last_steer).abs() as f64;
-                }
-                t.last_steer = info.steer;
-                t.steps += 1;
-                t.ret += info.reward as f64;
-                if info.l == 0.0 && info.r == 0.0 {
-                    t.in_lane += 1;
-                }
-                if let Some(rec) = recorder.as_mut() {
-                    let step = StepRecord {
-                        episode: start + i,
-                        seed: scenarios[i].seed,
-                        step: info.step,
-                        steer: info.steer,
-                        reward: info.reward,
-                        l: info.l,
-                        r: info.r,
-                        x: info.pose.x,
-                        y: info.pose.y,
-                        yaw: info.pose.yaw,
-                        crashed: info.crashed,
-                    };
-                    let json = serde_json::to_vec(&step).unwrap_or_default();
-                    rec.write_json(&json, e.rgb(i), e.labels(i))?;
-                }
-                if info.done() {
-                    active[i] = false;
-                    done_episodes += 1;
-                    progress(done_episodes);
-                    successes += is_success(info, &cfg.sim) as usize;
-                    crashes += info.crashed as usize;
-                    lane += t.in_lane as f64 / t.steps as f64;
-                    dsteer += t.dsteer / (t.steps.max(2) - 1) as f64;
-                    ret += t.ret;
-                    length += t.steps as f64;
-                }
-            }
-        }
+        drive_wave(
+            e,
+            venv,
+            &scenarios,
+            start,
+            recorder.as_mut(),
+            |tally, last| {
+                totals.add(tally, last, e.cfg);
+                progress(totals.episodes);
+            },
+        )?;
         start += n;
     }
     if let Some(rec) = recorder {
         rec.close()?;
     }
-    let k = episodes.max(1) as f64;
-    Ok(EvalReport {
-        episodes,
-        success_rate: successes as f64 / k,
-        own_lane_fraction: lane / k,
-        mean_abs_dsteer: dsteer / k,
-        mean_return: ret / k,
-        crash_rate: crashes as f64 / k,
-        mean_length: length / k,
-        track: track.to_string(),
-        weather: weather.to_string(),
-    })
+    Ok(totals.report(episodes, e.track, e.weather))
+}
+
+/// Drives one wave of episodes (one per env of `env`, already reset to `scenarios`) to their
+/// ends; `finished` hears each episode's tally and last step.
+fn drive_wave(
+    e: &Evaluation<'_>,
+    env: &mut VecEnv,
+    scenarios: &[Scenario],
+    first_episode: usize,
+    mut recorder: Option<&mut DatasetWriter>,
+    mut finished: impl FnMut(&EpisodeTally, &StepInfo),
+) -> Result<(), EvalError> {
+    let n = scenarios.len();
+    let mut tallies = vec![EpisodeTally::default(); n];
+    let mut active = vec![true; n];
+    while active.iter().any(|a| *a) {
+        let latents = e.encoder.encode(env.rgb_batch(), n);
+        debug_assert_eq!(latents.len(), n * LATENT_DIM);
+        let actions = e.policy.greedy(&latents, n);
+        // Finished episodes are parked on a fresh copy of their scenario (ignored).
+        let parked: Vec<(usize, Scenario)> = (0..n)
+            .filter(|&i| !active[i] && env.infos()[i].done())
+            .map(|i| (i, scenarios[i]))
+            .collect();
+        if !parked.is_empty() {
+            env.reset(&parked)?;
+        }
+        let infos = env.step(&actions)?.to_vec();
+        for (i, info) in infos.iter().enumerate() {
+            if !active[i] {
+                continue;
+            }
+            tallies[i].add(info);
+            if let Some(rec) = recorder.as_deref_mut() {
+                record_step(rec, first_episode + i, scenarios[i].seed, info, env, i)?;
+            }
+            if info.done() {
+                active[i] = false;
+                finished(&tallies[i], info);
+            }
+        }
+    }
+    Ok(())
+}
+
+fn record_step(
+    rec: &mut DatasetWriter,
+    episode: usize,
+    seed: u64,
+    info: &StepInfo,
+    env: &VecEnv,
+    i: usize,
+) -> Result<(), EvalError> {
+    let step = StepRecord {
+        episode,
+        seed,
+        step: info.step,
+        steer: info.steer,
+        reward: info.reward,
+        l: info.l,
+        r: info.r,
+        x: info.pose.x,
+        y: info.pose.y,
+        yaw: info.pose.yaw,
+        crashed: info.crashed,
+    };
+    let json = serde_json::to_vec(&step).unwrap_or_default();
+    rec.write_json(&json, env.rgb(i), env.labels(i))?;
+    Ok(())
 }
 
 /// One frame of a greedy drive, for picture strips.
@@ -191,23 +237,18 @@ pub struct Snapshot {
 /// Drives one greedy episode on track seed `seed` (the same episode [`evaluate`] drives for
 /// that seed) and keeps every `every`-th frame with the steering chosen there, until the
 /// episode ends. Also returns the episode's last step report.
-#[allow(clippy::too_many_arguments)]
 pub fn drive_snapshots(
-    cfg: &Config,
-    policy: &QPolicy,
-    encoder: &LatentEncoder,
-    track: TrackKind,
-    weather: Weather,
+    e: &Evaluation<'_>,
     seed: u64,
     every: u32,
-    gpu: Arc<Gpu>,
-) -> Result<(Vec<Snapshot>, latentdrive_sim::StepInfo), EvalError> {
+) -> Result<(Vec<Snapshot>, StepInfo), EvalError> {
+    let (cfg, policy, encoder) = (e.cfg, e.policy, e.encoder);
     let scenario = Scenario {
-        track,
-        weather,
+        track: e.track,
+        weather: e.weather,
         seed,
     };
-    let mut env = VecEnv::new(cfg.sim.clone(), &[scenario], Some(gpu))?;
+    let mut env = VecEnv::new(cfg.sim.clone(), &[scenario], Some(e.gpu.clone()))?;
     let mut shots = Vec::new();
     let every = every.max(1);
     loop {

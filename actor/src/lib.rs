@@ -1,10 +1,17 @@
-//! The actor service: vectorised environments, the semantic encoder, ε-greedy action
-//! selection over the newest Q-network weights, and transitions published over zenoh.
+//! The actor: vectorised environments, the semantic encoder, ε-greedy action selection over the
+//! newest Q-network weights, and transitions published over zenoh.
 //!
+//! - [`agent`]: the decision loop's pure core (ε-greedy choice, transitions, n-step, episode
+//!   bookkeeping, the outbox), shared with evaluation.
 //! - [`explore`]: the paper's linear ε decay and Ape-X's per-actor ε.
-//! - [`nstep`]: n-step returns.
+//! - [`nstep`]: n-step returns. [`novelty`]: the count-based exploration bonus.
+//! - [`eval`]: greedy evaluation of a policy.
 //! - [`service`]: the process's loop and its zenoh traffic.
+//!
+//! The Q-network comes from the `latentdrive-policy` crate; the actor never links the learner
+//! or the replay service.
 
+pub mod agent;
 pub mod eval;
 pub mod explore;
 pub mod novelty;

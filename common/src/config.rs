@@ -656,10 +656,16 @@ impl LearnerConfig {
             return Err(invalid("learner.learning_rate", "must be in (0, 1)"));
         }
         if !(self.huber_delta > 0.0 && self.huber_delta.is_finite()) {
-            return Err(invalid("learner.huber_delta", "must be positive and finite"));
+            return Err(invalid(
+                "learner.huber_delta",
+                "must be positive and finite",
+            ));
         }
         if !(self.max_grad_norm >= 0.0 && self.max_grad_norm.is_finite()) {
-            return Err(invalid("learner.max_grad_norm", "must be 0 (off) or positive"));
+            return Err(invalid(
+                "learner.max_grad_norm",
+                "must be 0 (off) or positive",
+            ));
         }
         if self.target_update_period == 0 || self.weights_period == 0 || self.checkpoint_every == 0
         {
@@ -980,12 +986,14 @@ mod tests {
         assert!(Config::from_toml("[replay]\nrate_tolerance = 33.0\n").is_ok());
         // With the limiter off, any tolerance of at least one insert will do.
         assert!(
-            Config::from_toml("[replay]\nsamples_per_insert = 0.0\nrate_tolerance = 1.0\n")
-                .is_ok()
+            Config::from_toml("[replay]\nsamples_per_insert = 0.0\nrate_tolerance = 1.0\n").is_ok()
         );
         for (text, key) in [
             ("[replay]\ncapacity = 20000000\n", "replay.capacity"),
-            ("[replay]\npriority_epsilon = 0.0\n", "replay.priority_epsilon"),
+            (
+                "[replay]\npriority_epsilon = 0.0\n",
+                "replay.priority_epsilon",
+            ),
             ("[learner]\nhuber_delta = -1.0\n", "learner.huber_delta"),
             ("[learner]\nthreads = 0\n", "learner.threads"),
             ("[actor]\noutbox_batches = 0\n", "actor.outbox_batches"),

@@ -100,7 +100,10 @@ mod tests {
         let (a, b) = (run.checkpoint(5000), run.checkpoint(150_000));
         assert_eq!(a, Path::new("runs/x/learner/checkpoints/000000005000"));
         assert!(a < b);
-        assert_eq!(run.learner_metrics(), Path::new("runs/x/learner/metrics.csv"));
+        assert_eq!(
+            run.learner_metrics(),
+            Path::new("runs/x/learner/metrics.csv")
+        );
         assert_eq!(run.replay(), Path::new("runs/x/replay"));
     }
 }

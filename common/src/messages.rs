@@ -140,7 +140,9 @@ impl<T: Serialize> CsvLog<T> {
         } else {
             std::fs::File::create(path)?
         };
-        let writer = csv::WriterBuilder::new().has_headers(!keep).from_writer(file);
+        let writer = csv::WriterBuilder::new()
+            .has_headers(!keep)
+            .from_writer(file);
         Ok(CsvLog {
             writer,
             _row: std::marker::PhantomData,
@@ -161,6 +163,17 @@ pub fn read_csv<T: for<'de> Deserialize<'de>>(text: &str) -> Result<Vec<T>, Json
         .deserialize()
         .collect::<Result<Vec<T>, csv::Error>>()
         .map_err(JsonError::Csv)
+}
+
+/// The rows of a CSV file of `T` that read, by column names, and how many did not (a row
+/// being written while the file is read, say).
+pub fn read_csv_lossy<T: for<'de> Deserialize<'de>>(text: &str) -> (Vec<T>, usize) {
+    let mut skipped = 0;
+    let rows = csv::Reader::from_reader(text.as_bytes())
+        .deserialize()
+        .filter_map(|row| row.map_err(|_| skipped += 1).ok())
+        .collect();
+    (rows, skipped)
 }
 
 /// Parses a JSON message and checks its version field `v`.
@@ -187,8 +200,14 @@ mod tests {
                     1797365493441,0,2,8589934592,left-turn,clear,11217,1.998,8,true,false,0.6250,0.3429,0.8995,0,56,x\n";
         let rows: Vec<EpisodeRecord> = read_csv(text).unwrap();
         assert_eq!(rows.len(), 1);
-        assert_eq!((rows[0].env_steps, rows[0].success, rows[0].ret), (56, false, 1.998));
+        assert_eq!(
+            (rows[0].env_steps, rows[0].success, rows[0].ret),
+            (56, false, 1.998)
+        );
         assert!(read_csv::<EpisodeRecord>("t_ms,success\n1,maybe\n").is_err());
+        let torn = format!("{text}1797365493442,0,2,8589934593,left-tu");
+        let (rows, skipped) = read_csv_lossy::<EpisodeRecord>(&torn);
+        assert_eq!((rows.len(), skipped), (1, 1));
 
         let dir = std::env::temp_dir().join(format!("ld-csv-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -201,7 +220,10 @@ mod tests {
         row.env_steps = 99;
         CsvLog::open(&path, true).unwrap().push(&row).unwrap();
         let back: Vec<EpisodeRecord> = read_csv(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        assert_eq!(back.iter().map(|r| r.env_steps).collect::<Vec<_>>(), vec![56, 99]);
+        assert_eq!(
+            back.iter().map(|r| r.env_steps).collect::<Vec<_>>(),
+            vec![56, 99]
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

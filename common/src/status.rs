@@ -255,10 +255,7 @@ mod tests {
         actor.env_steps = 1200;
         actor.epsilon = 0.5;
         let bytes = serde_json::to_vec(&actor).unwrap();
-        assert_eq!(
-            RoleStatus::parse(&bytes).unwrap(),
-            RoleStatus::Actor(actor)
-        );
+        assert_eq!(RoleStatus::parse(&bytes).unwrap(), RoleStatus::Actor(actor));
 
         let mut learner = LearnerStatus::new("0");
         learner.updates = 77;

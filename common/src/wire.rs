@@ -452,7 +452,10 @@ impl WireStats {
     /// `actor_mismatch`, `stale_request`).
     pub fn reject_as(&mut self, reason: &str) {
         self.rejected += 1;
-        *self.rejected_by_reason.entry(reason.to_owned()).or_insert(0) += 1;
+        *self
+            .rejected_by_reason
+            .entry(reason.to_owned())
+            .or_insert(0) += 1;
     }
 
     /// Counts a decoding result: accepted if `Ok`, rejected by reason if `Err`.

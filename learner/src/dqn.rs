@@ -255,13 +255,16 @@ impl Dqn {
 
         // Optimize the model.
         let grads = GradientsParams::from_grads(loss.backward(), &self.online);
-        self.online = self
-            .optimizer
-            .step(self.cfg.learner.learning_rate, self.online.clone(), grads);
+        self.online =
+            self.optimizer
+                .step(self.cfg.learner.learning_rate, self.online.clone(), grads);
 
         // Update the target network.
         self.updates += 1;
-        if self.updates.is_multiple_of(self.cfg.learner.target_update_period) {
+        if self
+            .updates
+            .is_multiple_of(self.cfg.learner.target_update_period)
+        {
             self.target = self.online.valid();
         }
         Ok(stats)
@@ -505,8 +508,9 @@ fn load_net(path: &Path, num_actions: usize, device: &Device) -> Result<QNetwork
 /// The configured Adam (with gradient clipping when `max_grad_norm` is set).
 fn adam(cfg: &DqnConfig) -> ModuleOptimizer {
     let norm = cfg.learner.max_grad_norm;
-    let clip =
-        (norm > 0.0).then_some(burn::grad_clipping::GradientClippingConfig::Norm(norm as f32));
+    let clip = (norm > 0.0).then_some(burn::grad_clipping::GradientClippingConfig::Norm(
+        norm as f32,
+    ));
     AdamConfig::new().with_grad_clipping(clip).init()
 }
 

@@ -68,9 +68,8 @@ pub struct LearnerOptions {
 }
 
 /// Builds the sample source once the learner's session is open.
-pub type SourceFactory<'a> = Box<
-    dyn FnOnce(&zenoh::Session, &Keys) -> Result<Box<dyn SampleSource>, SourceError> + 'a,
->;
+pub type SourceFactory<'a> =
+    Box<dyn FnOnce(&zenoh::Session, &Keys) -> Result<Box<dyn SampleSource>, SourceError> + 'a>;
 
 /// The largest Q-value the configuration's rewards allow: [`q_value_bound`] for a step reward
 /// of at most [`MAX_STEP_REWARD`] plus the novelty bonus.

@@ -2,6 +2,7 @@
 //! Huber targets and losses, checkpoints.
 
 use latentdrive_common::Rng;
+use latentdrive_common::config::{Config, LearnerConfig};
 use latentdrive_common::transition::{SampledTransition, Transition};
 use latentdrive_learner::dqn::{
     DIVERGENCE_MARGIN, Divergence, DivergenceWatch, Dqn, DqnConfig, DqnError, ONLINE_FILE,
@@ -9,6 +10,14 @@ use latentdrive_learner::dqn::{
 };
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering};
+
+/// The default configuration's DQN with `learner` as its `[learner]` section.
+fn learner(learner: LearnerConfig) -> DqnConfig {
+    DqnConfig {
+        learner,
+        ..DqnConfig::default()
+    }
+}
 
 /// A fresh, empty folder under the system's temporary one.
 fn temp_dir(name: &str) -> PathBuf {
@@ -74,11 +83,13 @@ fn one_hot(s: usize) -> [f32; 64] {
 fn converges_to_q_star_on_a_chain_mdp() {
     let cfg = DqnConfig {
         num_actions: 3,
-        gamma: GAMMA,
-        learning_rate: 1e-3,
-        target_update_period: 100,
-        seed: 7,
-        ..DqnConfig::default()
+        ..learner(LearnerConfig {
+            gamma: GAMMA,
+            learning_rate: 1e-3,
+            target_update_period: 100,
+            seed: 7,
+            ..LearnerConfig::default()
+        })
     };
     let mut dqn = Dqn::new(cfg).unwrap();
     let mut batch = Vec::new();
@@ -168,12 +179,12 @@ fn the_q_bound_is_the_largest_discounted_return_and_the_watch_reports_each_cross
 // (b)
 #[test]
 fn target_network_changes_exactly_every_256_updates() {
-    let mut dqn = Dqn::new(DqnConfig {
+    let mut dqn = Dqn::new(learner(LearnerConfig {
         seed: 3,
-        ..DqnConfig::default()
-    })
+        ..LearnerConfig::default()
+    }))
     .unwrap();
-    assert_eq!(dqn.config().target_update_period, 256);
+    assert_eq!(dqn.config().learner.target_update_period, 256);
     let batch = random_batch(32, 3, 11);
     let probe = random_latents(8, 12);
     let mut before = dqn.target_q_values(&probe, 8);
@@ -210,14 +221,14 @@ fn bootstrapping_batch(n: usize, seed: u64) -> Vec<SampledTransition> {
 fn double_dqn_values_the_online_networks_action_with_the_target_network() {
     let dir = temp_dir("double");
     let gamma = 0.9;
-    let cfg = DqnConfig {
+    let cfg = learner(LearnerConfig {
         gamma,
         learning_rate: 1e-2,
         target_update_period: 1_000_000,
         double_dqn: true,
         seed: 21,
-        ..DqnConfig::default()
-    };
+        ..LearnerConfig::default()
+    });
     let mut double = Dqn::new(cfg.clone()).unwrap();
     // Move the online network away from the target one.
     let train = random_batch(64, 3, 5);
@@ -228,7 +239,10 @@ fn double_dqn_values_the_online_networks_action_with_the_target_network() {
     let vanilla = Dqn::load(
         &dir,
         DqnConfig {
-            double_dqn: false,
+            learner: LearnerConfig {
+                double_dqn: false,
+                ..cfg.learner.clone()
+            },
             ..cfg
         },
     )
@@ -267,11 +281,11 @@ fn double_dqn_values_the_online_networks_action_with_the_target_network() {
 #[test]
 fn targets_discount_by_gamma_to_the_bootstrap_steps_and_stop_at_terminals() {
     let gamma = 0.95;
-    let dqn = Dqn::new(DqnConfig {
+    let dqn = Dqn::new(learner(LearnerConfig {
         gamma,
         seed: 2,
-        ..DqnConfig::default()
-    })
+        ..LearnerConfig::default()
+    }))
     .unwrap();
     let mut batch = bootstrapping_batch(3, 8);
     batch[1].transition.bootstrap_steps = 3;
@@ -312,18 +326,21 @@ fn hand_batch(dqn: &Dqn) -> Vec<SampledTransition> {
 #[test]
 fn huber_and_squared_losses_match_their_formulas_on_a_hand_case() {
     let dir = temp_dir("huber");
-    let cfg = DqnConfig {
+    let cfg = learner(LearnerConfig {
         huber: true,
         huber_delta: 1.0,
         seed: 4,
-        ..DqnConfig::default()
-    };
+        ..LearnerConfig::default()
+    });
     let mut huber = Dqn::new(cfg.clone()).unwrap();
     huber.save(&dir).unwrap();
     let mut squared = Dqn::load(
         &dir,
         DqnConfig {
-            huber: false,
+            learner: LearnerConfig {
+                huber: false,
+                ..cfg.learner.clone()
+            },
             ..cfg.clone()
         },
     )
@@ -331,7 +348,10 @@ fn huber_and_squared_losses_match_their_formulas_on_a_hand_case() {
     let mut wide = Dqn::load(
         &dir,
         DqnConfig {
-            huber_delta: 2.5,
+            learner: LearnerConfig {
+                huber_delta: 2.5,
+                ..cfg.learner.clone()
+            },
             ..cfg
         },
     )
@@ -371,10 +391,10 @@ fn huber_and_squared_losses_match_their_formulas_on_a_hand_case() {
 
 #[test]
 fn an_update_lowers_the_loss_on_its_batch() {
-    let mut dqn = Dqn::new(DqnConfig {
+    let mut dqn = Dqn::new(learner(LearnerConfig {
         seed: 8,
-        ..DqnConfig::default()
-    })
+        ..LearnerConfig::default()
+    }))
     .unwrap();
     let batch = random_batch(128, 3, 2);
     let first = dqn.update(&batch).unwrap().loss;
@@ -399,57 +419,94 @@ fn invalid_batches_and_configurations_are_errors() {
     batch[0].weight = f32::INFINITY;
     assert!(matches!(dqn.update(&batch), Err(DqnError::Batch(_))));
     assert_eq!(dqn.updates(), 0);
-    for bad in [
-        DqnConfig {
+    assert!(matches!(
+        Dqn::new(DqnConfig {
             num_actions: 0,
             ..DqnConfig::default()
-        },
-        DqnConfig {
+        }),
+        Err(DqnError::Actions(0))
+    ));
+    for bad in [
+        learner(LearnerConfig {
             gamma: 1.5,
-            ..DqnConfig::default()
-        },
-        DqnConfig {
+            ..LearnerConfig::default()
+        }),
+        learner(LearnerConfig {
             target_update_period: 0,
-            ..DqnConfig::default()
-        },
-        DqnConfig {
+            ..LearnerConfig::default()
+        }),
+        learner(LearnerConfig {
             learning_rate: 0.0,
-            ..DqnConfig::default()
-        },
+            ..LearnerConfig::default()
+        }),
     ] {
         assert!(matches!(Dqn::new(bad), Err(DqnError::Config(_))));
     }
 }
 
 #[test]
-fn config_defaults_and_serde() {
+fn the_dqn_has_the_configurations_numbers_and_no_others() {
+    // One set of numbers: the DQN's defaults are config/default.toml's (the paper's setting
+    // with this implementation's learning rate 1e-4 and clipping at 10: 1e-3 diverged).
     let cfg = DqnConfig::default();
+    assert_eq!(cfg, DqnConfig::from_config(&Config::default()));
+    let l = &cfg.learner;
     assert_eq!(
-        (
-            cfg.num_actions,
-            cfg.gamma,
-            cfg.learning_rate,
-            cfg.target_update_period
-        ),
-        (3, 0.999, 1e-3, 256)
+        (cfg.num_actions, l.gamma, l.learning_rate, l.max_grad_norm),
+        (3, 0.999, 1e-4, 10.0)
     );
-    assert!(!cfg.double_dqn && !cfg.huber && cfg.huber_delta == 1.0);
+    assert_eq!(
+        (l.target_update_period, l.seed, l.batch_size),
+        (256, 5, 512)
+    );
+    assert!(!l.double_dqn && !l.huber && l.huber_delta == 1.0);
+    let mut five = Config::default();
+    five.sim.actions = vec![-0.4, -0.2, 0.0, 0.2, 0.4];
+    five.learner.huber_delta = 2.0;
+    let c = DqnConfig::from_config(&five);
+    assert_eq!((c.num_actions, c.learner.huber_delta), (5, 2.0));
     let json = serde_json::to_string(&cfg).unwrap();
     assert_eq!(serde_json::from_str::<DqnConfig>(&json).unwrap(), cfg);
-    let partial: DqnConfig = serde_json::from_str(r#"{"num_actions": 7}"#).unwrap();
-    assert_eq!(partial.num_actions, 7);
-    assert!(serde_json::from_str::<DqnConfig>(r#"{"gama": 0.9}"#).is_err());
+    assert!(serde_json::from_str::<DqnConfig>(r#"{"num_actions": 7, "gama": 0.9}"#).is_err());
+}
+
+#[test]
+fn a_checkpoint_of_the_first_state_format_still_loads() {
+    let dir = temp_dir("format-1");
+    let cfg = DqnConfig::default();
+    let mut dqn = Dqn::new(cfg.clone()).unwrap();
+    dqn.update(&random_batch(16, 3, 1)).unwrap();
+    dqn.save(&dir).unwrap();
+    // What the learner wrote before its hyperparameters became the configuration's.
+    let old = r#"{"format": "latentdrive-dqn/1", "updates": 1, "config": {"num_actions": 3,
+        "gamma": 0.999, "learning_rate": 0.001, "target_update_period": 256,
+        "double_dqn": false, "huber": false, "huber_delta": 1.0, "seed": 0, "max_grad_norm": 0.0}}"#;
+    std::fs::write(dir.join(STATE_FILE), old).unwrap();
+    let back = Dqn::load(&dir, cfg.clone()).unwrap();
+    assert_eq!(back.updates(), 1);
+    assert!(back.online_bytes() == dqn.online_bytes());
+    assert!(
+        Dqn::load(
+            &dir,
+            DqnConfig {
+                num_actions: 5,
+                ..cfg
+            }
+        )
+        .is_err()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 // (e)
 #[test]
 fn checkpoint_resumes_bit_identically() {
     let dir = temp_dir("checkpoint");
-    let cfg = DqnConfig {
+    let cfg = learner(LearnerConfig {
         target_update_period: 4,
         seed: 17,
-        ..DqnConfig::default()
-    };
+        ..LearnerConfig::default()
+    });
     let mut a = Dqn::new(cfg.clone()).unwrap();
     for i in 0..10 {
         a.update(&random_batch(64, 3, 100 + i)).unwrap();
@@ -543,6 +600,6 @@ fn dqn_and_policy_can_move_to_other_threads() {
     fn send<T: Send>() {}
     fn sync<T: Sync>() {}
     send::<Dqn>();
-    send::<latentdrive_learner::qnet::QPolicy>();
-    sync::<latentdrive_learner::qnet::QPolicy>();
+    send::<latentdrive_policy::QPolicy>();
+    sync::<latentdrive_policy::QPolicy>();
 }

@@ -96,14 +96,17 @@ pub fn predict(model: &Autoencoder, rgb: &[u8], batch: usize, device: &Device) -
         .collect()
 }
 
-/// Confusion of `model` over `frames`, in batches of `batch`.
+/// Confusion of `model` over `frames`, in batches of `batch`; `progress` hears the frames done
+/// after each batch.
 pub fn confusion(
     model: &Autoencoder,
     frames: &[&Frame],
     batch: usize,
     device: &Device,
+    mut progress: impl FnMut(usize),
 ) -> Confusion {
     let mut conf = Confusion::default();
+    let mut done = 0;
     for chunk in frames.chunks(batch.max(1)) {
         let mut rgb = Vec::with_capacity(chunk.len() * RGB_BYTES);
         for f in chunk {
@@ -113,23 +116,28 @@ pub fn confusion(
         for (k, f) in chunk.iter().enumerate() {
             conf.add(&f.labels, &pred[k * LABEL_BYTES..(k + 1) * LABEL_BYTES]);
         }
+        done += chunk.len();
+        progress(done);
     }
     conf
 }
 
-/// Evaluates `model` on `frames`, split by whether their weather is held out.
+/// Evaluates `model` on `frames`, split by whether their weather is held out; `progress` hears
+/// the frames done of all (seen weather first).
 pub fn evaluate(
     model: &Autoencoder,
     frames: &[Frame],
     held_out: &[Weather],
     device: &Device,
+    mut progress: impl FnMut(usize),
 ) -> EvalReport {
     let (out, seen): (Vec<&Frame>, Vec<&Frame>) = frames
         .iter()
         .partition(|f| held_out.contains(&f.info.weather));
+    let n_seen = seen.len();
     EvalReport {
-        seen: confusion(model, &seen, 16, device).report(seen.len()),
-        held_out: confusion(model, &out, 16, device).report(out.len()),
+        seen: confusion(model, &seen, 16, device, &mut progress).report(seen.len()),
+        held_out: confusion(model, &out, 16, device, |k| progress(n_seen + k)).report(out.len()),
         held_out_weather: held_out.to_vec(),
     }
 }

@@ -443,8 +443,8 @@ pub fn train(
                 (String::new(), String::new(), String::new());
             if checkpoint {
                 let model = trainer.inference_model().to_device(&plain);
-                let s = confusion(&model, &val_seen, 16, &plain).report(val_seen.len());
-                let o = confusion(&model, &val_out, 16, &plain).report(val_out.len());
+                let s = confusion(&model, &val_seen, 16, &plain, |_| {}).report(val_seen.len());
+                let o = confusion(&model, &val_out, 16, &plain, |_| {}).report(val_out.len());
                 seen_miou = format!("{:.4}", s.miou);
                 out_miou = format!("{:.4}", o.miou);
                 seen_acc = format!("{:.4}", s.pixel_acc);
@@ -493,8 +493,8 @@ pub fn train(
         final_loss: loss,
         seconds,
         seconds_per_step: seconds / steps_done.max(1) as f64,
-        val_seen: confusion(&model, &val_seen, 16, &plain).report(val_seen.len()),
-        val_held_out: confusion(&model, &val_out, 16, &plain).report(val_out.len()),
+        val_seen: confusion(&model, &val_seen, 16, &plain, |_| {}).report(val_seen.len()),
+        val_held_out: confusion(&model, &val_out, 16, &plain, |_| {}).report(val_out.len()),
     })
 }
 

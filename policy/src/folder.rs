@@ -266,7 +266,10 @@ mod tests {
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
         names.sort();
-        assert_eq!(names, ["config.toml", "learner_state.json", "online.safetensors"]);
+        assert_eq!(
+            names,
+            ["config.toml", "learner_state.json", "online.safetensors"]
+        );
         let loaded = load(&dir, &Config::default()).unwrap();
         assert_eq!(loaded.policy.num_actions(), 5);
         assert_eq!(loaded.config, cfg);
@@ -279,7 +282,10 @@ mod tests {
         // A copy loads the same.
         let kept = tmp.0.join("kept");
         copy(&dir, &kept).unwrap();
-        assert_eq!(load(&kept, &Config::default()).unwrap().state, Some(state(512)));
+        assert_eq!(
+            load(&kept, &Config::default()).unwrap().state,
+            Some(state(512))
+        );
     }
 
     #[test]

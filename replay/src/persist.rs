@@ -526,8 +526,6 @@ impl<'a> Reader<'a> {
         Ok(array)
     }
 
-
-
     fn u32(&mut self, what: &str) -> Result<u32, PersistError> {
         self.array(what).map(u32::from_le_bytes)
     }
@@ -535,7 +533,6 @@ impl<'a> Reader<'a> {
     fn u64(&mut self, what: &str) -> Result<u64, PersistError> {
         self.array(what).map(u64::from_le_bytes)
     }
-
 
     fn f64(&mut self, what: &str) -> Result<f64, PersistError> {
         self.array(what).map(f64::from_le_bytes)
@@ -637,7 +634,8 @@ mod tests {
     #[test]
     fn reopen_without_snapshot_replays_the_log() {
         let dir = TempDir::new("wal-only");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 1)).unwrap();
+        let (mut durable, mut table, mut meta) =
+            Durable::open(&dir.0, seeded(cfg(100), 1)).unwrap();
         assert!(table.is_empty());
         assert_eq!(meta, Meta::default());
         for sequence in 0..5 {
@@ -688,7 +686,8 @@ mod tests {
     #[test]
     fn torn_last_record_is_dropped_and_cut_off() {
         let dir = TempDir::new("torn");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 3)).unwrap();
+        let (mut durable, mut table, mut meta) =
+            Durable::open(&dir.0, seeded(cfg(100), 3)).unwrap();
         for sequence in 0..3 {
             accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
         }
@@ -721,7 +720,8 @@ mod tests {
             accept(&mut durable, &mut recovered, &mut recovered_meta, 1, 3, 4);
         }
         // Appending after a cut tail gives a log that reads back whole.
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 3)).unwrap();
+        let (mut durable, mut table, mut meta) =
+            Durable::open(&dir.0, seeded(cfg(100), 3)).unwrap();
         accept(&mut durable, &mut table, &mut meta, 2, 0, 6);
         drop(durable);
         let (_, recovered, recovered_meta) = Durable::open(&dir.0, seeded(cfg(100), 3)).unwrap();
@@ -732,7 +732,8 @@ mod tests {
     #[test]
     fn corrupt_middle_record_is_an_error_naming_the_file() {
         let dir = TempDir::new("corrupt");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 4)).unwrap();
+        let (mut durable, mut table, mut meta) =
+            Durable::open(&dir.0, seeded(cfg(100), 4)).unwrap();
         for sequence in 0..5 {
             accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
         }
@@ -749,7 +750,9 @@ mod tests {
             let mut log = original.clone();
             log[at] ^= 0x40;
             fs::write(&wal_path, &log).unwrap();
-            let message = Durable::open(&dir.0, seeded(cfg(100), 4)).unwrap_err().to_string();
+            let message = Durable::open(&dir.0, seeded(cfg(100), 4))
+                .unwrap_err()
+                .to_string();
             assert!(message.contains("wal.bin"), "byte {at}: {message}");
             assert_eq!(
                 fs::read(&wal_path).unwrap(),
@@ -771,7 +774,9 @@ mod tests {
         let middle = bytes.len() / 2;
         bytes[middle] ^= 1;
         fs::write(&path, &bytes).unwrap();
-        let message = Durable::open(&dir.0, seeded(cfg(10), 5)).unwrap_err().to_string();
+        let message = Durable::open(&dir.0, seeded(cfg(10), 5))
+            .unwrap_err()
+            .to_string();
         assert!(message.contains("snapshot.bin"), "{message}");
     }
 
@@ -806,7 +811,8 @@ mod tests {
     #[test]
     fn log_older_than_the_snapshot_is_not_replayed_twice() {
         let dir = TempDir::new("stale");
-        let (mut durable, mut table, mut meta) = Durable::open(&dir.0, seeded(cfg(100), 7)).unwrap();
+        let (mut durable, mut table, mut meta) =
+            Durable::open(&dir.0, seeded(cfg(100), 7)).unwrap();
         for sequence in 0..3 {
             accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
         }
@@ -834,7 +840,9 @@ mod tests {
         durable.snapshot(&table, &meta).unwrap();
         drop(durable);
         fs::remove_file(dir.0.join(SNAPSHOT_FILE)).unwrap();
-        let message = Durable::open(&dir.0, seeded(cfg(10), 8)).unwrap_err().to_string();
+        let message = Durable::open(&dir.0, seeded(cfg(10), 8))
+            .unwrap_err()
+            .to_string();
         assert!(
             message.contains("wal.bin") && message.contains("newer"),
             "{message}"
@@ -906,7 +914,10 @@ mod tests {
         let noise: Vec<u8> = (0..bytes.len()).map(|_| rng.next_u64() as u8).collect();
         assert!(decode_snapshot(&noise).is_err());
         for len in (0..bytes.len()).step_by(7).chain([bytes.len() - 1]) {
-            assert!(decode_snapshot(&bytes[..len]).is_err(), "truncated to {len} bytes");
+            assert!(
+                decode_snapshot(&bytes[..len]).is_err(),
+                "truncated to {len} bytes"
+            );
         }
         for i in (0..bytes.len()).step_by(13) {
             let mut flipped = bytes.clone();

@@ -783,22 +783,56 @@ mod tests {
         for i in 0..6 {
             table.insert(transition(i));
         }
-        let (cfg, counters, ring) = (table.config().clone(), table.counters(), table.ring().to_vec());
+        let (cfg, counters, ring) = (
+            table.config().clone(),
+            table.counters(),
+            table.ring().to_vec(),
+        );
         let restore = |c: Counters, r: Vec<Item>| Table::restore(cfg.clone(), c, r);
         assert!(restore(counters.clone(), ring.clone()).is_ok());
         // More items than inserts, a ring that wraps before it is full, keys out of order, a
         // priority that is not positive, a configuration that is not valid.
-        assert!(restore(Counters { inserts: 3, ..counters.clone() }, ring.clone()).is_err());
+        assert!(
+            restore(
+                Counters {
+                    inserts: 3,
+                    ..counters.clone()
+                },
+                ring.clone()
+            )
+            .is_err()
+        );
         assert!(restore(counters.clone(), ring[..3].to_vec()).is_err());
-        assert!(restore(Counters { oldest: 3, ..counters.clone() }, ring.clone()).is_err());
+        assert!(
+            restore(
+                Counters {
+                    oldest: 3,
+                    ..counters.clone()
+                },
+                ring.clone()
+            )
+            .is_err()
+        );
         let mut swapped = ring.clone();
         swapped.swap(0, 1);
         assert!(restore(counters.clone(), swapped).is_err());
         let mut negative = ring.clone();
         negative[2].priority = -1.0;
         assert!(restore(counters.clone(), negative).is_err());
-        assert!(restore(Counters { max_priority: f64::NAN, ..counters.clone() }, ring.clone()).is_err());
-        let bad = ReplayConfig { capacity: 0, ..cfg.clone() };
+        assert!(
+            restore(
+                Counters {
+                    max_priority: f64::NAN,
+                    ..counters.clone()
+                },
+                ring.clone()
+            )
+            .is_err()
+        );
+        let bad = ReplayConfig {
+            capacity: 0,
+            ..cfg.clone()
+        };
         assert!(matches!(
             Table::restore(bad, counters, ring),
             Err(RestoreError::Config(_))

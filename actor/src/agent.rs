@@ -1,0 +1,598 @@
+//! The actor's decision loop without the network, the renderer or the encoder: ε-greedy
+//! choices, transitions (with n-step returns and the novelty bonus), episode bookkeeping, and
+//! the batching and outbox of what is published. The same episode tally and success rule serve
+//! greedy evaluation ([`crate::eval`]).
+//!
+//! [`crate::service`] feeds it what the environments and the encoder produce and sends what it
+//! returns; everything here is deterministic given its seeds.
+
+use crate::novelty::Novelty;
+use crate::nstep::NStep;
+use latentdrive_common::config::{Config, SimConfig};
+use latentdrive_common::messages::{EpisodeSummary, JSON_VERSION};
+use latentdrive_common::transition::{LATENT_DIM, Latent, Transition};
+use latentdrive_common::{Rng, sequence, wire};
+use latentdrive_policy::QPolicy;
+use latentdrive_sim::{Scenario, StepInfo};
+use std::collections::VecDeque;
+
+/// Whether a finished episode counts as a success: it ran to the step limit without crashing
+/// or leaving the road.
+pub fn is_success(info: &StepInfo, cfg: &SimConfig) -> bool {
+    info.truncated && !info.terminated && info.step >= cfg.max_episode_steps
+}
+
+/// One episode's running totals, for training summaries and evaluation reports alike.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EpisodeTally {
+    pub ret: f64,
+    pub sum_l: f64,
+    pub sum_r: f64,
+    /// Steps wholly in the own lane (`l = 0` and `r = 0`).
+    pub in_lane: u32,
+    pub sum_dsteer: f64,
+    pub last_steer: f32,
+    pub steps: u32,
+}
+
+impl EpisodeTally {
+    /// Counts one step.
+    pub fn add(&mut self, info: &StepInfo) {
+        self.ret += info.reward as f64;
+        self.sum_l += info.l as f64;
+        self.sum_r += info.r as f64;
+        if info.l == 0.0 && info.r == 0.0 {
+            self.in_lane += 1;
+        }
+        if self.steps > 0 {
+            self.sum_dsteer += (info.steer - self.last_steer).abs() as f64;
+        }
+        self.last_steer = info.steer;
+        self.steps += 1;
+    }
+
+    /// Fraction of steps wholly in the own lane.
+    pub fn own_lane_fraction(&self) -> f64 {
+        self.in_lane as f64 / self.steps.max(1) as f64
+    }
+
+    /// Mean |Δsteer| between consecutive steps.
+    pub fn mean_abs_dsteer(&self) -> f64 {
+        self.sum_dsteer / (self.steps.max(2) - 1) as f64
+    }
+
+    pub fn mean_l(&self) -> f64 {
+        self.sum_l / self.steps.max(1) as f64
+    }
+
+    pub fn mean_r(&self) -> f64 {
+        self.sum_r / self.steps.max(1) as f64
+    }
+}
+
+/// ε-greedy: for each env, the greedy action with probability 1 − ε, else a uniform one; with
+/// no greedy actions yet (no weights), every action is uniform. One random number decides
+/// exploration and, when exploring, one more picks the action.
+pub fn epsilon_greedy(
+    greedy: Option<&[usize]>,
+    epsilon: f64,
+    num_actions: usize,
+    rng: &mut Rng,
+    out: &mut [usize],
+) {
+    for (i, a) in out.iter_mut().enumerate() {
+        *a = match greedy {
+            Some(g) if rng.f64() >= epsilon => g[i],
+            _ => rng.below(num_actions as u64) as usize,
+        };
+    }
+}
+
+/// The episode seed of actor `actor`'s `k`-th episode in env `env`: disjoint across actors
+/// and envs, and below the evaluation seeds.
+pub fn episode_seed(base: u64, actor: u32, env: usize, k: u64) -> u64 {
+    let mut r = Rng::stream(base, ((actor as u64) << 32) | env as u64);
+    for _ in 0..k % 4096 {
+        r.next_u64();
+    }
+    (r.next_u64() ^ k.wrapping_mul(0x9E37_79B9)) % 500_000
+}
+
+/// A globally distinct episode id: actor, env and the env's episode counter.
+pub fn episode_id(actor: u32, env: usize, k: u64) -> u64 {
+    ((actor as u64) << 48) | ((env as u64 & 0xFFFF) << 32) | (k & 0xFFFF_FFFF)
+}
+
+/// Latents of `n` images as the encoder gives them (row-major, 64 floats each).
+pub fn to_latents(flat: &[f32]) -> Vec<Latent> {
+    flat.chunks_exact(LATENT_DIM)
+        .map(|c| {
+            let mut l = [0f32; LATENT_DIM];
+            l.copy_from_slice(c);
+            l
+        })
+        .collect()
+}
+
+/// An episode that just ended, and the scenario its env goes on with.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Ended {
+    pub env: usize,
+    pub episode: u64,
+    pub tally: EpisodeTally,
+    pub success: bool,
+    pub crashed: bool,
+    /// The env's next episode: reset it to this, then [`Agent::restart`] it with its latent.
+    pub next: Scenario,
+}
+
+impl Ended {
+    /// The `episodes/<actor>` message of this episode, played on `scenario`.
+    pub fn summary(&self, actor: u32, scenario: &Scenario, at: Moment) -> EpisodeSummary {
+        let t = &self.tally;
+        EpisodeSummary {
+            v: JSON_VERSION,
+            actor,
+            env: self.env,
+            episode: self.episode,
+            track: scenario.track.to_string(),
+            weather: scenario.weather.to_string(),
+            seed: scenario.seed,
+            ret: t.ret,
+            length: t.steps,
+            crashed: self.crashed,
+            success: self.success,
+            mean_l: t.mean_l(),
+            mean_r: t.mean_r(),
+            own_lane_fraction: t.own_lane_fraction(),
+            mean_abs_dsteer: t.mean_abs_dsteer(),
+            epsilon: at.epsilon,
+            policy_version: at.policy_version,
+            env_steps: at.env_steps,
+            t_ms: at.t_ms,
+        }
+    }
+}
+
+/// Where the run stood when an episode ended.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Moment {
+    pub epsilon: f64,
+    pub policy_version: u64,
+    /// Environment steps of all actors together.
+    pub env_steps: u64,
+    pub t_ms: u64,
+}
+
+/// Success and return of the last episodes, for the status.
+const RECENT: usize = 100;
+
+/// One actor's envs, from the agent's side: their current latents, the actions chosen, the
+/// running episodes.
+pub struct Agent {
+    id: u32,
+    seed: u64,
+    sim: SimConfig,
+    num_actions: usize,
+    rng: Rng,
+    novelty: Option<Novelty>,
+    latents: Vec<Latent>,
+    actions: Vec<usize>,
+    nsteps: Vec<NStep>,
+    tallies: Vec<EpisodeTally>,
+    /// Episode id of each env's running episode, and its episode counter.
+    episodes: Vec<(u64, u64)>,
+    recent: VecDeque<(bool, f64)>,
+}
+
+impl Agent {
+    /// Actor `id`'s agent for `cfg.actor.envs` envs.
+    pub fn new(cfg: &Config, id: u32) -> Agent {
+        let n = cfg.actor.envs;
+        let novelty = (cfg.actor.novelty_bonus > 0.0).then(|| {
+            Novelty::new(
+                cfg.actor.novelty_bonus as f32,
+                cfg.actor.novelty_bits,
+                cfg.actor.seed,
+            )
+        });
+        Agent {
+            id,
+            seed: cfg.actor.seed,
+            sim: cfg.sim.clone(),
+            num_actions: cfg.sim.actions.len(),
+            rng: Rng::stream(cfg.actor.seed, 0xAC70_0000 + id as u64),
+            novelty,
+            latents: vec![[0.0; LATENT_DIM]; n],
+            actions: vec![0; n],
+            nsteps: (0..n)
+                .map(|_| NStep::new(cfg.actor.n_step, cfg.learner.gamma as f32))
+                .collect(),
+            tallies: vec![EpisodeTally::default(); n],
+            episodes: (0..n).map(|i| (episode_id(id, i, 0), 0)).collect(),
+            recent: VecDeque::with_capacity(RECENT + 1),
+        }
+    }
+
+    /// Envs.
+    pub fn len(&self) -> usize {
+        self.latents.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.latents.is_empty()
+    }
+
+    /// The scenario of env `env`'s `k`-th episode.
+    pub fn scenario(&self, env: usize, k: u64) -> Scenario {
+        Scenario::from_config(&self.sim, episode_seed(self.seed, self.id, env, k))
+    }
+
+    /// The scenarios the envs start with.
+    pub fn first_scenarios(&self) -> Vec<Scenario> {
+        (0..self.len()).map(|i| self.scenario(i, 0)).collect()
+    }
+
+    /// Sets every env's current latent (at the start).
+    pub fn start(&mut self, latents: Vec<Latent>) {
+        assert_eq!(latents.len(), self.len(), "one latent per env");
+        self.latents = latents;
+    }
+
+    /// The current latents, row-major.
+    pub fn latents(&self) -> &[Latent] {
+        &self.latents
+    }
+
+    /// Chooses every env's action ε-greedily with `policy` (uniform without one).
+    pub fn act(&mut self, policy: Option<&QPolicy>, epsilon: f64) -> &[usize] {
+        let greedy = policy.map(|p| p.greedy(self.latents.as_flattened(), self.len()));
+        epsilon_greedy(
+            greedy.as_deref(),
+            epsilon,
+            self.num_actions,
+            &mut self.rng,
+            &mut self.actions,
+        );
+        &self.actions
+    }
+
+    /// Takes the step's results (one [`StepInfo`] and the next latent per env, the actions of
+    /// [`Agent::act`] chosen by weights `version`): returns the transitions now complete and the
+    /// episodes that ended. Ended envs must be reset and [`Agent::restart`]ed.
+    pub fn observe(
+        &mut self,
+        infos: &[StepInfo],
+        next: Vec<Latent>,
+        version: u64,
+    ) -> (Vec<Transition>, Vec<Ended>) {
+        assert!(
+            infos.len() == self.len() && next.len() == self.len(),
+            "one step result per env"
+        );
+        let mut transitions = Vec::new();
+        let mut ended = Vec::new();
+        for (i, info) in infos.iter().enumerate() {
+            self.tallies[i].add(info);
+            let bonus = self.novelty.as_mut().map_or(0.0, |n| n.visit(&next[i]));
+            let t = Transition {
+                state: self.latents[i],
+                action: self.actions[i] as u8,
+                reward: info.reward + bonus,
+                next_state: next[i],
+                done: info.terminated,
+                bootstrap_steps: 1,
+                actor: self.id,
+                episode: self.episodes[i].0,
+                step: info.step - 1,
+                policy_version: version,
+            };
+            transitions.extend(self.nsteps[i].push(t, info.done()));
+            if info.done() {
+                ended.push(self.end_episode(i, info));
+            }
+        }
+        self.latents = next;
+        (transitions, ended)
+    }
+
+    fn end_episode(&mut self, i: usize, info: &StepInfo) -> Ended {
+        let tally = std::mem::take(&mut self.tallies[i]);
+        let success = is_success(info, &self.sim);
+        self.recent.push_back((success, tally.ret));
+        if self.recent.len() > RECENT {
+            self.recent.pop_front();
+        }
+        let (episode, k) = self.episodes[i];
+        self.episodes[i] = (episode_id(self.id, i, k + 1), k + 1);
+        Ended {
+            env: i,
+            episode,
+            tally,
+            success,
+            crashed: info.crashed,
+            next: self.scenario(i, k + 1),
+        }
+    }
+
+    /// Env `env`'s new episode begins at `latent`.
+    pub fn restart(&mut self, env: usize, latent: Latent) {
+        self.latents[env] = latent;
+    }
+
+    /// Success rate over the last 100 episodes (0 before the first).
+    pub fn recent_success_rate(&self) -> f64 {
+        self.recent.iter().filter(|r| r.0).count() as f64 / self.recent.len().max(1) as f64
+    }
+
+    /// Mean return over the last 100 episodes.
+    pub fn recent_return(&self) -> f64 {
+        self.recent.iter().map(|r| r.1).sum::<f64>() / self.recent.len().max(1) as f64
+    }
+}
+
+/// Transitions gathered into messages of `batch` and held until they are sent: at most
+/// `capacity` messages, the oldest dropped (and counted) beyond that. Each message gets the
+/// next sequence number of this incarnation (`latentdrive_common::sequence`).
+pub struct Outbox {
+    actor: u32,
+    batch: usize,
+    capacity: usize,
+    next_sequence: u64,
+    gathering: Vec<Transition>,
+    ready: VecDeque<Vec<u8>>,
+    /// Transitions put into messages.
+    pub transitions: u64,
+    /// Messages dropped from a full outbox.
+    pub dropped: u64,
+}
+
+impl Outbox {
+    /// The outbox of actor `actor`, started at `unix_ms` (its incarnation).
+    pub fn new(actor: u32, batch: usize, capacity: usize, unix_ms: u64) -> Outbox {
+        Outbox {
+            actor,
+            batch: batch.max(1),
+            capacity: capacity.max(1),
+            next_sequence: sequence::first(unix_ms),
+            gathering: Vec::with_capacity(batch),
+            ready: VecDeque::new(),
+            transitions: 0,
+            dropped: 0,
+        }
+    }
+
+    /// Adds transitions; every full batch becomes a message.
+    pub fn extend(&mut self, transitions: impl IntoIterator<Item = Transition>) {
+        for t in transitions {
+            self.gathering.push(t);
+            if self.gathering.len() == self.batch {
+                self.seal();
+            }
+        }
+    }
+
+    /// Makes a message of what is gathered, however few (before leaving).
+    pub fn flush(&mut self) {
+        if !self.gathering.is_empty() {
+            self.seal();
+        }
+    }
+
+    fn seal(&mut self) {
+        let bytes = wire::encode_transitions(self.actor, self.next_sequence, &self.gathering);
+        self.transitions += self.gathering.len() as u64;
+        self.next_sequence += 1;
+        self.gathering.clear();
+        self.ready.push_back(bytes);
+        if self.ready.len() > self.capacity {
+            self.ready.pop_front();
+            self.dropped += 1;
+        }
+    }
+
+    /// Messages waiting to be sent.
+    pub fn len(&self) -> usize {
+        self.ready.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ready.is_empty()
+    }
+
+    /// Sends messages oldest first through `send` until it fails (that one stays for the next
+    /// try) or none is left; returns how many went.
+    pub fn send<E>(&mut self, mut send: impl FnMut(&[u8]) -> Result<(), E>) -> Result<u64, E> {
+        let mut sent = 0;
+        while let Some(bytes) = self.ready.front() {
+            send(bytes)?;
+            self.ready.pop_front();
+            sent += 1;
+        }
+        Ok(sent)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use latentdrive_common::config::TrackKind;
+    use latentdrive_common::wire::{Limits, Message};
+    use latentdrive_sim::physics::Pose;
+
+    fn info(step: u32, reward: f32, done: Option<&str>) -> StepInfo {
+        StepInfo {
+            reward,
+            step,
+            l: if reward < 1.0 { 0.5 } else { 0.0 },
+            r: 0.0,
+            steer: 0.4 * (step % 2) as f32,
+            terminated: done == Some("crash"),
+            crashed: done == Some("crash"),
+            truncated: done == Some("limit"),
+            distance: 0.0,
+            lateral_offset: 0.0,
+            speed: 6.0,
+            barrier_gap: f32::INFINITY,
+            pose: Pose {
+                x: 0.0,
+                y: 0.0,
+                yaw: 0.0,
+            },
+        }
+    }
+
+    fn latent(x: f32) -> Latent {
+        [x; LATENT_DIM]
+    }
+
+    fn cfg(envs: usize) -> Config {
+        let mut c = Config::default();
+        c.actor.envs = envs;
+        c.sim.max_episode_steps = 3;
+        c
+    }
+
+    #[test]
+    fn the_tally_counts_lane_and_steering_as_evaluation_reports_them() {
+        let mut t = EpisodeTally::default();
+        for (k, r) in [1.0, 1.0, 0.5, 1.0].into_iter().enumerate() {
+            t.add(&info(k as u32 + 1, r, None));
+        }
+        // Steering 0.4, 0, 0.4, 0 (steps 1..4): three changes of 0.4.
+        assert_eq!(t.steps, 4);
+        assert_eq!(t.own_lane_fraction(), 0.75);
+        assert!((t.mean_abs_dsteer() - 0.4).abs() < 1e-6);
+        assert_eq!(t.ret, 3.5);
+        assert_eq!(EpisodeTally::default().mean_abs_dsteer(), 0.0);
+    }
+
+    #[test]
+    fn epsilon_greedy_explores_at_rate_epsilon() {
+        let mut rng = Rng::new(4);
+        let greedy = vec![2usize; 10_000];
+        let mut out = vec![0; 10_000];
+        epsilon_greedy(Some(&greedy), 0.3, 3, &mut rng, &mut out);
+        // Exploring picks the greedy action a third of the time: 1 − 0.3·2/3 = 0.8 greedy.
+        let share = out.iter().filter(|&&a| a == 2).count() as f64 / 1e4;
+        assert!((share - 0.8).abs() < 0.02, "{share}");
+        epsilon_greedy(Some(&greedy), 0.0, 3, &mut rng, &mut out);
+        assert!(out.iter().all(|&a| a == 2));
+        epsilon_greedy(None, 0.0, 3, &mut rng, &mut out);
+        assert!((0..3).all(|a| out.contains(&a)));
+    }
+
+    #[test]
+    fn episode_seeds_are_distinct_and_below_evaluation_seeds() {
+        let mut seen = std::collections::HashSet::new();
+        for actor in 0..4 {
+            for env in 0..8 {
+                for k in 0..50 {
+                    let s = episode_seed(3, actor, env, k);
+                    assert!(s < 500_000);
+                    seen.insert(s);
+                }
+            }
+        }
+        assert!(seen.len() > 1550, "{}", seen.len());
+        assert_eq!(episode_seed(3, 1, 2, 7), episode_seed(3, 1, 2, 7));
+    }
+
+    #[test]
+    fn transitions_and_episode_ends_follow_the_steps() {
+        let c = cfg(2);
+        let mut agent = Agent::new(&c, 7);
+        assert_eq!(agent.first_scenarios()[1].track, TrackKind::RightTurn);
+        agent.start(vec![latent(0.0), latent(10.0)]);
+        let a = agent.act(None, 1.0).to_vec();
+        // Env 0 goes on; env 1 crashes.
+        let (t, ended) = agent.observe(
+            &[info(1, 1.0, None), info(1, -5.0, Some("crash"))],
+            vec![latent(1.0), latent(11.0)],
+            4,
+        );
+        assert_eq!(t.len(), 2);
+        assert_eq!(
+            (t[0].state[0], t[0].next_state[0], t[0].action),
+            (0.0, 1.0, a[0] as u8)
+        );
+        assert!(t[1].done && t[1].reward == -5.0 && t[1].policy_version == 4);
+        assert_eq!((t[0].actor, t[0].step), (7, 0));
+        assert_eq!(ended.len(), 1);
+        let e = &ended[0];
+        assert_eq!(
+            (e.env, e.episode, e.success, e.crashed),
+            (1, episode_id(7, 1, 0), false, true)
+        );
+        assert_eq!(e.next, agent.scenario(1, 1));
+        agent.restart(1, latent(20.0));
+        assert_eq!(agent.latents()[1][0], 20.0);
+        // Env 0 runs to the step limit: a success.
+        agent.act(None, 1.0);
+        agent.observe(
+            &[info(2, 1.0, None), info(1, 1.0, None)],
+            vec![latent(2.0), latent(21.0)],
+            4,
+        );
+        agent.act(None, 1.0);
+        let (_, ended) = agent.observe(
+            &[info(3, 1.0, Some("limit")), info(2, 1.0, None)],
+            vec![latent(3.0), latent(22.0)],
+            5,
+        );
+        assert!(ended[0].success && ended[0].tally.steps == 3);
+        assert_eq!(agent.recent_success_rate(), 0.5);
+        let summary = ended[0].summary(
+            7,
+            &agent.scenario(0, 0),
+            Moment {
+                epsilon: 0.5,
+                policy_version: 5,
+                env_steps: 99,
+                t_ms: 1,
+            },
+        );
+        assert_eq!(
+            (summary.length, summary.success, summary.env_steps),
+            (3, true, 99)
+        );
+        assert_eq!(summary.episode, episode_id(7, 0, 0));
+    }
+
+    #[test]
+    fn the_outbox_batches_numbers_and_bounds_what_it_holds() {
+        let mut out = Outbox::new(3, 2, 2, 5_000);
+        let t = |step| {
+            let mut t = Transition::zeroed();
+            t.actor = 3;
+            t.step = step;
+            t
+        };
+        out.extend((0..5).map(t));
+        assert_eq!((out.len(), out.transitions), (2, 4));
+        // A third full message pushes the first out.
+        out.extend((5..7).map(t));
+        assert_eq!((out.len(), out.dropped), (2, 1));
+        out.flush();
+        assert_eq!((out.len(), out.dropped, out.transitions), (2, 2, 7));
+        let mut got = Vec::new();
+        let limits = Limits::default();
+        let fail_second = |bytes: &[u8]| -> Result<(), ()> {
+            if got.len() == 1 {
+                return Err(());
+            }
+            got.push(wire::decode(bytes, &limits).unwrap());
+            Ok(())
+        };
+        assert_eq!(out.send(fail_second), Err(()));
+        assert_eq!(out.len(), 1, "the failed message stays");
+        let (header, Message::Transitions(batch)) = &got[0] else {
+            panic!("not transitions");
+        };
+        // Messages 0 and 1 were dropped: this is number 2 of incarnation 5 (s).
+        assert_eq!(header.sequence, sequence::compose(5, 2));
+        assert_eq!(batch.transitions[0].step, 4);
+        assert_eq!(out.send(|_| Ok::<(), ()>(())), Ok(1));
+        assert!(out.is_empty());
+    }
+}
