@@ -573,7 +573,7 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
     let weather = args.world.weather.unwrap_or(config.sim.weather);
     let episodes = args.episodes.unwrap_or(config.eval.episodes as usize);
     let driver = Driver::load(&config, &args.checkpoint)?;
-    let progress = Progress::new(episodes as u64, "eval");
+    let progress = driver.progress(episodes);
     let report = driver.evaluate(track, weather, episodes, args.record.as_deref(), &progress)?;
     if let Some(path) = &args.strip {
         write_strip(&driver, track, weather, args.strip_frames, path)?;

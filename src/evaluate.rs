@@ -5,7 +5,9 @@
 
 use crate::progress::Progress;
 use anyhow::{Context, Result};
-use latentdrive_actor::eval::{EvalReport, Evaluation, Snapshot, drive_snapshots, evaluate};
+use latentdrive_actor::eval::{
+    EvalReport, Evaluation, Snapshot, drive_snapshots, evaluate, step_budget,
+};
 use latentdrive_common::classes::colorize;
 use latentdrive_common::config::{Config, TrackKind, Weather};
 use latentdrive_common::image::{hstack, vstack, write_rgb_png};
@@ -54,6 +56,11 @@ impl Driver {
         })
     }
 
+    /// A progress display for an evaluation of `episodes` (it counts the episodes' steps).
+    pub fn progress(&self, episodes: usize) -> Progress {
+        Progress::new(step_budget(&self.config, episodes), "eval steps")
+    }
+
     /// `episodes` greedy episodes on `track` in `weather`, on the evaluation seeds.
     pub fn evaluate(
         &self,
@@ -65,7 +72,7 @@ impl Driver {
     ) -> Result<EvalReport> {
         anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
         let e = self.evaluation(track, weather)?;
-        let report = evaluate(&e, episodes, record, |k| progress.set(k as u64))?;
+        let report = evaluate(&e, episodes, record, |k| progress.set(k))?;
         progress.finish();
         Ok(report)
     }

@@ -109,7 +109,7 @@ impl Plan {
 }
 
 /// What one run produced.
-#[derive(Clone, Debug, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 pub struct RunResult {
     pub config: String,
     pub track: String,
@@ -389,7 +389,7 @@ fn run_one(
     for &et in &eval_tracks {
         for &ew in &plan.eval_weathers {
             let progress = if label.is_none() {
-                Progress::new(plan.eval_episodes as u64, "eval")
+                driver.progress(plan.eval_episodes)
             } else {
                 Progress::hidden()
             };
@@ -474,8 +474,28 @@ fn csv_field(s: &str) -> String {
     }
 }
 
-/// `results.csv` (one row per run and evaluation) and `results.md` (means ± sample standard
-/// deviation over seeds).
+/// One row of `results.csv`: one run's evaluation on one track and weather.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+pub struct ResultRow {
+    pub config: String,
+    pub train_track: String,
+    pub seed: u64,
+    pub eval_track: String,
+    pub eval_weather: String,
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub own_lane_fraction: f64,
+    pub mean_abs_dsteer: f64,
+    pub mean_return: f64,
+    pub crash_rate: f64,
+    pub train_seconds: f64,
+    pub env_steps: u64,
+    pub steps_to_90: Option<u64>,
+    pub seconds_to_90: Option<f64>,
+}
+
+/// `results.csv` (one row per run and evaluation, [`ResultRow`]) and `results.md` (means ±
+/// sample standard deviation over seeds).
 pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
     let dir = Path::new(&plan.dir);
     std::fs::create_dir_all(dir)?;
@@ -698,6 +718,56 @@ mod tests {
         assert!((sd - 14.9005).abs() < 1e-4, "{sd}");
         assert_eq!(mean_std(&[0.7]), (0.7, 0.0));
         assert_eq!(mean_std(&[]), (0.0, 0.0));
+    }
+
+    #[test]
+    fn results_csv_reads_back_as_its_rows() {
+        let dir = std::env::temp_dir().join(format!("ld-results-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let plan = Plan {
+            dir: dir.display().to_string(),
+            seeds: vec![1],
+            tracks: vec![TrackKind::RightTurn],
+            eval_tracks: vec![],
+            eval_weathers: default_weathers(),
+            eval_episodes: 5,
+            max_steps: 1000,
+            configs: vec![],
+        };
+        let eval = EvalReport {
+            episodes: 5,
+            success_rate: 0.8,
+            own_lane_fraction: 0.5,
+            mean_abs_dsteer: 0.1,
+            mean_return: 400.0,
+            crash_rate: 0.2,
+            mean_length: 450.0,
+            track: "right-turn".into(),
+            weather: "clear".into(),
+        };
+        let result = RunResult {
+            config: "a, b".into(),
+            track: "right-turn".into(),
+            seed: 3,
+            env_steps: 1000,
+            max_steps: Some(1000),
+            seconds: 60.0,
+            steps_to_90: None,
+            seconds_to_90: Some(30.0),
+            evals: vec![eval],
+            checkpoint: String::new(),
+        };
+        write_tables(&plan, &[result]).unwrap();
+        let text = std::fs::read_to_string(dir.join("results.csv")).unwrap();
+        let rows: Vec<ResultRow> = latentdrive_common::messages::read_csv(&text).unwrap();
+        assert_eq!(rows.len(), 1);
+        let r = &rows[0];
+        assert_eq!(
+            (r.config.as_str(), r.seed, r.success_rate),
+            ("a, b", 3, 0.8)
+        );
+        assert_eq!((r.steps_to_90, r.seconds_to_90), (None, Some(30.0)));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -4,7 +4,6 @@
 //! a child process ([`RoleSpec::args`]: `train`'s default), so nothing re-parses arguments.
 
 use crate::colocated::ColocatedReplay;
-use crate::train::TrainOptions;
 use anyhow::{Context, Result};
 use latentdrive_actor::service::ActorOptions;
 use latentdrive_common::config::Config;
@@ -151,17 +150,18 @@ pub struct Worker {
 }
 
 impl Worker {
-    /// Starts `spec`: a child process logging into `<run>/logs/<name>.log` with the roles'
-    /// configuration file, or (in process) a thread stopped by `stop`.
+    /// Starts `spec`: a child process (`--verbose` if `verbose`) logging into
+    /// `<run>/logs/<name>.log` with the roles' configuration file, or `in_process` a thread
+    /// stopped by `stop`.
     pub fn start(
         spec: &RoleSpec,
         cfg: &Config,
         config_file: &Path,
         run: &RunDir,
-        opts: &TrainOptions,
+        (in_process, verbose): (bool, bool),
         stop: &Arc<AtomicBool>,
     ) -> Result<Worker> {
-        let running = if opts.in_process {
+        let running = if in_process {
             let (spec, cfg, stop) = (spec.clone(), cfg.clone(), stop.clone());
             let handle = std::thread::Builder::new()
                 .name(spec.name())
@@ -172,7 +172,7 @@ impl Worker {
                 })?;
             Running::Thread(Some(handle))
         } else {
-            let args = spec.args(config_file, opts.verbose);
+            let args = spec.args(config_file, verbose);
             let log = run.logs().join(format!("{}.log", spec.name()));
             Running::Process {
                 child: spawn_child(&args, &log)?,

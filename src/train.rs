@@ -95,7 +95,10 @@ pub fn train(
     let child_stop = Arc::new(AtomicBool::new(false));
     let mut workers = specs
         .iter()
-        .map(|spec| Worker::start(spec, &cfg, &roles_config, &run, &opts, &child_stop))
+        .map(|spec| {
+            let how = (opts.in_process, opts.verbose);
+            Worker::start(spec, &cfg, &roles_config, &run, how, &child_stop)
+        })
         .collect::<Result<Vec<_>>>()?;
 
     let mut view = View::new(&cfg, &opts, &run)?;

@@ -1,5 +1,9 @@
 //! The `latentdrive` binary, run as a user would.
 
+use latentdrive_actor::eval::EvalReport;
+use latentdrive_common::config::{Config, NetMode};
+use latentdrive_common::layout::RunDir;
+use latentdrive_common::messages::{EpisodeRecord, LearnerMetrics, read_csv};
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -143,18 +147,15 @@ fn eval_of_the_shipped_policy_prints_the_documented_json_and_records_mcap() {
         "{}",
         String::from_utf8_lossy(&output.stderr)
     );
-    let v: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
-    assert_eq!(v["episodes"], 2);
-    for key in [
-        "success_rate",
-        "own_lane_fraction",
-        "mean_abs_dsteer",
-        "mean_return",
-    ] {
-        let x = v[key].as_f64().unwrap_or(f64::NAN);
-        assert!(x.is_finite(), "{key}: {v}");
+    let v: EvalReport = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(
+        (v.episodes, v.track.as_str(), v.weather.as_str()),
+        (2, "right-turn", "clear")
+    );
+    for x in [v.own_lane_fraction, v.mean_abs_dsteer, v.mean_return] {
+        assert!(x.is_finite(), "{v:?}");
     }
-    assert!((0.0..=1.0).contains(&v["success_rate"].as_f64().unwrap()));
+    assert!((0.0..=1.0).contains(&v.success_rate), "{v:?}");
     let bytes = std::fs::read(&record).unwrap();
     assert_eq!(&bytes[..8], b"\x89MCAP0\r\n", "an MCAP file");
     assert!(bytes.len() > 100_000, "frames were recorded");
@@ -198,35 +199,36 @@ fn train_runs_end_to_end_in_one_process_and_fills_the_run_folder() {
         "{}",
         String::from_utf8_lossy(&output.stderr)
     );
-    let run = dir.join("run");
-    let episodes = std::fs::read_to_string(run.join("episodes.csv")).unwrap();
+    let run = RunDir::new(dir.join("run"));
+    let episodes: Vec<EpisodeRecord> =
+        read_csv(&std::fs::read_to_string(run.episodes()).unwrap()).unwrap();
+    assert!(!episodes.is_empty(), "episodes were recorded");
     assert!(
-        episodes.lines().count() > 1,
-        "episodes were recorded: {episodes}"
+        episodes
+            .windows(2)
+            .all(|w| w[0].env_steps <= w[1].env_steps)
     );
-    let metrics = std::fs::read_to_string(run.join("learner/metrics.csv")).unwrap();
+    let metrics: Vec<LearnerMetrics> =
+        read_csv(&std::fs::read_to_string(run.learner_metrics()).unwrap()).unwrap();
     assert!(
-        metrics.lines().count() > 1,
-        "the learner wrote metrics: {metrics}"
+        metrics.iter().any(|m| m.updates > 0),
+        "the learner wrote metrics: {metrics:?}"
     );
     for plot in ["return", "length", "success", "epsilon", "loss"] {
-        assert!(run.join(format!("plots/{plot}.png")).exists(), "{plot}.png");
+        assert!(
+            run.plots().join(format!("{plot}.png")).exists(),
+            "{plot}.png"
+        );
     }
-    let checkpoints: Vec<_> = std::fs::read_dir(run.join("learner/checkpoints"))
-        .unwrap()
-        .collect();
-    assert!(!checkpoints.is_empty());
-    let saved = std::fs::read_to_string(run.join("config.toml")).unwrap();
-    assert!(
-        saved.contains("max_steps = 500"),
-        "the configuration is saved with the run"
-    );
-    assert!(
-        !saved.contains("connect = [\"tcp/127.0.0.1"),
-        "the run's configuration is the one given, not the roles' wiring: {saved}"
-    );
-    let roles = std::fs::read_to_string(run.join("logs/roles.toml")).unwrap();
-    assert!(roles.contains("mode = \"client\""), "{roles}");
+    let checkpoint = latentdrive_policy::folder::load(run.root(), &Config::default()).unwrap();
+    assert!(checkpoint.state.unwrap().updates > 0);
+    // The configuration is saved with the run as given, not with the roles' wiring.
+    let saved = Config::load(&run.config()).unwrap();
+    assert_eq!(saved.run.max_steps, 500);
+    assert!(saved.net.connect.is_empty(), "{:?}", saved.net);
+    let roles = Config::load(&run.logs().join("roles.toml")).unwrap();
+    assert_eq!(roles.net.mode, NetMode::Client);
+    assert_eq!(roles.net.connect.len(), 1, "{:?}", roles.net);
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

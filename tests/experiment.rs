@@ -3,6 +3,8 @@
 //! larger budget, which trains the run on from its checkpoint. `--report-only` rewrites the
 //! tables from what finished.
 
+use latentdrive::experiment::{ResultRow, RunResult};
+use latentdrive_common::messages::{EpisodeRecord, read_csv};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -39,6 +41,19 @@ fn experiment(args: &[&str], plan: &Path) -> Output {
         .unwrap()
 }
 
+fn result(path: &Path) -> RunResult {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn rows(path: &Path) -> Vec<ResultRow> {
+    read_csv(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// A run's `episodes.csv`, every row of which must read.
+fn episodes(run: &Path) -> Vec<EpisodeRecord> {
+    read_csv(&std::fs::read_to_string(run.join("episodes.csv")).unwrap()).unwrap()
+}
+
 #[test]
 fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     let (dir, plan_path) = smoke_plan("experiment", &[]);
@@ -50,22 +65,16 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    let csv = std::fs::read_to_string(dir.join("out/results.csv")).unwrap();
-    let lines: Vec<&str> = csv.lines().collect();
-    assert_eq!(lines.len(), 3, "header + one row per evaluation: {csv}");
-    let header: Vec<&str> = lines[0].split(',').collect();
-    assert_eq!(header[0], "config");
-    for row in &lines[1..] {
-        let f: Vec<&str> = row.split(',').collect();
-        assert_eq!(f.len(), header.len(), "{row}");
-        assert_eq!(f[0], "paper");
-        let success: f64 = f[6].parse().unwrap();
-        assert!((0.0..=1.0).contains(&success));
+    let csv_path = dir.join("out/results.csv");
+    let table = rows(&csv_path);
+    assert_eq!(table.len(), 2, "one row per evaluation: {table:?}");
+    for row in &table {
+        assert_eq!((row.config.as_str(), row.seed), ("paper", 1));
+        assert!((0.0..=1.0).contains(&row.success_rate), "{row:?}");
+        assert_eq!(row.eval_weather, "clear");
     }
-    assert!(
-        csv.contains(",right-turn,clear,") && csv.contains(",left-turn,clear,"),
-        "{csv}"
-    );
+    let tracks: Vec<&str> = table.iter().map(|r| r.eval_track.as_str()).collect();
+    assert_eq!(tracks, ["right-turn", "left-turn"]);
     let md = std::fs::read_to_string(dir.join("out/results.md")).unwrap();
     assert!(
         md.starts_with("| config |") && md.lines().count() == 4,
@@ -74,60 +83,60 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     assert!(dir.join("out/curves-right-turn.png").exists());
     // The run keeps its final policy beside its result, and the result names it.
     let run_dir = dir.join("out/paper/right-turn/seed-1");
-    let result: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run_dir.join("result.json")).unwrap())
-            .unwrap();
-    let policy = PathBuf::from(result["checkpoint"].as_str().unwrap());
+    let result_path = run_dir.join("result.json");
+    let first = result(&result_path);
+    let policy = PathBuf::from(&first.checkpoint);
     assert_eq!(policy, run_dir.join("policy"));
-    for f in ["online.safetensors", "config.toml", "learner_state.json"] {
-        let len = std::fs::metadata(policy.join(f)).unwrap().len();
-        assert!(len > 0, "{f}");
-    }
+    let saved = latentdrive_policy::folder::load(&policy, &Default::default()).unwrap();
+    assert_eq!(saved.state.unwrap().env_steps, first.env_steps);
+    let curve = episodes(&run_dir);
     // --report-only rewrites the tables and curves from the finished run, training nothing.
-    let csv_path = dir.join("out/results.csv");
+    let csv = std::fs::read_to_string(&csv_path).unwrap();
     std::fs::remove_file(&csv_path).unwrap();
     std::fs::remove_file(dir.join("out/curves-right-turn.png")).unwrap();
     let out = experiment(&["--report-only"], &plan_path);
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}");
-    assert!(!stdout.contains("training"), "{stdout}");
-    assert_eq!(std::fs::read_to_string(&csv_path).unwrap(), csv);
-    assert!(dir.join("out/curves-right-turn.png").exists());
-    // Again: the finished run is not trained twice.
-    let out = run();
-    assert!(out.status.success());
     assert!(
-        String::from_utf8_lossy(&out.stdout).contains("done before"),
+        out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stdout)
     );
+    assert_eq!(std::fs::read_to_string(&csv_path).unwrap(), csv);
+    assert!(dir.join("out/curves-right-turn.png").exists());
+    assert_eq!(episodes(&run_dir), curve, "nothing trained");
+    // Again: the finished run is not trained twice.
+    let out = run();
+    assert!(out.status.success());
+    assert_eq!(
+        result(&result_path),
+        first,
+        "the result is the one of before"
+    );
+    assert_eq!(episodes(&run_dir), curve, "nothing trained");
     // A larger budget continues the run from its checkpoint instead of starting over.
-    let result_path = dir.join("out/paper/right-turn/seed-1/result.json");
-    let steps = |path: &Path| -> (u64, u64) {
-        let r: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-        (
-            r["env_steps"].as_u64().unwrap(),
-            r["max_steps"].as_u64().unwrap(),
-        )
-    };
-    let (first_steps, first_budget) = steps(&result_path);
-    assert_eq!(first_budget, 400);
-    assert!(first_steps >= 400, "{first_steps}");
+    assert_eq!(first.max_steps, Some(400));
+    assert!(first.env_steps >= 400, "{}", first.env_steps);
     let plan = std::fs::read_to_string(&plan_path)
         .unwrap()
         .replace("max_steps = 400", "max_steps = 800");
     std::fs::write(&plan_path, plan).unwrap();
     let out = run();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}");
-    assert!(stdout.contains("training 800 steps (resumed)"), "{stdout}");
-    let (steps_after, budget_after) = steps(&result_path);
-    assert_eq!(budget_after, 800);
     assert!(
-        steps_after >= 800 && steps_after > first_steps,
-        "{first_steps} -> {steps_after}"
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
     );
+    let after = result(&result_path);
+    assert_eq!(after.max_steps, Some(800));
+    assert!(
+        after.env_steps >= 800 && after.env_steps > first.env_steps,
+        "{} -> {}",
+        first.env_steps,
+        after.env_steps
+    );
+    // Resumed: the learning curve goes on from where it was.
+    let longer = episodes(&run_dir);
+    assert!(longer.len() > curve.len());
+    assert_eq!(longer[..curve.len()], curve[..]);
     // A run folder without checkpoints (stopped before the first, or its checkpoints left on
     // another machine) and without a result starts over, with a fresh learning curve.
     std::fs::remove_file(&result_path).unwrap();
@@ -137,18 +146,23 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     stale.push_str("stale row of an earlier attempt\n");
     std::fs::write(&csv_path, stale).unwrap();
     let out = run();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}");
-    assert!(stdout.contains("training 800 steps\n"), "{stdout}");
-    let csv = std::fs::read_to_string(&csv_path).unwrap();
-    assert!(!csv.contains("stale row"), "{csv}");
-    assert_eq!(csv.lines().filter(|l| l.starts_with("t_ms")).count(), 1);
-    assert!(result_path.exists());
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    // A fresh curve: every row reads (the stale one is gone) and it starts at the beginning.
+    let fresh = episodes(&run_dir);
+    assert!(
+        fresh[0].t_ms > longer[longer.len() - 1].t_ms,
+        "the curve was appended to, not started over"
+    );
+    assert_eq!(result(&result_path).max_steps, Some(800));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// `--jobs 2` trains two runs at once: each keeps its own folder, result and progress label,
-/// and the table has both.
+/// `--jobs 2` trains two runs at once: each keeps its own folder and result, and the table has
+/// both.
 #[test]
 fn two_runs_at_once_each_keep_their_own_results() {
     let (dir, plan_path) = smoke_plan(
@@ -162,38 +176,37 @@ fn two_runs_at_once_each_keep_their_own_results() {
         ],
     );
     let out = experiment(&["--jobs", "2"], &plan_path);
-    let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
-        "{stdout}\n{}",
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    // Both started before either finished: the second run's start comes before the first
-    // run's evaluation.
-    let started_2 = stdout
-        .find("[2/2] paper / right-turn / seed 2: training 400 steps")
-        .expect(&stdout);
-    let eval_1 = stdout.find("[1/2] eval right-turn / clear").expect(&stdout);
-    assert!(started_2 < eval_1, "{stdout}");
-    assert!(stdout.contains("[2/2] eval right-turn / clear"), "{stdout}");
+    let mut spans = Vec::new();
     for seed in [1u64, 2] {
         let run = dir.join(format!("out/paper/right-turn/seed-{seed}"));
-        let r: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(run.join("result.json")).unwrap())
-                .unwrap();
-        assert_eq!(r["seed"].as_u64(), Some(seed));
+        let r = result(&run.join("result.json"));
+        assert_eq!(r.seed, seed);
         // Each run's replay counted its own actors' steps only (the runs' keys are apart).
-        let steps = r["env_steps"].as_u64().unwrap();
-        assert!((400..800).contains(&steps), "seed {seed}: {steps} steps");
+        assert!(
+            (400..800).contains(&r.env_steps),
+            "seed {seed}: {} steps",
+            r.env_steps
+        );
         assert!(run.join("policy/online.safetensors").exists());
+        let curve = episodes(&run);
+        spans.push((curve[0].t_ms, curve[curve.len() - 1].t_ms));
     }
-    let csv = std::fs::read_to_string(dir.join("out/results.csv")).unwrap();
-    let seeds: Vec<&str> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(2).unwrap())
+    // Both trained at once: each run's first episode ended before the other's last.
+    assert!(
+        spans[1].0 < spans[0].1 && spans[0].0 < spans[1].1,
+        "{spans:?}"
+    );
+    let seeds: Vec<u64> = rows(&dir.join("out/results.csv"))
+        .iter()
+        .map(|r| r.seed)
         .collect();
-    assert_eq!(seeds, ["1", "2"], "{csv}");
+    assert_eq!(seeds, [1, 2]);
     let md = std::fs::read_to_string(dir.join("out/results.md")).unwrap();
     assert!(
         md.contains("| paper | right-turn | right-turn | clear | 2 |"),

@@ -36,10 +36,10 @@ fn replay_learner_and_two_actors_as_processes() {
         "the learner to pass 600 updates",
         Duration::from_secs(150),
         &logs,
-        || num(&status(&statuses, "status/learner/0"), &["updates"]) > 600,
+        || learner(&statuses).is_some_and(|l| l.updates > 600),
     );
-    let l = status(&statuses, "status/learner/0");
-    let (updates, version) = (num(&l, &["updates"]), num(&l, &["weights_version"]));
+    let l = learner(&statuses).unwrap();
+    let (updates, version) = (l.updates, l.weights_version);
     assert_eq!(
         version,
         updates / 256,
@@ -77,14 +77,15 @@ fn replay_learner_and_two_actors_as_processes() {
         Duration::from_secs(60),
         &logs,
         || {
-            let r = status(&statuses, "status/replay/0");
-            (0..2).all(|a| num(&r, &["actors", &a.to_string(), "max_policy_version"]) >= 1)
+            replay(&statuses).is_some_and(|r| {
+                (0..2).all(|a| r.actors.get(&a).is_some_and(|x| x.max_policy_version >= 1))
+            })
         },
     );
 
     // Kill one actor: the other and the learner go on, and its liveliness token goes away.
-    let before = num(&status(&statuses, "status/actor/1"), &["env_steps"]);
-    let updates_before = num(&status(&statuses, "status/learner/0"), &["updates"]);
+    let before = actor(&statuses, 1).unwrap().env_steps;
+    let updates_before = learner(&statuses).unwrap().updates;
     procs.get("actor0").kill().unwrap();
     let _ = procs.get("actor0").wait();
     wait_for(
@@ -98,8 +99,8 @@ fn replay_learner_and_two_actors_as_processes() {
         Duration::from_secs(60),
         &logs,
         || {
-            num(&status(&statuses, "status/actor/1"), &["env_steps"]) > before + 40
-                && num(&status(&statuses, "status/learner/0"), &["updates"]) > updates_before + 256
+            actor(&statuses, 1).unwrap().env_steps > before + 40
+                && learner(&statuses).unwrap().updates > updates_before + 256
         },
     );
 
@@ -110,30 +111,26 @@ fn replay_learner_and_two_actors_as_processes() {
         Duration::from_secs(20),
         &logs,
         || {
-            let sent = num(&status(&statuses, "status/actor/1"), &["transitions_sent"]);
-            sent > 0
-                && sent
-                    == num(
-                        &status(&statuses, "status/replay/0"),
-                        &["actors", "1", "transitions"],
-                    )
+            let sent = actor(&statuses, 1).unwrap().transitions_sent;
+            let got = replay(&statuses)
+                .unwrap()
+                .actors
+                .get(&1)
+                .map(|a| a.transitions);
+            sent > 0 && Some(sent) == got
         },
     );
-    let r = status(&statuses, "status/replay/0").unwrap();
-    for a in ["0", "1"] {
-        assert_eq!(r["actors"][a]["gaps"], 0, "actor {a}: {}", r["actors"][a]);
+    let r = replay(&statuses).unwrap();
+    for a in [0, 1] {
+        let record = &r.actors[&a];
         assert_eq!(
-            r["actors"][a]["duplicates"], 0,
-            "actor {a}: {}",
-            r["actors"][a]
+            (record.gaps, record.duplicates),
+            (0, 0),
+            "actor {a}: {record:?}"
         );
     }
-    assert!(
-        r["table"]["size"].as_u64().unwrap() <= 1000,
-        "{}",
-        r["table"]
-    );
-    assert_eq!(r["rejected"]["rejected"], 0, "{}", r["rejected"]);
+    assert!(r.table.size <= 1000, "{:?}", r.table);
+    assert_eq!(r.rejected.rejected, 0, "{:?}", r.rejected);
 
     procs.terminate("learner", Duration::from_secs(30));
     procs.terminate("replay", Duration::from_secs(30));
@@ -166,12 +163,12 @@ fn killed_replay_service_and_router_come_back_without_losing_accepted_data() {
         "500 accepted transitions",
         Duration::from_secs(150),
         &logs,
-        || num(&status(&statuses, "status/replay/0"), &["env_steps"]) >= 500,
+        || replay(&statuses).is_some_and(|r| r.env_steps >= 500),
     );
 
     // SIGKILL: no final snapshot; the write-ahead log must carry everything accepted.
     std::thread::sleep(Duration::from_millis(500));
-    let accepted = num(&status(&statuses, "status/replay/0"), &["env_steps"]);
+    let accepted = replay(&statuses).unwrap().env_steps;
     procs.get("replay").kill().unwrap();
     let _ = procs.get("replay").wait();
     statuses.lock().unwrap().remove("status/replay/0");
@@ -181,9 +178,9 @@ fn killed_replay_service_and_router_come_back_without_losing_accepted_data() {
         "the restarted replay service to report",
         Duration::from_secs(30),
         &logs,
-        || status(&statuses, "status/replay/0").is_some(),
+        || replay(&statuses).is_some(),
     );
-    let recovered = num(&status(&statuses, "status/replay/0"), &["env_steps"]);
+    let recovered = replay(&statuses).unwrap().env_steps;
     assert!(
         recovered >= accepted,
         "accepted {accepted} before the kill, {recovered} after the restart"
@@ -193,8 +190,8 @@ fn killed_replay_service_and_router_come_back_without_losing_accepted_data() {
         Duration::from_secs(60),
         &logs,
         || {
-            num(&status(&statuses, "status/replay/0"), &["env_steps"]) > recovered + 200
-                && num(&status(&statuses, "status/replay/0"), &["batches_served"]) > 50
+            replay(&statuses)
+                .is_some_and(|r| r.env_steps > recovered + 200 && r.batches_served > 50)
         },
     );
 
@@ -213,12 +210,12 @@ fn killed_replay_service_and_router_come_back_without_losing_accepted_data() {
                 .all(|k| status(&statuses, k).is_some())
         },
     );
-    let steps = num(&status(&statuses, "status/replay/0"), &["env_steps"]);
+    let steps = replay(&statuses).unwrap().env_steps;
     wait_for(
         "transitions to flow again after the router's return",
         Duration::from_secs(60),
         &logs,
-        || num(&status(&statuses, "status/replay/0"), &["env_steps"]) > steps + 100,
+        || replay(&statuses).is_some_and(|r| r.env_steps > steps + 100),
     );
     assert_eq!(router.tokens(&format!("latentdrive/{run}/alive/**")), 3);
     drop(procs);

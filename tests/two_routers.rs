@@ -16,6 +16,8 @@
 
 mod support;
 
+use latentdrive_common::status::RoleStatus;
+
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -197,7 +199,7 @@ fn actors_behind_a_second_router_feed_the_learner() {
         );
     }
 
-    let status_in = |ns: &str, role_name: &str, id: &str| -> Option<serde_json::Value> {
+    let status_in = |ns: &str, role_name: &str, id: &str| -> Option<RoleStatus> {
         let (ok, out) = run_in(
             ns,
             &[
@@ -214,7 +216,8 @@ fn actors_behind_a_second_router_feed_the_learner() {
                 "2",
             ],
         );
-        ok.then(|| serde_json::from_str(out.trim()).ok()).flatten()
+        // An answer that does not read as the role's status is a broken contract.
+        ok.then(|| RoleStatus::parse(out.trim().as_bytes()).expect("a status of the role's type"))
     };
     // The replay service in A holds transitions from both actors in B, and the learner trains.
     wait_for(
@@ -222,10 +225,17 @@ fn actors_behind_a_second_router_feed_the_learner() {
         Duration::from_secs(180),
         &logs,
         || {
-            let r = status_in(&m.a, "replay", "0");
-            let l = status_in(&m.a, "learner", "0");
-            (0..2).all(|a| num(&r, &["actors", &a.to_string(), "transitions"]) > 0)
-                && num(&l, &["updates"]) > 0
+            let fed = match status_in(&m.a, "replay", "0") {
+                Some(RoleStatus::Replay(r)) => {
+                    (0..2).all(|a| r.actors.get(&a).is_some_and(|x| x.transitions > 0))
+                }
+                _ => false,
+            };
+            let learning = matches!(
+                status_in(&m.a, "learner", "0"),
+                Some(RoleStatus::Learner(l)) if l.updates > 0
+            );
+            fed && learning
         },
     );
     // Weights cross back: both actors act with a broadcast version.
@@ -234,9 +244,9 @@ fn actors_behind_a_second_router_feed_the_learner() {
         Duration::from_secs(180),
         &logs,
         || {
-            ["0", "1"]
-                .iter()
-                .all(|i| num(&status_in(&m.b, "actor", i), &["policy_version"]) >= 1)
+            ["0", "1"].iter().all(|i| {
+                matches!(status_in(&m.b, "actor", i), Some(RoleStatus::Actor(a)) if a.policy_version >= 1)
+            })
         },
     );
     // The monitor in A sees both actors.

@@ -101,19 +101,28 @@ impl Totals {
     }
 }
 
+/// The step budget of an evaluation: `episodes × sim.max_episode_steps` (what
+/// [`evaluate`]'s progress counts up to).
+pub fn step_budget(cfg: &Config, episodes: usize) -> u64 {
+    episodes as u64 * cfg.sim.max_episode_steps as u64
+}
+
 /// Runs `episodes` greedy episodes, `cfg.eval.envs` at a time, with track seeds
-/// `cfg.eval.seed + k`; `progress` hears the count of finished episodes.
+/// `cfg.eval.seed + k`. After every step `progress` hears how much of the [`step_budget`] is
+/// done (an episode that ends early counts its remaining steps as done).
 pub fn evaluate(
     e: &Evaluation<'_>,
     episodes: usize,
     record: Option<&Path>,
-    mut progress: impl FnMut(usize),
+    mut progress: impl FnMut(u64),
 ) -> Result<EvalReport, EvalError> {
     let mut recorder = record
         .map(|p| DatasetWriter::create_with_info(p, "latentdrive.EvalStep", STEP_SCHEMA))
         .transpose()?;
     let wave = e.cfg.eval.envs.clamp(1, episodes.max(1));
     let mut totals = Totals::default();
+    let limit = e.cfg.sim.max_episode_steps as u64;
+    let done = std::cell::Cell::new(0u64);
     let mut env: Option<VecEnv> = None;
     let mut start = 0;
     while start < episodes {
@@ -136,15 +145,22 @@ pub fn evaluate(
                 Some(e.gpu.clone()),
             )?),
         };
+        let wave = Wave {
+            env: venv,
+            scenarios: &scenarios,
+            first_episode: start,
+        };
         drive_wave(
             e,
-            venv,
-            &scenarios,
-            start,
+            wave,
             recorder.as_mut(),
             |tally, last| {
                 totals.add(tally, last, e.cfg);
-                progress(totals.episodes);
+                done.set(done.get() + limit.saturating_sub(tally.steps as u64));
+            },
+            |steps| {
+                done.set(done.get() + steps);
+                progress(done.get());
             },
         )?;
         start += n;
@@ -155,16 +171,28 @@ pub fn evaluate(
     Ok(totals.report(episodes, e.track, e.weather))
 }
 
-/// Drives one wave of episodes (one per env of `env`, already reset to `scenarios`) to their
-/// ends; `finished` hears each episode's tally and last step.
+/// One wave of episodes: one per env of `env`, already reset to `scenarios`, numbered from
+/// `first_episode`.
+struct Wave<'a> {
+    env: &'a mut VecEnv,
+    scenarios: &'a [Scenario],
+    first_episode: usize,
+}
+
+/// Drives a wave to the ends of its episodes; `finished` hears each episode's tally and last
+/// step, `stepped` how many episodes took a step, after each step.
 fn drive_wave(
     e: &Evaluation<'_>,
-    env: &mut VecEnv,
-    scenarios: &[Scenario],
-    first_episode: usize,
+    wave: Wave<'_>,
     mut recorder: Option<&mut DatasetWriter>,
     mut finished: impl FnMut(&EpisodeTally, &StepInfo),
+    mut stepped: impl FnMut(u64),
 ) -> Result<(), EvalError> {
+    let Wave {
+        env,
+        scenarios,
+        first_episode,
+    } = wave;
     let n = scenarios.len();
     let mut tallies = vec![EpisodeTally::default(); n];
     let mut active = vec![true; n];
@@ -181,6 +209,7 @@ fn drive_wave(
             env.reset(&parked)?;
         }
         let infos = env.step(&actions)?.to_vec();
+        stepped(active.iter().filter(|a| **a).count() as u64);
         for (i, info) in infos.iter().enumerate() {
             if !active[i] {
                 continue;

@@ -70,31 +70,15 @@ pub fn run(
     opts: ActorOptions,
     shutdown: Arc<AtomicBool>,
 ) -> Result<ActorStatus, ActorError> {
-    let keys = Keys::new(&cfg.run.name).ok_or_else(|| ActorError::RunName(cfg.run.name.clone()))?;
-    let id = opts.id;
     let encoder = load_encoder(cfg)?;
-    let session = net::open(&cfg.net)?;
-    let mut presence = Presence::declare(&session, &keys, Role::Actor, &id.to_string())?;
-    let mut weights = WeightsIn::subscribe(&session, &keys, cfg.sim.actions.len())?;
-    let pace = Pace::follow(&session, &keys)?;
-    let publisher = session
-        .declare_publisher(keys.transitions(id))
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .wait()
-        .map_err(zerr)?;
-    let episodes_key = keys.episodes(id);
-
-    let mut agent = Agent::new(cfg, id);
+    let mut links = Links::open(cfg, opts.id)?;
+    let mut agent = Agent::new(cfg, opts.id);
     let mut world = World::new(cfg, &agent, encoder)?;
     agent.start(world.latents_now());
     let epsilon = Exploration::new(cfg, opts);
-    let mut outbox = Outbox::new(
-        id,
-        cfg.actor.publish_batch,
-        cfg.actor.outbox_batches,
-        unix_ms(),
-    );
-    let mut status = ActorStatus::new(id, agent.len());
+    let a = &cfg.actor;
+    let mut outbox = Outbox::new(opts.id, a.publish_batch, a.outbox_batches, unix_ms());
+    let mut status = ActorStatus::new(opts.id, agent.len());
     let (mut policy, mut version) = (None::<QPolicy>, 0u64);
     let mut rate = (Instant::now(), 0u64);
     let started = Instant::now();
@@ -102,14 +86,14 @@ pub fn run(
     while !shutdown.load(Ordering::SeqCst)
         && (opts.max_steps == 0 || status.env_steps < opts.max_steps)
     {
-        if let Some((v, p)) = weights.poll(&session, &keys, &mut status, version) {
+        if let Some((v, p)) = links.new_weights(&mut status, version) {
             (policy, version) = (Some(p), v);
         }
-        let (global, blocked) = pace.global_steps(status.env_steps);
+        let (global, blocked) = links.pace.global_steps(status.env_steps);
         if blocked {
             std::thread::sleep(PAUSE);
             status.paused_for_replay_ms += PAUSE.as_millis() as u64;
-            publish_status(&mut presence, &mut status, false);
+            links.publish_status(&mut status, false);
             continue;
         }
         status.global_env_steps = global;
@@ -126,28 +110,23 @@ pub fn run(
             t_ms: unix_ms(),
         };
         for e in &ended {
-            let summary = e.summary(id, &world.env.episode(e.env).scenario, moment);
-            put_json(&session, &episodes_key, &summary);
+            links.episode(&e.summary(opts.id, &world.env.episode(e.env).scenario, moment));
         }
         status.episodes += ended.len() as u64;
         for (env, latent) in world.reset(&ended)? {
             agent.restart(env, latent);
         }
-        status.replay_alive = pace.replay_alive();
-        if status.replay_alive {
-            status.batches_sent += send(&mut outbox, &publisher);
-        }
+        status.replay_alive = links.pace.replay_alive();
+        status.batches_sent += links.send(&mut outbox);
         update_status(&mut status, &agent, &outbox, version, &mut rate);
-        publish_status(&mut presence, &mut status, false);
+        links.publish_status(&mut status, false);
     }
     // Whatever is complete goes out before leaving (a killed actor loses only its last batch).
     outbox.flush();
-    if pace.replay_alive() {
-        status.batches_sent += send(&mut outbox, &publisher);
-    }
+    status.batches_sent += links.send(&mut outbox);
     update_status(&mut status, &agent, &outbox, version, &mut rate);
     status.steps_per_sec = status.env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
-    publish_status(&mut presence, &mut status, true);
+    links.publish_status(&mut status, true);
     Ok(status)
 }
 
@@ -159,25 +138,76 @@ fn load_encoder(cfg: &Config) -> Result<LatentEncoder, ActorError> {
     })
 }
 
-/// Publishes the outbox's messages; returns how many went.
-fn send(outbox: &mut Outbox, publisher: &zenoh::pubsub::Publisher<'_>) -> u64 {
-    match outbox.send(|bytes| publisher.put(bytes.to_vec()).wait()) {
-        Ok(n) => n,
-        Err(e) => {
-            tracing::warn!(error = %e, "publishing transitions failed");
-            0
-        }
-    }
+/// The actor's zenoh traffic: its presence, the weights coming in, the replay service's pace,
+/// and the transitions and episode summaries going out.
+struct Links {
+    session: zenoh::Session,
+    keys: Keys,
+    presence: Presence,
+    weights: WeightsIn,
+    pace: Pace,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    episodes_key: String,
 }
 
-fn put_json<T: serde::Serialize>(session: &zenoh::Session, key: &str, value: &T) {
-    if let Ok(body) = serde_json::to_vec(value)
-        && let Err(e) = session
-            .put(key, body)
-            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+impl Links {
+    fn open(cfg: &Config, id: u32) -> Result<Links, ActorError> {
+        let keys =
+            Keys::new(&cfg.run.name).ok_or_else(|| ActorError::RunName(cfg.run.name.clone()))?;
+        let session = net::open(&cfg.net)?;
+        let presence = Presence::declare(&session, &keys, Role::Actor, &id.to_string())?;
+        let weights = WeightsIn::subscribe(&session, &keys, cfg.sim.actions.len())?;
+        let pace = Pace::follow(&session, &keys)?;
+        let publisher = session
+            .declare_publisher(keys.transitions(id))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
-    {
-        tracing::debug!(error = %e, "episode summary not published");
+            .map_err(zerr)?;
+        Ok(Links {
+            episodes_key: keys.episodes(id),
+            session,
+            keys,
+            presence,
+            weights,
+            pace,
+            publisher,
+        })
+    }
+
+    fn new_weights(&mut self, status: &mut ActorStatus, version: u64) -> Option<(u64, QPolicy)> {
+        self.weights
+            .poll(&self.session, &self.keys, status, version)
+    }
+
+    /// Publishes the outbox's messages while a replay service is alive; returns how many went.
+    fn send(&self, outbox: &mut Outbox) -> u64 {
+        if !self.pace.replay_alive() {
+            return 0;
+        }
+        match outbox.send(|bytes| self.publisher.put(bytes.to_vec()).wait()) {
+            Ok(n) => n,
+            Err(e) => {
+                tracing::warn!(error = %e, "publishing transitions failed");
+                0
+            }
+        }
+    }
+
+    fn episode(&self, summary: &latentdrive_common::messages::EpisodeSummary) {
+        if let Ok(body) = serde_json::to_vec(summary)
+            && let Err(e) = self
+                .session
+                .put(&self.episodes_key, body)
+                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                .wait()
+        {
+            tracing::debug!(error = %e, "episode summary not published");
+        }
+    }
+
+    fn publish_status(&mut self, status: &mut ActorStatus, force: bool) {
+        status.t_ms = unix_ms();
+        self.presence.publish(status, Duration::from_secs(1), force);
     }
 }
 
@@ -198,11 +228,6 @@ fn update_status(
     status.transitions_sent = outbox.transitions;
     status.outbox_batches = outbox.len();
     status.dropped_batches = outbox.dropped;
-}
-
-fn publish_status(presence: &mut Presence, status: &mut ActorStatus, force: bool) {
-    status.t_ms = unix_ms();
-    presence.publish(status, Duration::from_secs(1), force);
 }
 
 /// The paper's linear ε decay over the global step count, or Ape-X's constant per-actor ε.

@@ -2,6 +2,7 @@
 //! print the children's logs, a router in the test process that collects status messages.
 #![allow(dead_code)]
 
+use latentdrive_common::status::{ActorStatus, LearnerStatus, ReplayStatus, RoleStatus};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -73,7 +74,8 @@ pub fn repo_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-pub type Statuses = Arc<Mutex<BTreeMap<String, serde_json::Value>>>;
+/// The latest status on each key (relative to `latentdrive/<run>/`), as the roles' own types.
+pub type Statuses = Arc<Mutex<BTreeMap<String, RoleStatus>>>;
 
 pub fn wait_for(what: &str, timeout: Duration, logs: &Path, mut cond: impl FnMut() -> bool) {
     let deadline = Instant::now() + timeout;
@@ -100,8 +102,40 @@ pub fn wait_for(what: &str, timeout: Duration, logs: &Path, mut cond: impl FnMut
     panic!("timed out waiting for {what}\n{tails}");
 }
 
-pub fn status(s: &Statuses, key: &str) -> Option<serde_json::Value> {
+/// Status messages that did not read as their role's type.
+pub static INVALID_STATUSES: Mutex<Vec<String>> = Mutex::new(Vec::new());
+
+pub fn status(s: &Statuses, key: &str) -> Option<RoleStatus> {
+    let invalid = INVALID_STATUSES.lock().unwrap();
+    assert!(
+        invalid.is_empty(),
+        "status messages that do not read: {invalid:?}"
+    );
     s.lock().unwrap().get(key).cloned()
+}
+
+/// `status/replay/0`.
+pub fn replay(s: &Statuses) -> Option<ReplayStatus> {
+    match status(s, "status/replay/0")? {
+        RoleStatus::Replay(r) => Some(r),
+        other => panic!("a {} status on the replay's key", other.role()),
+    }
+}
+
+/// `status/learner/0`.
+pub fn learner(s: &Statuses) -> Option<LearnerStatus> {
+    match status(s, "status/learner/0")? {
+        RoleStatus::Learner(l) => Some(l),
+        other => panic!("a {} status on the learner's key", other.role()),
+    }
+}
+
+/// `status/actor/<id>`.
+pub fn actor(s: &Statuses, id: u32) -> Option<ActorStatus> {
+    match status(s, &format!("status/actor/{id}"))? {
+        RoleStatus::Actor(a) => Some(a),
+        other => panic!("a {} status on an actor's key", other.role()),
+    }
 }
 
 /// A zenoh router on `endpoint` in this process, collecting every status of `run` (keys
@@ -126,14 +160,18 @@ impl Router {
         let sub = session
             .declare_subscriber(format!("latentdrive/{run}/status/**"))
             .callback(move |s| {
-                if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes())
-                {
-                    let k = s
-                        .key_expr()
-                        .as_str()
-                        .trim_start_matches(&prefix)
-                        .to_string();
-                    s2.lock().unwrap().insert(k, v);
+                let k = s
+                    .key_expr()
+                    .as_str()
+                    .trim_start_matches(&prefix)
+                    .to_string();
+                // A status that does not read as its role's type is a broken contract: it is
+                // kept as such, and the test that reads any status fails on it.
+                match RoleStatus::parse(&s.payload().to_bytes()) {
+                    Ok(v) => {
+                        s2.lock().unwrap().insert(k, v);
+                    }
+                    Err(e) => INVALID_STATUSES.lock().unwrap().push(format!("{k}: {e}")),
                 }
             })
             .wait()
@@ -203,15 +241,4 @@ checkpoint_every = 1000
     )
     .unwrap();
     (dir, config, run)
-}
-
-pub fn num(v: &Option<serde_json::Value>, path: &[&str]) -> u64 {
-    let mut x = match v {
-        Some(v) => v,
-        None => return 0,
-    };
-    for p in path {
-        x = &x[*p];
-    }
-    x.as_u64().unwrap_or(0)
 }
