@@ -103,6 +103,10 @@ pub struct MonitorArgs {
     /// Print the table once after this many seconds and exit (for scripts).
     #[arg(long)]
     pub once_after: Option<f64>,
+    /// With --once-after: print what it saw as one JSON object (actors alive, every role's
+    /// status) instead of the table.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

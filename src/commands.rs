@@ -632,7 +632,11 @@ fn monitor(mut config: Config, args: MonitorArgs) -> Result<()> {
     apply_net(&mut config, &args.net)?;
     local_by_default(&mut config);
     let once = args.once_after.map(std::time::Duration::from_secs_f64);
-    crate::monitor::run(&config, once, shutdown_flag())
+    anyhow::ensure!(
+        !args.json || once.is_some(),
+        "--json prints one snapshot: give --once-after S too"
+    );
+    crate::monitor::run(&config, once, args.json, shutdown_flag())
 }
 
 fn router(mut config: Config, args: RouterArgs) -> Result<()> {

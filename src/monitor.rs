@@ -39,6 +39,53 @@ impl View {
     }
 }
 
+/// What the monitor sees, as JSON (`monitor --once-after S --json`): for scripts and tests.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Snapshot {
+    pub run: String,
+    /// Ids of the actors whose liveliness tokens are up.
+    pub actors_alive: Vec<String>,
+    pub actors: Vec<ActorStatus>,
+    pub replay: Vec<ReplayStatus>,
+    pub learner: Vec<LearnerStatus>,
+    pub recent_episodes: usize,
+    pub recent_success_rate: f64,
+    /// Status messages that did not read.
+    pub rejected: u64,
+}
+
+/// The view of `keys`' run as a [`Snapshot`].
+pub fn snapshot(keys: &Keys, view: &View) -> Snapshot {
+    let mut snap = Snapshot {
+        run: keys.prefix().to_string(),
+        actors_alive: view
+            .alive
+            .iter()
+            .filter_map(|k| keys.parse_role_key(k))
+            .filter(|(r, _)| *r == "actor")
+            .map(|(_, i)| i.to_string())
+            .collect(),
+        actors: Vec::new(),
+        replay: Vec::new(),
+        learner: Vec::new(),
+        recent_episodes: view.recent.len(),
+        recent_success_rate: view.recent.iter().filter(|x| **x).count() as f64
+            / view.recent.len().max(1) as f64,
+        rejected: view.rejected,
+    };
+    for (k, s) in &view.status {
+        if keys.parse_role_key(k).is_none() {
+            continue;
+        }
+        match s {
+            RoleStatus::Actor(a) => snap.actors.push(a.clone()),
+            RoleStatus::Replay(r) => snap.replay.push(r.clone()),
+            RoleStatus::Learner(l) => snap.learner.push(l.clone()),
+        }
+    }
+    snap
+}
+
 /// The table, as text.
 pub fn render(keys: &Keys, view: &View) -> String {
     let alive_actors: Vec<&str> = view
@@ -130,8 +177,14 @@ fn learner_line(l: &LearnerStatus) -> String {
     )
 }
 
-/// Shows the live table until `shutdown` (or, with `once`, prints it once after `wait`).
-pub fn run(cfg: &Config, once: Option<Duration>, shutdown: Arc<AtomicBool>) -> Result<()> {
+/// Shows the live table until `shutdown` (or, with `once`, prints it once after `wait`: the
+/// table, or with `json` a [`Snapshot`]).
+pub fn run(
+    cfg: &Config,
+    once: Option<Duration>,
+    json: bool,
+    shutdown: Arc<AtomicBool>,
+) -> Result<()> {
     let keys = Keys::new(&cfg.run.name).ok_or_else(|| anyhow::anyhow!("invalid run name"))?;
     let session = net::open(&cfg.net)?;
     let view = Arc::new(Mutex::new(View::default()));
@@ -168,7 +221,7 @@ pub fn run(cfg: &Config, once: Option<Duration>, shutdown: Arc<AtomicBool>) -> R
             if let Ok(e) = messages::parse::<EpisodeSummary>(&s.payload().to_bytes())
                 && let Ok(mut v) = v3.lock()
             {
-                v.recent.push_back(e.success);
+                v.recent.push_back(e.record.success);
                 if v.recent.len() > 100 {
                     v.recent.pop_front();
                 }
@@ -194,11 +247,12 @@ pub fn run(cfg: &Config, once: Option<Duration>, shutdown: Arc<AtomicBool>) -> R
     loop {
         if let Some(wait) = once {
             if started.elapsed() >= wait {
-                let table = render(
-                    &keys,
-                    &*view.lock().map_err(|_| anyhow::anyhow!("poisoned"))?,
-                );
-                crate::outln!("{table}")?;
+                let view = view.lock().map_err(|_| anyhow::anyhow!("poisoned"))?;
+                if json {
+                    crate::outln!("{}", serde_json::to_string(&snapshot(&keys, &view))?)?;
+                } else {
+                    crate::outln!("{}", render(&keys, &view))?;
+                }
                 return Ok(());
             }
         } else {

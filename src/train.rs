@@ -294,8 +294,8 @@ impl View {
                 .map_err(|_| anyhow::anyhow!("monitor state poisoned"))?;
             let fresh = std::mem::take(&mut o.new_episodes);
             for e in &fresh {
-                self.csv.push(&EpisodeRecord::from(e))?;
-                self.recent.push_back(e.success);
+                self.csv.push(&e.record.rounded())?;
+                self.recent.push_back(e.record.success);
                 if self.recent.len() > 100 {
                     self.recent.pop_front();
                 }
@@ -371,8 +371,10 @@ fn write_plots(run: &RunDir, observed: &Mutex<Observed>) -> Result<()> {
         .map_err(|_| anyhow::anyhow!("poisoned"))?
         .episodes
         .clone();
-    let pts = |f: &dyn Fn(&EpisodeSummary) -> f64| -> Vec<(f64, f64)> {
-        eps.iter().map(|e| (e.env_steps as f64, f(e))).collect()
+    let pts = |f: &dyn Fn(&EpisodeRecord) -> f64| -> Vec<(f64, f64)> {
+        eps.iter()
+            .map(|e| (e.record.env_steps as f64, f(&e.record)))
+            .collect()
     };
     for (file, title, axis, points) in [
         ("return.png", "Episode return", "return", pts(&|e| e.ret)),

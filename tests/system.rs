@@ -4,6 +4,8 @@
 
 mod support;
 
+use latentdrive::monitor::Snapshot;
+
 use std::time::Duration;
 use support::*;
 
@@ -46,30 +48,24 @@ fn replay_learner_and_two_actors_as_processes() {
         "version {version} at {updates} updates"
     );
 
-    // The monitor shows the run from any zenoh endpoint.
+    // The monitor sees the run from any zenoh endpoint.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_latentdrive"))
-        .args([
-            "monitor",
-            "--connect",
-            &endpoint,
-            "--run",
-            &run,
-            "--once-after",
-            "3",
-        ])
+        .args(["monitor", "--connect", &endpoint, "--run", &run])
+        .args(["--once-after", "3", "--json"])
         .output()
         .unwrap();
-    let table = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(table.contains("actors alive: 2"), "{table}");
-    assert!(
-        table.contains("learner  updates") && table.contains("replay   size"),
-        "{table}"
+    let seen: Snapshot = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(seen.actors_alive, ["0", "1"], "{seen:?}");
+    assert_eq!(
+        (seen.replay.len(), seen.learner.len(), seen.actors.len()),
+        (1, 1, 2)
     );
+    assert!(seen.learner[0].updates >= updates, "{:?}", seen.learner[0]);
 
     // Actors act with the new weights: the versions in their transitions rise.
     wait_for(

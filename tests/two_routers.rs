@@ -16,6 +16,7 @@
 
 mod support;
 
+use latentdrive::monitor::Snapshot;
 use latentdrive_common::status::RoleStatus;
 
 use std::path::Path;
@@ -250,8 +251,8 @@ fn actors_behind_a_second_router_feed_the_learner() {
         },
     );
     // The monitor in A sees both actors.
-    let monitor = |secs: &str| {
-        run_in(
+    let monitor = |secs: &str| -> Option<Snapshot> {
+        let (ok, out) = run_in(
             &m.a,
             &[
                 "monitor",
@@ -261,11 +262,13 @@ fn actors_behind_a_second_router_feed_the_learner() {
                 &run,
                 "--once-after",
                 secs,
+                "--json",
             ],
-        )
+        );
+        ok.then(|| serde_json::from_str(out.trim()).expect("a monitor snapshot"))
     };
-    let (ok, table) = monitor("3");
-    assert!(ok && table.contains("actors alive: 2"), "{table}");
+    let seen = monitor("3").expect("the monitor answers");
+    assert_eq!(seen.actors_alive, ["0", "1"], "{seen:?}");
 
     // Cut machine B off: its actors' liveliness tokens vanish within a few seconds (lease 2 s
     // in this test's configuration, 3 s by default), not zenoh's default 10 s.
@@ -273,9 +276,8 @@ fn actors_behind_a_second_router_feed_the_learner() {
     let cut_at = Instant::now();
     let mut noticed = None;
     while cut_at.elapsed() < Duration::from_secs(15) {
-        let (_, table) = monitor("1.5");
-        // (The replay line shows the monitor had time to hear the run.)
-        if table.contains("actors alive: 0") && table.contains("replay   size") {
+        // (A replay status shows the monitor had time to hear the run.)
+        if monitor("1.5").is_some_and(|s| s.actors_alive.is_empty() && !s.replay.is_empty()) {
             noticed = Some(cut_at.elapsed());
             break;
         }

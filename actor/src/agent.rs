@@ -9,7 +9,7 @@
 use crate::novelty::Novelty;
 use crate::nstep::NStep;
 use latentdrive_common::config::{Config, SimConfig};
-use latentdrive_common::messages::{EpisodeSummary, JSON_VERSION};
+use latentdrive_common::messages::{EpisodeRecord, EpisodeSummary, JSON_VERSION};
 use latentdrive_common::transition::{LATENT_DIM, Latent, Transition};
 use latentdrive_common::{Rng, sequence, wire};
 use latentdrive_policy::QPolicy;
@@ -132,24 +132,26 @@ impl Ended {
         let t = &self.tally;
         EpisodeSummary {
             v: JSON_VERSION,
-            actor,
-            env: self.env,
-            episode: self.episode,
-            track: scenario.track.to_string(),
-            weather: scenario.weather.to_string(),
-            seed: scenario.seed,
-            ret: t.ret,
-            length: t.steps,
-            crashed: self.crashed,
-            success: self.success,
+            record: EpisodeRecord {
+                t_ms: at.t_ms,
+                actor,
+                env: self.env,
+                episode: self.episode,
+                track: scenario.track.to_string(),
+                weather: scenario.weather.to_string(),
+                seed: scenario.seed,
+                ret: t.ret,
+                length: t.steps,
+                crashed: self.crashed,
+                success: self.success,
+                own_lane_fraction: t.own_lane_fraction(),
+                mean_abs_dsteer: t.mean_abs_dsteer(),
+                epsilon: at.epsilon,
+                policy_version: at.policy_version,
+                env_steps: at.env_steps,
+            },
             mean_l: t.mean_l(),
             mean_r: t.mean_r(),
-            own_lane_fraction: t.own_lane_fraction(),
-            mean_abs_dsteer: t.mean_abs_dsteer(),
-            epsilon: at.epsilon,
-            policy_version: at.policy_version,
-            env_steps: at.env_steps,
-            t_ms: at.t_ms,
         }
     }
 }
@@ -552,11 +554,9 @@ mod tests {
                 t_ms: 1,
             },
         );
-        assert_eq!(
-            (summary.length, summary.success, summary.env_steps),
-            (3, true, 99)
-        );
-        assert_eq!(summary.episode, episode_id(7, 0, 0));
+        let r = &summary.record;
+        assert_eq!((r.length, r.success, r.env_steps), (3, true, 99));
+        assert_eq!(r.episode, episode_id(7, 0, 0));
     }
 
     #[test]

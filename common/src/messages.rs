@@ -32,37 +32,21 @@ pub struct Flow {
     pub t_ms: u64,
 }
 
-/// `episodes/<actor>`: one finished episode.
+/// `episodes/<actor>`: one finished episode (JSON: the record's fields, flattened, beside `v`
+/// and the mean lane fractions).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeSummary {
     pub v: u32,
-    pub actor: u32,
-    pub env: usize,
-    pub episode: u64,
-    pub track: String,
-    pub weather: String,
-    pub seed: u64,
-    #[serde(rename = "return")]
-    pub ret: f64,
-    pub length: u32,
-    pub crashed: bool,
-    /// Ended by the step limit, without crashing or leaving the road.
-    pub success: bool,
+    #[serde(flatten)]
+    pub record: EpisodeRecord,
+    /// Mean fraction of the car in the opposing lane (`l`) and off the road (`r`) per step.
     pub mean_l: f64,
     pub mean_r: f64,
-    /// Fraction of steps wholly in the own lane (`l = 0` and `r = 0`).
-    pub own_lane_fraction: f64,
-    /// Mean |Δsteer| per step.
-    pub mean_abs_dsteer: f64,
-    pub epsilon: f64,
-    pub policy_version: u64,
-    pub env_steps: u64,
-    pub t_ms: u64,
 }
 
-/// One row of a run's `episodes.csv`: an [`EpisodeSummary`] without its version and lane
-/// details, fractions rounded to four decimals and the return to three. Columns are read by
-/// their names in the header, so files with more or reordered columns read too.
+/// A finished episode as one row of a run's `episodes.csv` (and the body of an
+/// [`EpisodeSummary`]). Columns are read by their names in the header, so files with more or
+/// reordered columns read too.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
     pub t_ms: u64,
@@ -76,12 +60,29 @@ pub struct EpisodeRecord {
     pub ret: f64,
     pub length: u32,
     pub crashed: bool,
+    /// Ended by the step limit, without crashing or leaving the road.
     pub success: bool,
+    /// Fraction of steps wholly in the own lane (`l = 0` and `r = 0`).
     pub own_lane_fraction: f64,
+    /// Mean |Δsteer| per step.
     pub mean_abs_dsteer: f64,
     pub epsilon: f64,
     pub policy_version: u64,
+    /// Environment steps of all actors together when it ended.
     pub env_steps: u64,
+}
+
+impl EpisodeRecord {
+    /// The row as `episodes.csv` keeps it: fractions to four decimals, the return to three.
+    pub fn rounded(&self) -> EpisodeRecord {
+        EpisodeRecord {
+            ret: round(self.ret, 3),
+            own_lane_fraction: round(self.own_lane_fraction, 4),
+            mean_abs_dsteer: round(self.mean_abs_dsteer, 4),
+            epsilon: round(self.epsilon, 4),
+            ..self.clone()
+        }
+    }
 }
 
 /// One row of `<run>/learner/metrics.csv`: one second of learning (means over its updates).
@@ -100,29 +101,6 @@ pub struct LearnerMetrics {
 fn round(x: f64, decimals: i32) -> f64 {
     let k = 10f64.powi(decimals);
     (x * k).round() / k
-}
-
-impl From<&EpisodeSummary> for EpisodeRecord {
-    fn from(e: &EpisodeSummary) -> Self {
-        EpisodeRecord {
-            t_ms: e.t_ms,
-            actor: e.actor,
-            env: e.env,
-            episode: e.episode,
-            track: e.track.clone(),
-            weather: e.weather.clone(),
-            seed: e.seed,
-            ret: round(e.ret, 3),
-            length: e.length,
-            crashed: e.crashed,
-            success: e.success,
-            own_lane_fraction: round(e.own_lane_fraction, 4),
-            mean_abs_dsteer: round(e.mean_abs_dsteer, 4),
-            epsilon: round(e.epsilon, 4),
-            policy_version: e.policy_version,
-            env_steps: e.env_steps,
-        }
-    }
 }
 
 /// Appends CSV rows of `T` to a file, with the header when the file is new.
@@ -192,6 +170,28 @@ pub fn parse<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, JsonError>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_episode_summary_is_flat_json_readable_by_stock_tools() {
+        let text = r#"{"v":1,"t_ms":5,"actor":0,"env":2,"episode":8,"track":"left-turn",
+            "weather":"clear","seed":11217,"return":1.998,"length":8,"crashed":true,
+            "success":false,"own_lane_fraction":0.625,"mean_abs_dsteer":0.34,"epsilon":0.9,
+            "policy_version":0,"env_steps":56,"mean_l":0.1,"mean_r":0.2}"#;
+        let e: EpisodeSummary = parse(text.as_bytes()).unwrap();
+        assert_eq!((e.record.seed, e.record.ret, e.mean_r), (11217, 1.998, 0.2));
+        let back: serde_json::Value = serde_json::to_value(&e).unwrap();
+        let want: serde_json::Value = serde_json::from_str(text).unwrap();
+        assert_eq!(back, want, "the same flat object");
+        let long = EpisodeRecord {
+            ret: 1.23456,
+            own_lane_fraction: 2.0 / 3.0,
+            ..e.record.clone()
+        };
+        assert_eq!(
+            (long.rounded().ret, long.rounded().own_lane_fraction),
+            (1.235, 0.6667)
+        );
+    }
 
     #[test]
     fn episode_rows_read_by_column_name() {
