@@ -137,33 +137,59 @@ pub fn train(
 /// The session `train` watches the run through and the roles' network settings: an embedded
 /// router on loopback (zenoh's usual port when it is free), unless the configuration names a
 /// network. Also the endpoint, for the start-up lines.
-fn network(cfg: &Config) -> Result<(zenoh::Session, NetConfig, String)> {
+fn network(cfg: &Config) -> Result<(zenoh::Session, NetConfig, Endpoint)> {
     if !cfg.net.connect.is_empty() || cfg.net.mode == NetMode::Client {
-        let endpoint = cfg.net.connect.join(", ");
+        let endpoint = Endpoint {
+            text: cfg.net.connect.join(", "),
+            embedded: false,
+        };
         return Ok((net::open(&cfg.net)?, cfg.net.clone(), endpoint));
     }
-    let usual = std::net::TcpListener::bind(("127.0.0.1", USUAL_PORT)).is_ok();
-    let port = if usual {
-        USUAL_PORT
-    } else {
-        net::free_loopback_port().context("finding a free port")?
+    // The usual port when nothing holds it (a probe first, so that a port held by, say, a
+    // zenohd is passed over without zenoh's own warning), else (or if another run took it in
+    // between) any free one.
+    let usual_free = std::net::TcpListener::bind(("127.0.0.1", USUAL_PORT)).is_ok();
+    let opened = usual_free
+        .then(|| open_router(cfg, USUAL_PORT))
+        .and_then(Result::ok);
+    let (session, endpoint) = match opened {
+        Some(found) => found,
+        None => {
+            let port = net::free_loopback_port().context("finding a free port")?;
+            open_router(cfg, port)?
+        }
     };
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut router = cfg.net.clone();
-    router.mode = NetMode::Router;
-    router.listen = vec![endpoint.clone()];
-    // On the usual port, stock zenoh tools (which scout by multicast) find it too.
-    router.multicast_scouting = usual;
-    let session = net::open(&router)?;
     let mut roles = cfg.net.clone();
     roles.mode = NetMode::Client;
     roles.connect = vec![endpoint.clone()];
     roles.listen = Vec::new();
+    let endpoint = Endpoint {
+        text: endpoint,
+        embedded: true,
+    };
     Ok((session, roles, endpoint))
 }
 
+/// Where the run's network is, for the start-up lines.
+struct Endpoint {
+    text: String,
+    /// `train`'s own router on loopback (not a network the configuration named).
+    embedded: bool,
+}
+
+/// The embedded router on loopback `port`; on the usual port it also answers multicast
+/// scouting, so that stock zenoh tools (which scout by default) find it.
+fn open_router(cfg: &Config, port: u16) -> Result<(zenoh::Session, String)> {
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut router = cfg.net.clone();
+    router.mode = NetMode::Router;
+    router.listen = vec![endpoint.clone()];
+    router.multicast_scouting = port == USUAL_PORT;
+    Ok((net::open(&router)?, endpoint))
+}
+
 /// The start-up lines: what runs, where the run folder is, how to watch.
-fn announce(cfg: &Config, opts: &TrainOptions, run: &RunDir, endpoint: &str, label: &str) {
+fn announce(cfg: &Config, opts: &TrainOptions, run: &RunDir, endpoint: &Endpoint, label: &str) {
     let actors = cfg.run.actors;
     let how = if opts.in_process {
         "threads of this process"
@@ -184,13 +210,18 @@ fn announce(cfg: &Config, opts: &TrainOptions, run: &RunDir, endpoint: &str, lab
         run.config().display(),
         run.logs().display()
     );
-    let connect = if endpoint == format!("tcp/127.0.0.1:{USUAL_PORT}") {
-        String::new()
-    } else {
-        format!(" --connect {endpoint}")
+    let usual = format!("tcp/127.0.0.1:{USUAL_PORT}");
+    let (connect, taken) = match endpoint {
+        Endpoint { text, .. } if *text == usual => (String::new(), String::new()),
+        Endpoint {
+            text,
+            embedded: true,
+        } => (format!(" --connect {text}"), format!(" ({usual} is taken)")),
+        Endpoint { text, .. } => (format!(" --connect {text}"), String::new()),
     };
+    let endpoint = &endpoint.text;
     crate::progress!(
-        "{label}zenoh {endpoint}; watch it with `latentdrive monitor{connect}` or any zenoh client on 'latentdrive/{}/**'",
+        "{label}zenoh {endpoint}{taken}; watch it with `latentdrive monitor{connect}` or any zenoh client on 'latentdrive/{}/**'",
         cfg.run.name
     );
 }

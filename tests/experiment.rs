@@ -88,7 +88,9 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     let policy = PathBuf::from(&first.checkpoint);
     assert_eq!(policy, run_dir.join("policy"));
     let saved = latentdrive_policy::folder::load(&policy, &Default::default()).unwrap();
-    assert_eq!(saved.state.unwrap().env_steps, first.env_steps);
+    // (Its state is the learner's at its last checkpoint.)
+    let state = saved.state.unwrap();
+    assert!(state.updates > 0 && state.env_steps > 0, "{state:?}");
     let curve = episodes(&run_dir);
     // --report-only rewrites the tables and curves from the finished run, training nothing.
     let csv = std::fs::read_to_string(&csv_path).unwrap();

@@ -147,13 +147,18 @@ impl Presence {
             .wait()
             .map_err(zerr)?;
         let key = keys.status(role, id);
-        let latest = Arc::new(Mutex::new(b"{}".to_vec()));
+        // No answer until the role has a status to give (a query before its first one times
+        // out, as for a role that is not up), so that every answer is a whole status.
+        let latest = Arc::new(Mutex::new(Vec::new()));
         let answer = latest.clone();
         let reply_key = key.clone();
         let queryable = session
             .declare_queryable(&key)
             .callback(move |query| {
                 let body = answer.lock().map(|b| b.clone()).unwrap_or_default();
+                if body.is_empty() {
+                    return;
+                }
                 if let Err(e) = query
                     .reply(&reply_key, body)
                     .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
