@@ -10,6 +10,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
+# Mesa's Vulkan loader wants a runtime folder; the binary makes one itself, tests that render in
+# their own process get this one.
+if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
+  XDG_RUNTIME_DIR="$(mktemp -d)"
+  export XDG_RUNTIME_DIR
+fi
 cargo test --release --locked --workspace --all-targets "$@"
 
 if [ "${LATENTDRIVE_SKIP_DOCKER:-0}" = 1 ]; then
