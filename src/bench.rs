@@ -100,7 +100,8 @@ fn peer(cfg: &Config, listen: Option<&str>, connect: Option<&str>) -> Result<zen
     Ok(net::open(&n)?)
 }
 
-fn transitions(actor: u32, n: usize) -> Vec<Transition> {
+/// `n` distinct transitions of `actor` (step `i`, a one-hot state), for benches and tests.
+pub(crate) fn transitions(actor: u32, n: usize) -> Vec<Transition> {
     (0..n)
         .map(|i| {
             let mut t = Transition::zeroed();

@@ -108,21 +108,10 @@ impl SampleSource for ColocatedReplay {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::bench::transitions as batch;
     use latentdrive_common::config::ReplayConfig;
     use latentdrive_common::sequence;
-    use latentdrive_common::transition::Transition;
     use latentdrive_common::wire::encode_transitions;
-
-    fn batch(actor: u32, n: usize) -> Vec<Transition> {
-        (0..n)
-            .map(|i| {
-                let mut t = Transition::zeroed();
-                t.actor = actor;
-                t.step = i as u32;
-                t
-            })
-            .collect()
-    }
 
     #[test]
     fn it_samples_what_the_subscription_delivered_once_the_table_allows() {

@@ -96,19 +96,6 @@ impl Driver {
     }
 }
 
-/// Evaluates the policy `path` names: the one call `eval` and `experiment` share.
-pub fn evaluate_policy(
-    config: &Config,
-    path: &Path,
-    track: TrackKind,
-    weather: Weather,
-    episodes: usize,
-    record: Option<&Path>,
-    progress: &Progress,
-) -> Result<EvalReport> {
-    Driver::load(config, path)?.evaluate(track, weather, episodes, record, progress)
-}
-
 /// Height of the steering gauge under each frame of a picture strip.
 const GAUGE_HEIGHT: u32 = 20;
 

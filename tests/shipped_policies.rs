@@ -3,7 +3,7 @@
 //! written beside it, in its folder's `regression.toml`. A policy that drives into every wall
 //! fails the same check (tested below with random weights).
 
-use latentdrive::evaluate::evaluate_policy;
+use latentdrive::evaluate::Driver;
 use latentdrive::progress::Progress;
 use latentdrive_common::config::{Config, TrackKind, Weather};
 use latentdrive_policy::{PolicyState, QNetwork, folder};
@@ -72,17 +72,10 @@ fn regression(policy: &Path) -> Regression {
 }
 
 fn success_rate(policy: &Path, r: &Regression) -> f64 {
-    evaluate_policy(
-        &Config::default(),
-        policy,
-        r.track,
-        r.weather,
-        r.episodes,
-        None,
-        &Progress::hidden(),
-    )
-    .unwrap_or_else(|e| panic!("{}: {e:#}", policy.display()))
-    .success_rate
+    Driver::load(&Config::default(), policy)
+        .and_then(|d| d.evaluate(r.track, r.weather, r.episodes, None, &Progress::hidden()))
+        .unwrap_or_else(|e| panic!("{}: {e:#}", policy.display()))
+        .success_rate
 }
 
 #[test]
