@@ -360,9 +360,11 @@ fn perception_bench(config: Config, args: PerceptionBenchArgs) -> Result<()> {
         crate::outln!("{} threads", report.threads)?;
         for (name, b) in &report.presets {
             crate::outln!(
-                "{name:<5} encode {:.2} ms/image (batch 1), {:.2} ms/image (batch 16); train step {:.3} s (batch 16)",
+                "{name:<5} encode {:.2} ms/image (batch 1), {:.2} ms/image (batch 16) [burn's forward: {:.2}, {:.2}]; train step {:.3} s (batch 16)",
                 b.encode_ms_per_image_batch1,
                 b.encode_ms_per_image_batch16,
+                b.burn_encode_ms_per_image_batch1,
+                b.burn_encode_ms_per_image_batch16,
                 b.train_step_seconds_batch16
             )?;
         }

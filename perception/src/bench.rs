@@ -14,8 +14,12 @@ use std::time::Instant;
 #[derive(Clone, Debug, Serialize)]
 pub struct PresetBench {
     pub widths: [usize; 5],
+    /// The inference path actors use ([`crate::fast`]).
     pub encode_ms_per_image_batch1: f64,
     pub encode_ms_per_image_batch16: f64,
+    /// burn's own forward, the same function.
+    pub burn_encode_ms_per_image_batch1: f64,
+    pub burn_encode_ms_per_image_batch16: f64,
     pub train_step_seconds_batch16: f64,
 }
 
@@ -63,6 +67,12 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
         let b16 = per_call(reps(8), || {
             std::hint::black_box(enc.encode(&rgb, 16));
         });
+        let burn_b1 = per_call(reps(40), || {
+            std::hint::black_box(enc.encode_reference(&rgb[..RGB_BYTES], 1));
+        });
+        let burn_b16 = per_call(reps(8), || {
+            std::hint::black_box(enc.encode_reference(&rgb, 16));
+        });
         let cfg = PerceptionConfig {
             preset: preset.name().into(),
             batch_size: 16,
@@ -79,6 +89,8 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
                 widths: preset.widths().0,
                 encode_ms_per_image_batch1: b1 * 1e3,
                 encode_ms_per_image_batch16: b16 * 1e3 / 16.0,
+                burn_encode_ms_per_image_batch1: burn_b1 * 1e3,
+                burn_encode_ms_per_image_batch16: burn_b16 * 1e3 / 16.0,
                 train_step_seconds_batch16: step,
             },
         );

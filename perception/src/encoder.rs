@@ -1,5 +1,6 @@
 //! The exported encoder, as actors use it: `encode(batch of RGB) -> [batch, 64]`.
 
+use crate::fast::FastEncoder;
 use crate::model::{Encoder, LATENT, Widths};
 use crate::store::{Manifest, Naming, StoreError, load_weights};
 use burn::module::Module;
@@ -46,9 +47,11 @@ pub fn rgb_to_tensor(rgb: &[u8], batch: usize, device: &Device) -> Tensor<4> {
     Tensor::from_data(TensorData::new(out, [batch, 3, s, s]), device)
 }
 
-/// An encoder ready for inference.
+/// An encoder ready for inference: [`LatentEncoder::encode`] runs the inference path
+/// ([`FastEncoder`]); [`LatentEncoder::encode_reference`] burn's own forward, the same function.
 pub struct LatentEncoder {
     encoder: Encoder,
+    fast: FastEncoder,
     device: Device,
     pub manifest: Option<Manifest>,
 }
@@ -64,31 +67,29 @@ impl LatentEncoder {
             &dir.join(&manifest.encoder_weights),
             Naming::PyTorch,
         )?;
-        Ok(LatentEncoder {
-            encoder: encoder.valid(),
-            device,
-            manifest: Some(manifest),
-        })
+        Ok(LatentEncoder::with(encoder.valid(), device, Some(manifest)))
     }
 
     /// An encoder with freshly initialized weights (tests and benchmarks).
     pub fn untrained(widths: Widths, seed: u64) -> LatentEncoder {
         let device = device();
         device.seed(seed);
-        LatentEncoder {
-            encoder: Encoder::new(widths, &device).valid(),
-            device,
-            manifest: None,
-        }
+        let encoder = Encoder::new(widths, &device).valid();
+        LatentEncoder::with(encoder, device, None)
     }
 
     /// From an encoder (e.g. one being trained).
     pub fn from_encoder(encoder: &Encoder) -> LatentEncoder {
         let device = device();
+        LatentEncoder::with(encoder.valid().to_device(&device), device, None)
+    }
+
+    fn with(encoder: Encoder, device: Device, manifest: Option<Manifest>) -> LatentEncoder {
         LatentEncoder {
-            encoder: encoder.valid().to_device(&device),
+            fast: FastEncoder::new(&encoder),
+            encoder,
             device,
-            manifest: None,
+            manifest,
         }
     }
 
@@ -99,6 +100,14 @@ impl LatentEncoder {
 
     /// `batch` HWC RGB images → `batch × 64` latents, row-major.
     pub fn encode(&self, rgb: &[u8], batch: usize) -> Vec<f32> {
+        if batch == 0 {
+            return Vec::new();
+        }
+        self.fast.encode(rgb, batch)
+    }
+
+    /// The same latents through burn's own forward (for tests and benchmarks).
+    pub fn encode_reference(&self, rgb: &[u8], batch: usize) -> Vec<f32> {
         if batch == 0 {
             return Vec::new();
         }

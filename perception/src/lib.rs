@@ -7,13 +7,14 @@
 //! - [`model`]: the architecture, layer by layer, and the loss.
 //! - [`train`], [`eval`]: training with checkpoints and resumption; IoU reports.
 //! - [`encoder`], [`store`]: the exported encoder (`encode(rgb, batch) -> [batch, 64]`) and
-//!   weight files.
+//!   weight files; [`fast`]: its inference path (im2col + one matrix product per layer).
 
 pub mod bench;
 pub mod collect;
 pub mod dataset;
 pub mod encoder;
 pub mod eval;
+pub mod fast;
 pub mod model;
 pub mod store;
 pub mod train;

@@ -122,6 +122,12 @@ impl Encoder {
         out
     }
 
+    /// The stride-2 convolutions, the BatchNorms after all but the first, and the head (for
+    /// the inference path, [`crate::fast`]).
+    pub fn parts(&self) -> (&[Conv2d], &[BatchNorm], &Conv2d) {
+        (&self.convs, &self.norms, &self.head)
+    }
+
     /// `[B, 3, 128, 128]` in [-1, 1] → latent `[B, 64]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         let mut x = leaky_relu(self.convs[0].forward(x), SLOPE);

@@ -157,10 +157,15 @@ fn save_then_load_gives_bit_identical_outputs() {
     let exported = LatentEncoder::load(&dir).unwrap();
     let direct = LatentEncoder::from_encoder(&model.encoder);
     assert_eq!(exported.encode(&rgb, 2), direct.encode(&rgb, 2));
-    // Batch 1 and batch N agree.
+    // Batch 1 and batch N agree (to float rounding: the inference path's matrix products
+    // are tiled by batch size, which may change the last bit).
     let batched = exported.encode(&rgb, 2);
     let single = exported.encode(&f[1].rgb, 1);
-    assert_eq!(&batched[LATENT..], &single[..]);
+    let gap = batched[LATENT..]
+        .iter()
+        .zip(&single)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(gap < 1e-6, "batch of one vs row of two: {gap:e}");
 
     // A wrong architecture is refused with the file's name.
     let mut wrong = Encoder::new(Preset::Slim.widths(), &dev);
