@@ -254,6 +254,26 @@ pub enum BenchCommand {
     Learner(JsonArgs),
     /// Weight broadcast latency, publish → applied, to N subscribers.
     Weights(WeightsBenchArgs),
+    /// The whole loop as `train` runs it (the configuration's setting: the paper's by
+    /// default), measured after a warm-up: environment steps/s, updates/s, the samples per
+    /// insert held, and each role's time by part.
+    Loop(LoopBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct LoopBenchArgs {
+    /// Actor processes.
+    #[arg(long, default_value_t = 1)]
+    pub actors: usize,
+    /// Environment steps before the measurement starts (learning starts, weights flow).
+    #[arg(long, default_value_t = 4000)]
+    pub warmup: u64,
+    /// Environment steps measured.
+    #[arg(long, default_value_t = 20000)]
+    pub steps: u64,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

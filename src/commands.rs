@@ -54,6 +54,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Learner(args)) => crate::bench::learner(&config, args.json),
         Command::Bench(BenchCommand::Replay(args)) => crate::bench::replay(config, args),
         Command::Bench(BenchCommand::Weights(args)) => crate::bench::weights(config, args),
+        Command::Bench(BenchCommand::Loop(args)) => crate::bench_loop::run(&config, args),
         Command::Experiment(args) => experiment(config, args),
         Command::Monitor(args) => monitor(config, args),
         Command::Router(args) => router(config, args),
@@ -531,6 +532,7 @@ fn train(mut config: Config, args: TrainCmdArgs, tell: Telling) -> Result<()> {
         resume: args.resume,
         label: None,
         verbose: tell.verbose,
+        quiet: false,
     };
     let summary = crate::train::train(config.clone(), opts, shutdown_flag())?;
     crate::progress!(

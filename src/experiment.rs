@@ -360,6 +360,7 @@ fn run_one(
             resume,
             label: label.clone(),
             verbose: false,
+            quiet: false,
         },
         shutdown.clone(),
     )?;

@@ -8,6 +8,7 @@
 //! - [`monitor`], [`bench`], [`plots`], [`progress`], [`output`], [`logging`].
 
 pub mod bench;
+pub mod bench_loop;
 pub mod cli;
 pub mod colocated;
 pub mod commands;

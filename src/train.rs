@@ -39,6 +39,8 @@ pub struct TrainOptions {
     pub label: Option<String>,
     /// Child processes log at debug level (`-v`).
     pub verbose: bool,
+    /// No start-up lines, no bar, no progress lines (a bench watching the run itself).
+    pub quiet: bool,
 }
 
 /// What a finished run reports.
@@ -87,7 +89,9 @@ pub fn train(
         .as_deref()
         .map(|l| format!("{l} "))
         .unwrap_or_default();
-    announce(&cfg, &opts, &run, &endpoint, &label);
+    if !opts.quiet {
+        announce(&cfg, &opts, &run, &endpoint, &label);
+    }
 
     let observed = Arc::new(Mutex::new(Observed::default()));
     let _subscriptions = observe(&session, &keys, &observed)?;
@@ -272,6 +276,7 @@ fn observe(
 struct View {
     bar: ProgressBar,
     tty: bool,
+    quiet: bool,
     csv: CsvLog<EpisodeRecord>,
     max_steps: u64,
     started: Instant,
@@ -284,7 +289,7 @@ struct View {
 
 impl View {
     fn new(cfg: &Config, opts: &TrainOptions, run: &RunDir) -> Result<View> {
-        let bar = if opts.label.is_some() {
+        let bar = if opts.label.is_some() || opts.quiet {
             ProgressBar::hidden()
         } else {
             ProgressBar::new(cfg.run.max_steps.max(1))
@@ -301,6 +306,7 @@ impl View {
         Ok(View {
             bar,
             tty: opts.label.is_none() && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            quiet: opts.quiet,
             csv,
             max_steps: cfg.run.max_steps,
             started: Instant::now(),
@@ -336,7 +342,7 @@ impl View {
             self.line(&o.status, keys)
         };
         self.bar.set_position(self.env_steps);
-        if !self.tty && self.last_line.elapsed() >= Duration::from_secs(10) {
+        if !self.tty && !self.quiet && self.last_line.elapsed() >= Duration::from_secs(10) {
             self.last_line = Instant::now();
             crate::progress!(
                 "{label}[{:>5.0} s] {}/{} steps {line}",

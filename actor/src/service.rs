@@ -13,8 +13,8 @@ use crate::explore::{LinearEpsilon, ape_x_epsilon};
 use latentdrive_common::config::Config;
 use latentdrive_common::keys::{Keys, Role};
 use latentdrive_common::messages::{self, Flow};
-use latentdrive_common::net::{self, NetError, Presence, unix_ms};
-use latentdrive_common::status::ActorStatus;
+use latentdrive_common::net::{self, Clock, NetError, Presence, unix_ms};
+use latentdrive_common::status::{ActorStatus, ActorTimes};
 use latentdrive_common::transition::Latent;
 use latentdrive_common::wire::{self, Limits, Message};
 use latentdrive_perception::LatentEncoder;
@@ -86,6 +86,7 @@ pub fn run(
     while !shutdown.load(Ordering::SeqCst)
         && (opts.max_steps == 0 || status.env_steps < opts.max_steps)
     {
+        let mut clock = Clock::start();
         if let Some((v, p)) = links.new_weights(&mut status, version) {
             (policy, version) = (Some(p), v);
         }
@@ -93,16 +94,22 @@ pub fn run(
         if blocked {
             std::thread::sleep(PAUSE);
             status.paused_for_replay_ms += PAUSE.as_millis() as u64;
+            clock.lap(&mut status.time.paused_ms);
             links.publish_status(&mut status, false);
             continue;
         }
         status.global_env_steps = global;
         status.epsilon = epsilon.at(global);
         let actions = agent.act(policy.as_ref(), status.epsilon).to_vec();
-        let (infos, next) = world.step(&actions)?;
+        clock.lap(&mut status.time.act_ms);
+        let infos = world.step(&actions)?;
+        clock.lap(&mut status.time.render_ms);
+        let next = world.latents_now();
+        clock.lap(&mut status.time.encode_ms);
         status.env_steps += agent.len() as u64;
         let (transitions, ended) = agent.observe(&infos, next, version);
         outbox.extend(transitions);
+        clock.lap(&mut status.time.act_ms);
         let moment = Moment {
             epsilon: status.epsilon,
             policy_version: version,
@@ -113,13 +120,13 @@ pub fn run(
             links.episode(&e.summary(opts.id, &world.env.episode(e.env).scenario, moment));
         }
         status.episodes += ended.len() as u64;
-        for (env, latent) in world.reset(&ended)? {
-            agent.restart(env, latent);
-        }
+        world.restart(&ended, &mut agent, &mut clock, &mut status.time)?;
         status.replay_alive = links.pace.replay_alive();
         status.batches_sent += links.send(&mut outbox);
         update_status(&mut status, &agent, &outbox, version, &mut rate);
         links.publish_status(&mut status, false);
+        clock.lap(&mut status.time.publish_ms);
+        status.time.total_ms = started.elapsed().as_secs_f64() * 1e3;
     }
     // Whatever is complete goes out before leaving (a killed actor loses only its last batch).
     outbox.flush();
@@ -277,25 +284,36 @@ impl World {
         to_latents(&self.encoder.encode(self.env.rgb_batch(), self.env.len()))
     }
 
-    fn step(&mut self, actions: &[usize]) -> Result<(Vec<StepInfo>, Vec<Latent>), ActorError> {
-        let infos = self.env.step(actions)?.to_vec();
-        Ok((infos, self.latents_now()))
+    /// One step of every env (physics, reward, cameras).
+    fn step(&mut self, actions: &[usize]) -> Result<Vec<StepInfo>, ActorError> {
+        Ok(self.env.step(actions)?.to_vec())
     }
 
-    /// Resets the envs whose episodes ended to their next scenarios; returns their first
-    /// latents.
-    fn reset(&mut self, ended: &[Ended]) -> Result<Vec<(usize, Latent)>, ActorError> {
+    /// Resets the envs whose episodes ended to their next scenarios and starts the agent's
+    /// episodes there on their first latents; the clock's laps go to render and encode.
+    fn restart(
+        &mut self,
+        ended: &[Ended],
+        agent: &mut Agent,
+        clock: &mut Clock,
+        time: &mut ActorTimes,
+    ) -> Result<(), ActorError> {
         if ended.is_empty() {
-            return Ok(Vec::new());
+            return Ok(());
         }
         let resets: Vec<_> = ended.iter().map(|e| (e.env, e.next)).collect();
         self.env.reset(&resets)?;
+        clock.lap(&mut time.render_ms);
         let mut rgb = Vec::with_capacity(ended.len() * latentdrive_sim::RGB_BYTES);
         for e in ended {
             rgb.extend_from_slice(self.env.rgb(e.env));
         }
         let fresh = to_latents(&self.encoder.encode(&rgb, ended.len()));
-        Ok(ended.iter().map(|e| e.env).zip(fresh).collect())
+        for (e, latent) in ended.iter().zip(fresh) {
+            agent.restart(e.env, latent);
+        }
+        clock.lap(&mut time.encode_ms);
+        Ok(())
     }
 }
 

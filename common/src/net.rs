@@ -207,6 +207,24 @@ impl Presence {
     }
 }
 
+/// Laps of a loop's parts, added to the millisecond counters of a status's times.
+pub struct Clock(Instant);
+
+impl Clock {
+    pub fn start() -> Clock {
+        Clock(Instant::now())
+    }
+
+    /// Adds the time since the last lap to `counter_ms`; returns it.
+    pub fn lap(&mut self, counter_ms: &mut f64) -> Duration {
+        let now = Instant::now();
+        let lap = now - self.0;
+        *counter_ms += lap.as_secs_f64() * 1e3;
+        self.0 = now;
+        lap
+    }
+}
+
 /// Milliseconds since the Unix epoch (for status messages).
 pub fn unix_ms() -> u64 {
     std::time::SystemTime::now()

@@ -38,7 +38,26 @@ pub struct ActorStatus {
     pub dropped_batches: u64,
     pub replay_alive: bool,
     pub paused_for_replay_ms: u64,
+    /// Where the loop's time went since the actor started.
+    pub time: ActorTimes,
     pub t_ms: u64,
+}
+
+/// An actor loop's time by part, milliseconds since it started.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorTimes {
+    /// Stepping the environments: physics, reward and rendering the cameras.
+    pub render_ms: f64,
+    /// The encoder, on every new frame.
+    pub encode_ms: f64,
+    /// Choosing the actions (the Q-network and ε) and building the transitions.
+    pub act_ms: f64,
+    /// Publishing transitions, episode summaries and status; taking in weights.
+    pub publish_ms: f64,
+    /// Waiting for the replay service's rate limiter.
+    pub paused_ms: f64,
+    /// All of the loop.
+    pub total_ms: f64,
 }
 
 impl ActorStatus {
@@ -64,6 +83,7 @@ impl ActorStatus {
             dropped_batches: 0,
             replay_alive: false,
             paused_for_replay_ms: 0,
+            time: ActorTimes::default(),
             t_ms: 0,
         }
     }
@@ -173,8 +193,25 @@ pub struct LearnerStatus {
     pub weights_version: u64,
     pub checkpoints: u64,
     pub waiting_for_samples_ms: u64,
+    /// Where the loop's time went since the learner started.
+    pub time: LearnerTimes,
     pub rejected: WireStats,
     pub t_ms: u64,
+}
+
+/// A learner loop's time by part, milliseconds since it started.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LearnerTimes {
+    /// Getting batches (waiting for the replay service included).
+    pub sample_ms: f64,
+    /// DQN updates (and priority updates).
+    pub update_ms: f64,
+    /// Broadcasting weights.
+    pub weights_ms: f64,
+    /// Writing checkpoints.
+    pub checkpoint_ms: f64,
+    /// All of the loop.
+    pub total_ms: f64,
 }
 
 impl LearnerStatus {
@@ -194,6 +231,7 @@ impl LearnerStatus {
             weights_version: 0,
             checkpoints: 0,
             waiting_for_samples_ms: 0,
+            time: LearnerTimes::default(),
             rejected: WireStats::default(),
             t_ms: 0,
         }

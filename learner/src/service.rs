@@ -16,7 +16,7 @@ use latentdrive_common::config::Config;
 use latentdrive_common::keys::{Keys, Role};
 use latentdrive_common::layout::RunDir;
 use latentdrive_common::messages::{self, CsvLog, Flow, LearnerMetrics};
-use latentdrive_common::net::{self, NetError, Presence, unix_ms};
+use latentdrive_common::net::{self, Clock, NetError, Presence, unix_ms};
 use latentdrive_common::status::LearnerStatus;
 use latentdrive_common::transition::{MAX_STEP_REWARD, SampledTransition};
 use latentdrive_common::wire::{self, Message, WeightsMsg};
@@ -126,26 +126,31 @@ pub fn run_with(
     let env_steps = EnvSteps::follow(&session, &keys, state.env_steps)?;
     let mut report = Report::new(cfg, &opts.id, &dqn, &state)?;
 
+    let started = Instant::now();
     while !shutdown.load(Ordering::SeqCst)
         && (opts.max_updates == 0 || dqn.updates() < opts.max_updates)
     {
-        let asked = Instant::now();
+        let mut clock = Clock::start();
         let batch = source.next_batch()?;
-        report.waiting += asked.elapsed();
+        report.waiting += clock.lap(&mut report.status.time.sample_ms);
         if let Some(batch) = batch {
             let lag = policy_lag(&batch, state.weights_version);
             let stats = learn(cfg, &mut dqn, &batch, source.as_mut())?;
             report.add(&stats, lag);
+            clock.lap(&mut report.status.time.update_ms);
             let updates = dqn.updates();
             if updates.is_multiple_of(cfg.learner.weights_period) {
                 state.weights_version = updates / cfg.learner.weights_period;
                 weights.broadcast(&dqn, state.weights_version);
+                clock.lap(&mut report.status.time.weights_ms);
             }
             if updates.is_multiple_of(cfg.learner.checkpoint_every) {
                 save(cfg, &dqn, &mut state, &env_steps)?;
                 report.status.checkpoints += 1;
+                clock.lap(&mut report.status.time.checkpoint_ms);
             }
         }
+        report.status.time.total_ms = started.elapsed().as_secs_f64() * 1e3;
         if report.due() {
             report.publish(&dqn, &state, source.as_ref(), &mut presence);
         }
