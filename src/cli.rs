@@ -258,6 +258,32 @@ pub enum BenchCommand {
     /// default), measured after a warm-up: environment steps/s, updates/s, the samples per
     /// insert held, and each role's time by part.
     Loop(LoopBenchArgs),
+    /// N light actor sessions (synthetic transitions at a set rate, no rendering) against one
+    /// replay service and one learner over a router: what they accept, drop and cost, and
+    /// which role saturates first.
+    Scale(ScaleBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ScaleBenchArgs {
+    /// Actor sessions (each its own zenoh session and sequence numbers).
+    #[arg(long, default_value_t = 16)]
+    pub actors: usize,
+    /// Transitions each actor offers per second (a rendering actor of 8 envs gives ~500).
+    #[arg(long, default_value_t = 100.0)]
+    pub rate: f64,
+    /// The rate limiter's samples per insert [default: the configuration's, 512].
+    #[arg(long)]
+    pub samples_per_insert: Option<f64>,
+    /// Seconds before the measurement.
+    #[arg(long, default_value_t = 8.0)]
+    pub warmup: f64,
+    /// Seconds measured.
+    #[arg(long, default_value_t = 10.0)]
+    pub seconds: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

@@ -9,6 +9,7 @@
 
 pub mod bench;
 pub mod bench_loop;
+pub mod bench_scale;
 pub mod cli;
 pub mod colocated;
 pub mod commands;

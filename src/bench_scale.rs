@@ -1,0 +1,378 @@
+//! `latentdrive bench scale --actors N`: what one replay service and one learner serve. N light
+//! actor sessions (synthetic transitions at a set rate, no rendering, each its own zenoh session
+//! and sequence numbers, pausing when the replay service asks) publish through a router to a
+//! replay service and a learner running as child processes; the bench reads their statuses and
+//! their CPU time and memory from /proc, and times each weights broadcast's fan-out to the N
+//! sessions. It says which role saturates first.
+
+use crate::cli::ScaleBenchArgs;
+use anyhow::{Context, Result};
+use latentdrive_common::config::{Config, NetMode};
+use latentdrive_common::keys::Keys;
+use latentdrive_common::messages::{self, Flow};
+use latentdrive_common::net;
+use latentdrive_common::status::{LearnerStatus, ReplayStatus, RoleStatus};
+use latentdrive_common::transition::Transition;
+use latentdrive_common::{sequence, wire};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// What the bench prints.
+#[derive(Clone, Debug, Serialize)]
+pub struct ScaleReport {
+    pub actors: usize,
+    pub samples_per_insert: f64,
+    /// Transitions each actor offered per second.
+    pub offered_per_actor: f64,
+    pub offered_transitions_per_sec: f64,
+    pub accepted_transitions_per_sec: f64,
+    /// Messages missing at the replay service (by sequence number), all actors.
+    pub gaps: u64,
+    pub rejected: u64,
+    /// Share of the time the actors were told to wait by the rate limiter.
+    pub paused_fraction: f64,
+    pub updates_per_sec: f64,
+    /// The learner's mean wait for a batch.
+    pub sample_wait_ms: f64,
+    /// From the first to the last of the N sessions receiving one weights broadcast.
+    pub weights_fanout_ms_p50: f64,
+    pub weights_fanout_ms_max: f64,
+    /// Cores used (CPU time over wall time) and resident memory.
+    pub replay_cores: f64,
+    pub replay_rss_mb: f64,
+    pub learner_cores: f64,
+    pub learner_rss_mb: f64,
+    /// `learner`, `replay` or `none`: which role ran out first.
+    pub saturated: String,
+}
+
+/// Seconds of CPU time (user + system) and resident bytes of a process, from /proc.
+fn usage(pid: u32) -> Option<(f64, f64)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The fields after the command name (which may hold spaces) start after the last ')'.
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    let statm = std::fs::read_to_string(format!("/proc/{pid}/statm")).ok()?;
+    let pages: f64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    Some((ticks / 100.0, pages * 4096.0))
+}
+
+/// The child processes, killed when dropped.
+struct Roles(Vec<Child>);
+
+impl Drop for Roles {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = Command::new("kill")
+                .arg("-TERM")
+                .arg(c.id().to_string())
+                .status();
+        }
+        std::thread::sleep(Duration::from_millis(500));
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn spawn(config: &Path, role: &str, log: PathBuf) -> Result<Child> {
+    let exe = std::env::current_exe()?;
+    let out = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+    Command::new(exe)
+        .arg("--config")
+        .arg(config)
+        .args([role, "--id", "0"])
+        .stdin(Stdio::null())
+        .stdout(out.try_clone()?)
+        .stderr(out)
+        .spawn()
+        .with_context(|| format!("starting the {role}"))
+}
+
+/// One synthetic actor: its session, publisher and sequence numbers.
+struct Synthetic {
+    _session: zenoh::Session,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    id: u32,
+    next: u64,
+    batch: Vec<Transition>,
+}
+
+impl Synthetic {
+    fn new(cfg: &Config, keys: &Keys, id: u32, weights: &Fanout) -> Result<Synthetic> {
+        let session = net::open(&cfg.net)?;
+        let publisher = session
+            .declare_publisher(keys.transitions(id))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        weights.listen(&session, keys)?;
+        let batch = crate::bench::transitions(id, cfg.actor.publish_batch);
+        Ok(Synthetic {
+            _session: session,
+            publisher,
+            id,
+            next: sequence::first(net::unix_ms()),
+            batch,
+        })
+    }
+
+    fn publish(&mut self) -> Result<()> {
+        let bytes = wire::encode_transitions(self.id, self.next, &self.batch);
+        self.next += 1;
+        self.publisher
+            .put(bytes)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))
+    }
+}
+
+/// Arrival times of each weights version at every synthetic actor.
+#[derive(Clone, Default)]
+struct Fanout(Arc<Mutex<BTreeMap<u64, Vec<Instant>>>>);
+
+impl Fanout {
+    fn listen(&self, session: &zenoh::Session, keys: &Keys) -> Result<()> {
+        let arrivals = self.0.clone();
+        let limits = wire::Limits::default();
+        session
+            .declare_subscriber(keys.weights())
+            .callback(move |s| {
+                if let Ok((_, wire::Message::Weights(w))) =
+                    wire::decode(&s.payload().to_bytes(), &limits)
+                    && let Ok(mut a) = arrivals.lock()
+                {
+                    a.entry(w.version).or_default().push(Instant::now());
+                }
+            })
+            .background()
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))
+    }
+
+    /// First-to-last spread (ms) of each version every one of `n` sessions received.
+    fn spreads(&self, n: usize) -> Vec<f64> {
+        let a = self.0.lock().map(|a| a.clone()).unwrap_or_default();
+        let mut out: Vec<f64> = a
+            .values()
+            .filter(|t| t.len() == n)
+            .filter_map(|t| {
+                let (lo, hi) = (t.iter().min()?, t.iter().max()?);
+                Some((*hi - *lo).as_secs_f64() * 1e3)
+            })
+            .collect();
+        out.sort_by(f64::total_cmp);
+        out
+    }
+}
+
+/// The run's configuration: the given one on a private router, the replay table snapshotting
+/// rarely (the bench is about throughput).
+fn scale_config(base: &Config, args: &ScaleBenchArgs, endpoint: &str) -> Result<Config> {
+    let mut cfg = base.clone();
+    cfg.run.name = format!("bench-scale-{}", std::process::id());
+    cfg.run.dir = std::env::temp_dir()
+        .join(&cfg.run.name)
+        .display()
+        .to_string();
+    if let Some(spi) = args.samples_per_insert {
+        cfg.replay.samples_per_insert = spi;
+    }
+    cfg.replay.snapshot_every_s = 3600.0;
+    cfg.net.mode = NetMode::Client;
+    cfg.net.connect = vec![endpoint.to_string()];
+    cfg.net.listen = Vec::new();
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Runs the bench.
+pub fn run(base: &Config, args: ScaleBenchArgs) -> Result<()> {
+    anyhow::ensure!(
+        (1..=1024).contains(&args.actors),
+        "--actors must be 1 to 1024"
+    );
+    let endpoint = format!("tcp/127.0.0.1:{}", net::free_loopback_port()?);
+    let cfg = scale_config(base, &args, &endpoint)?;
+    let mut router = cfg.net.clone();
+    (router.mode, router.listen, router.connect) = (NetMode::Router, vec![endpoint], vec![]);
+    let session = net::open(&router)?;
+    let dir = PathBuf::from(&cfg.run.dir);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    let config_path = dir.join("config.toml");
+    std::fs::write(&config_path, cfg.to_toml())?;
+    let roles = Roles(vec![
+        spawn(&config_path, "replay", dir.join("replay.log"))?,
+        spawn(&config_path, "learner", dir.join("learner.log"))?,
+    ]);
+    let keys = Keys::new(&cfg.run.name).context("run name")?;
+    let watch = Watch::start(&session, &keys)?;
+    let fanout = Fanout::default();
+    let actors = (0..args.actors)
+        .map(|i| Synthetic::new(&cfg, &keys, i as u32, &fanout))
+        .collect::<Result<Vec<_>>>()?;
+    let report = drive(&cfg, &args, actors, &watch, &fanout, &roles);
+    drop(roles);
+    let _ = std::fs::remove_dir_all(&dir);
+    let report = report?;
+    if args.json {
+        crate::outln!("{}", serde_json::to_string(&report)?)?;
+    } else {
+        crate::outln!("{}", serde_json::to_string_pretty(&report)?)?;
+    }
+    Ok(())
+}
+
+/// The statuses of the replay service and the learner, and the flow signal.
+struct Watch {
+    replay: Arc<Mutex<Option<ReplayStatus>>>,
+    learner: Arc<Mutex<Option<LearnerStatus>>>,
+    blocked: Arc<AtomicBool>,
+    _subs: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl Watch {
+    fn start(session: &zenoh::Session, keys: &Keys) -> Result<Watch> {
+        let replay: Arc<Mutex<Option<ReplayStatus>>> = Arc::default();
+        let learner: Arc<Mutex<Option<LearnerStatus>>> = Arc::default();
+        let blocked = Arc::new(AtomicBool::new(false));
+        let (r, l, b) = (replay.clone(), learner.clone(), blocked.clone());
+        let status = session
+            .declare_subscriber(keys.status_all())
+            .callback(move |s| match RoleStatus::parse(&s.payload().to_bytes()) {
+                Ok(RoleStatus::Replay(x)) => *r.lock().unwrap_or_else(|p| p.into_inner()) = Some(x),
+                Ok(RoleStatus::Learner(x)) => {
+                    *l.lock().unwrap_or_else(|p| p.into_inner()) = Some(x)
+                }
+                _ => {}
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let flow = session
+            .declare_subscriber(keys.replay_flow())
+            .callback(move |s| {
+                if let Ok(f) = messages::parse::<Flow>(&s.payload().to_bytes()) {
+                    b.store(f.insert_blocked, Ordering::Relaxed);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(Watch {
+            replay,
+            learner,
+            blocked,
+            _subs: vec![status, flow],
+        })
+    }
+
+    fn now(&self) -> Option<(ReplayStatus, LearnerStatus)> {
+        let r = self.replay.lock().ok()?.clone()?;
+        let l = self.learner.lock().ok()?.clone()?;
+        Some((r, l))
+    }
+}
+
+/// Publishes at the offered rate for the warm-up and the measurement, and reports.
+fn drive(
+    cfg: &Config,
+    args: &ScaleBenchArgs,
+    mut actors: Vec<Synthetic>,
+    watch: &Watch,
+    fanout: &Fanout,
+    roles: &Roles,
+) -> Result<ScaleReport> {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while watch.now().is_none() {
+        anyhow::ensure!(
+            Instant::now() < deadline,
+            "no status from the replay service and the learner within 60 s"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let batch = cfg.actor.publish_batch as f64;
+    let per_sec = args.rate * args.actors as f64 / batch;
+    let (warmup, measure) = (
+        Duration::from_secs_f64(args.warmup),
+        Duration::from_secs_f64(args.seconds),
+    );
+    let start = Instant::now();
+    let (mut sent, mut paused) = (0u64, Duration::ZERO);
+    let mut at_start = None;
+    let mut k = 0usize;
+    while start.elapsed() < warmup + measure {
+        if at_start.is_none() && start.elapsed() >= warmup {
+            let usage: Vec<_> = roles.0.iter().map(|c| usage(c.id())).collect();
+            at_start = Some((Instant::now(), watch.now(), usage, paused));
+        }
+        if watch.blocked.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(2));
+            paused += Duration::from_millis(2);
+            continue;
+        }
+        // Offered pace: message `sent` is due at `sent / per_sec` seconds.
+        let due = Duration::from_secs_f64(sent as f64 / per_sec);
+        if let Some(wait) = due.checked_sub(start.elapsed() - paused) {
+            std::thread::sleep(wait.min(Duration::from_millis(5)));
+            continue;
+        }
+        let n = actors.len();
+        actors[k % n].publish()?;
+        k += 1;
+        sent += 1;
+    }
+    let (t0, s0, u0, p0) = at_start.context("the measurement never started")?;
+    let (r0, l0) = s0.context("no status at the start")?;
+    let (r1, l1) = watch.now().context("no status at the end")?;
+    let u1: Vec<_> = roles.0.iter().map(|c| usage(c.id())).collect();
+    let dt = t0.elapsed().as_secs_f64();
+    let cores = |i: usize| match (u0[i], u1[i]) {
+        (Some(a), Some(b)) => ((b.0 - a.0) / dt, b.1 / 1e6),
+        _ => (f64::NAN, f64::NAN),
+    };
+    let (replay_cores, replay_rss_mb) = cores(0);
+    let (learner_cores, learner_rss_mb) = cores(1);
+    let spreads = fanout.spreads(args.actors);
+    let q = |p: f64| {
+        spreads
+            .get(((spreads.len() as f64 * p) as usize).min(spreads.len().saturating_sub(1)))
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    let updates = (l1.updates - l0.updates) as f64;
+    let accepted = (r1.env_steps - r0.env_steps) as f64 / dt;
+    let saturated = if learner_cores > 0.85 {
+        "learner"
+    } else if replay_cores > 0.85 {
+        "replay"
+    } else {
+        "none"
+    };
+    Ok(ScaleReport {
+        actors: args.actors,
+        samples_per_insert: cfg.replay.samples_per_insert,
+        offered_per_actor: args.rate,
+        offered_transitions_per_sec: args.rate * args.actors as f64,
+        accepted_transitions_per_sec: accepted,
+        gaps: r1.gaps(),
+        rejected: r1.rejected.rejected,
+        paused_fraction: (paused - p0).as_secs_f64() / dt,
+        updates_per_sec: updates / dt,
+        sample_wait_ms: (l1.time.sample_ms - l0.time.sample_ms) / updates.max(1.0),
+        weights_fanout_ms_p50: q(0.5),
+        weights_fanout_ms_max: spreads.last().copied().unwrap_or(f64::NAN),
+        replay_cores,
+        replay_rss_mb,
+        learner_cores,
+        learner_rss_mb,
+        saturated: saturated.into(),
+    })
+}
