@@ -105,13 +105,19 @@ pub fn episode_id(actor: u32, env: usize, k: u64) -> u64 {
 
 /// Latents of `n` images as the encoder gives them (row-major, 64 floats each).
 pub fn to_latents(flat: &[f32]) -> Vec<Latent> {
-    flat.chunks_exact(LATENT_DIM)
-        .map(|c| {
-            let mut l = [0f32; LATENT_DIM];
-            l.copy_from_slice(c);
-            l
-        })
-        .collect()
+    let mut out = Vec::with_capacity(flat.len() / LATENT_DIM);
+    latents_into(flat, &mut out);
+    out
+}
+
+/// As [`to_latents`], into `out` (cleared first).
+pub fn latents_into(flat: &[f32], out: &mut Vec<Latent>) {
+    out.clear();
+    out.extend(flat.chunks_exact(LATENT_DIM).map(|c| {
+        let mut l = [0f32; LATENT_DIM];
+        l.copy_from_slice(c);
+        l
+    }));
 }
 
 /// An episode that just ended, and the scenario its env goes on with.
@@ -180,6 +186,7 @@ pub struct Agent {
     novelty: Option<Novelty>,
     latents: Vec<Latent>,
     actions: Vec<usize>,
+    greedy: Vec<usize>,
     nsteps: Vec<NStep>,
     tallies: Vec<EpisodeTally>,
     /// Episode id of each env's running episode, and its episode counter.
@@ -207,6 +214,7 @@ impl Agent {
             novelty,
             latents: vec![[0.0; LATENT_DIM]; n],
             actions: vec![0; n],
+            greedy: Vec::with_capacity(n),
             nsteps: (0..n)
                 .map(|_| NStep::new(cfg.actor.n_step, cfg.learner.gamma as f32))
                 .collect(),
@@ -248,9 +256,13 @@ impl Agent {
 
     /// Chooses every env's action ε-greedily with `policy` (uniform without one).
     pub fn act(&mut self, policy: Option<&QPolicy>, epsilon: f64) -> &[usize] {
-        let greedy = policy.map(|p| p.greedy(self.latents.as_flattened(), self.len()));
+        let n = self.len();
+        let greedy = policy.map(|p| {
+            p.greedy_into(self.latents.as_flattened(), n, &mut self.greedy);
+            self.greedy.as_slice()
+        });
         epsilon_greedy(
-            greedy.as_deref(),
+            greedy,
             epsilon,
             self.num_actions,
             &mut self.rng,
@@ -268,12 +280,27 @@ impl Agent {
         next: Vec<Latent>,
         version: u64,
     ) -> (Vec<Transition>, Vec<Ended>) {
+        let (mut transitions, mut ended) = (Vec::new(), Vec::new());
+        let mut next = next;
+        self.observe_into(infos, &mut next, version, &mut transitions, &mut ended);
+        (transitions, ended)
+    }
+
+    /// As [`Agent::observe`], without allocating: the new latents are taken from `next` (which
+    /// gets the old ones back, as a buffer), the transitions and ended episodes appended to
+    /// `transitions` and `ended`.
+    pub fn observe_into(
+        &mut self,
+        infos: &[StepInfo],
+        next: &mut Vec<Latent>,
+        version: u64,
+        transitions: &mut Vec<Transition>,
+        ended: &mut Vec<Ended>,
+    ) {
         assert!(
             infos.len() == self.len() && next.len() == self.len(),
             "one step result per env"
         );
-        let mut transitions = Vec::new();
-        let mut ended = Vec::new();
         for (i, info) in infos.iter().enumerate() {
             self.tallies[i].add(info);
             let bonus = self.novelty.as_mut().map_or(0.0, |n| n.visit(&next[i]));
@@ -289,13 +316,12 @@ impl Agent {
                 step: info.step - 1,
                 policy_version: version,
             };
-            transitions.extend(self.nsteps[i].push(t, info.done()));
+            self.nsteps[i].push_into(t, info.done(), transitions);
             if info.done() {
                 ended.push(self.end_episode(i, info));
             }
         }
-        self.latents = next;
-        (transitions, ended)
+        std::mem::swap(&mut self.latents, next);
     }
 
     fn end_episode(&mut self, i: usize, info: &StepInfo) -> Ended {
@@ -333,6 +359,9 @@ impl Agent {
     }
 }
 
+/// Buffers an [`Outbox`] keeps for its next messages.
+const SPARE_BUFFERS: usize = 8;
+
 /// Transitions gathered into messages of `batch` and held until they are sent: at most
 /// `capacity` messages, the oldest dropped (and counted) beyond that. Each message gets the
 /// next sequence number of this incarnation (`latentdrive_common::sequence`).
@@ -343,6 +372,8 @@ pub struct Outbox {
     next_sequence: u64,
     gathering: Vec<Transition>,
     ready: VecDeque<Vec<u8>>,
+    /// Buffers of sent (or dropped) messages, reused for the next ones.
+    spare: Vec<Vec<u8>>,
     /// Transitions put into messages.
     pub transitions: u64,
     /// Messages dropped from a full outbox.
@@ -358,7 +389,8 @@ impl Outbox {
             capacity: capacity.max(1),
             next_sequence: sequence::first(unix_ms),
             gathering: Vec::with_capacity(batch),
-            ready: VecDeque::new(),
+            ready: VecDeque::with_capacity(capacity.clamp(1, 1024) + 1),
+            spare: Vec::new(),
             transitions: 0,
             dropped: 0,
         }
@@ -382,14 +414,24 @@ impl Outbox {
     }
 
     fn seal(&mut self) {
-        let bytes = wire::encode_transitions(self.actor, self.next_sequence, &self.gathering);
+        let mut bytes = self.spare.pop().unwrap_or_default();
+        wire::encode_transitions_into(&mut bytes, self.actor, self.next_sequence, &self.gathering);
         self.transitions += self.gathering.len() as u64;
         self.next_sequence += 1;
         self.gathering.clear();
         self.ready.push_back(bytes);
-        if self.ready.len() > self.capacity {
-            self.ready.pop_front();
+        if self.ready.len() > self.capacity
+            && let Some(old) = self.ready.pop_front()
+        {
             self.dropped += 1;
+            self.recycle(old);
+        }
+    }
+
+    /// Keeps a few buffers for the next messages.
+    fn recycle(&mut self, buffer: Vec<u8>) {
+        if self.spare.len() < SPARE_BUFFERS {
+            self.spare.push(buffer);
         }
     }
 
@@ -408,7 +450,9 @@ impl Outbox {
         let mut sent = 0;
         while let Some(bytes) = self.ready.front() {
             send(bytes)?;
-            self.ready.pop_front();
+            if let Some(done) = self.ready.pop_front() {
+                self.recycle(done);
+            }
             sent += 1;
         }
         Ok(sent)

@@ -196,10 +196,11 @@ fn drive_wave(
     let n = scenarios.len();
     let mut tallies = vec![EpisodeTally::default(); n];
     let mut active = vec![true; n];
+    let (mut latents, mut actions) = (Vec::new(), Vec::new());
     while active.iter().any(|a| *a) {
-        let latents = e.encoder.encode(env.rgb_batch(), n);
+        e.encoder.encode_into(env.rgb_batch(), n, &mut latents);
         debug_assert_eq!(latents.len(), n * LATENT_DIM);
-        let actions = e.policy.greedy(&latents, n);
+        e.policy.greedy_into(&latents, n, &mut actions);
         // Finished episodes are parked on a fresh copy of their scenario (ignored).
         let parked: Vec<(usize, Scenario)> = (0..n)
             .filter(|&i| !active[i] && env.infos()[i].done())

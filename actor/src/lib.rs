@@ -6,6 +6,7 @@
 //! - [`explore`]: the paper's linear ε decay and Ape-X's per-actor ε.
 //! - [`nstep`]: n-step returns. [`novelty`]: the count-based exploration bonus.
 //! - [`eval`]: greedy evaluation of a policy.
+//! - [`world`]: the environments and the encoder, with the step's buffers.
 //! - [`service`]: the process's loop and its zenoh traffic.
 //!
 //! The Q-network comes from the `latentdrive-policy` crate; the actor never links the learner
@@ -17,3 +18,4 @@ pub mod explore;
 pub mod novelty;
 pub mod nstep;
 pub mod service;
+pub mod world;

@@ -16,17 +16,24 @@ impl NStep {
         NStep {
             n: n.max(1),
             gamma,
-            window: VecDeque::new(),
+            window: VecDeque::with_capacity(n.max(1) + 1),
         }
     }
 
     /// Adds a one-step transition; returns the n-step transitions now complete. At the end
     /// of an episode (`end_of_episode`: terminated or truncated) every pending one is flushed.
     pub fn push(&mut self, t: Transition, end_of_episode: bool) -> Vec<Transition> {
+        let mut out = Vec::new();
+        self.push_into(t, end_of_episode, &mut out);
+        out
+    }
+
+    /// As [`NStep::push`], appending to `out` (no allocation once the window and `out` have
+    /// their capacity).
+    pub fn push_into(&mut self, t: Transition, end_of_episode: bool, out: &mut Vec<Transition>) {
         let next: Latent = t.next_state;
         let done = t.done;
         self.window.push_back(t);
-        let mut out = Vec::new();
         if self.window.len() == self.n {
             out.push(self.combine(next, done));
             self.window.pop_front();
@@ -37,7 +44,6 @@ impl NStep {
                 self.window.pop_front();
             }
         }
-        out
     }
 
     /// The transition from the window's first state to `next`.

@@ -8,18 +8,19 @@
 //! congestion control `Block` while a replay service is alive, and held in a bounded outbox
 //! while none is (so a restarted replay service receives them).
 
-use crate::agent::{Agent, Ended, Moment, Outbox, to_latents};
+use crate::agent::{Agent, Ended, Moment, Outbox};
 use crate::explore::{LinearEpsilon, ape_x_epsilon};
+use crate::world::World;
 use latentdrive_common::config::Config;
 use latentdrive_common::keys::{Keys, Role};
 use latentdrive_common::messages::{self, Flow};
 use latentdrive_common::net::{self, Clock, NetError, Presence, unix_ms};
-use latentdrive_common::status::{ActorStatus, ActorTimes};
+use latentdrive_common::status::ActorStatus;
 use latentdrive_common::transition::Latent;
 use latentdrive_common::wire::{self, Limits, Message};
 use latentdrive_perception::LatentEncoder;
 use latentdrive_policy::QPolicy;
-use latentdrive_sim::{Gpu, StepInfo, VecEnv};
+use latentdrive_sim::Gpu;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -73,7 +74,7 @@ pub fn run(
     let encoder = load_encoder(cfg)?;
     let mut links = Links::open(cfg, opts.id)?;
     let mut agent = Agent::new(cfg, opts.id);
-    let mut world = World::new(cfg, &agent, encoder)?;
+    let mut world = World::new(cfg, &agent.first_scenarios(), encoder, Gpu::new()?)?;
     agent.start(world.latents_now());
     let epsilon = Exploration::new(cfg, opts);
     let a = &cfg.actor;
@@ -82,6 +83,9 @@ pub fn run(
     let (mut policy, mut version) = (None::<QPolicy>, 0u64);
     let mut rate = (Instant::now(), 0u64);
     let started = Instant::now();
+    // The step's buffers, kept: the loop allocates nothing while no episode ends.
+    let mut next: Vec<Latent> = Vec::with_capacity(agent.len());
+    let (mut transitions, mut ended) = (Vec::new(), Vec::new());
 
     while !shutdown.load(Ordering::SeqCst)
         && (opts.max_steps == 0 || status.env_steps < opts.max_steps)
@@ -100,27 +104,28 @@ pub fn run(
         }
         status.global_env_steps = global;
         status.epsilon = epsilon.at(global);
-        let actions = agent.act(policy.as_ref(), status.epsilon).to_vec();
+        let actions = agent.act(policy.as_ref(), status.epsilon);
         clock.lap(&mut status.time.act_ms);
-        let infos = world.step(&actions)?;
+        world.step(actions)?;
         clock.lap(&mut status.time.render_ms);
-        let next = world.latents_now();
+        world.encode(&mut next);
         clock.lap(&mut status.time.encode_ms);
         status.env_steps += agent.len() as u64;
-        let (transitions, ended) = agent.observe(&infos, next, version);
-        outbox.extend(transitions);
+        transitions.clear();
+        ended.clear();
+        agent.observe_into(
+            &world.infos,
+            &mut next,
+            version,
+            &mut transitions,
+            &mut ended,
+        );
+        outbox.extend(transitions.drain(..));
         clock.lap(&mut status.time.act_ms);
-        let moment = Moment {
-            epsilon: status.epsilon,
-            policy_version: version,
-            env_steps: global,
-            t_ms: unix_ms(),
-        };
-        for e in &ended {
-            links.episode(&e.summary(opts.id, &world.env.episode(e.env).scenario, moment));
+        if !ended.is_empty() {
+            links.episodes(&ended, &world, version, &mut status);
+            world.restart(&ended, &mut agent, &mut clock, &mut status.time)?;
         }
-        status.episodes += ended.len() as u64;
-        world.restart(&ended, &mut agent, &mut clock, &mut status.time)?;
         status.replay_alive = links.pace.replay_alive();
         status.batches_sent += links.send(&mut outbox);
         update_status(&mut status, &agent, &outbox, version, &mut rate);
@@ -200,6 +205,22 @@ impl Links {
         }
     }
 
+    /// Publishes the summaries of the episodes that ended (the envs not reset yet) and counts
+    /// them.
+    fn episodes(&self, ended: &[Ended], world: &World, version: u64, status: &mut ActorStatus) {
+        let moment = Moment {
+            epsilon: status.epsilon,
+            policy_version: version,
+            env_steps: status.global_env_steps,
+            t_ms: unix_ms(),
+        };
+        for e in ended {
+            let scenario = &world.env.episode(e.env).scenario;
+            self.episode(&e.summary(status.id, scenario, moment));
+        }
+        status.episodes += ended.len() as u64;
+    }
+
     fn episode(&self, summary: &latentdrive_common::messages::EpisodeSummary) {
         if let Ok(body) = serde_json::to_vec(summary)
             && let Err(e) = self
@@ -264,56 +285,6 @@ impl Exploration {
 
     fn at(&self, global_steps: u64) -> f64 {
         self.fixed.unwrap_or_else(|| self.schedule.at(global_steps))
-    }
-}
-
-/// The environments and the encoder: actions in, step reports and latents out.
-struct World {
-    env: VecEnv,
-    encoder: LatentEncoder,
-}
-
-impl World {
-    fn new(cfg: &Config, agent: &Agent, encoder: LatentEncoder) -> Result<World, ActorError> {
-        let env = VecEnv::new(cfg.sim.clone(), &agent.first_scenarios(), Some(Gpu::new()?))?;
-        Ok(World { env, encoder })
-    }
-
-    /// The latents of the frames the envs show now.
-    fn latents_now(&self) -> Vec<Latent> {
-        to_latents(&self.encoder.encode(self.env.rgb_batch(), self.env.len()))
-    }
-
-    /// One step of every env (physics, reward, cameras).
-    fn step(&mut self, actions: &[usize]) -> Result<Vec<StepInfo>, ActorError> {
-        Ok(self.env.step(actions)?.to_vec())
-    }
-
-    /// Resets the envs whose episodes ended to their next scenarios and starts the agent's
-    /// episodes there on their first latents; the clock's laps go to render and encode.
-    fn restart(
-        &mut self,
-        ended: &[Ended],
-        agent: &mut Agent,
-        clock: &mut Clock,
-        time: &mut ActorTimes,
-    ) -> Result<(), ActorError> {
-        if ended.is_empty() {
-            return Ok(());
-        }
-        let resets: Vec<_> = ended.iter().map(|e| (e.env, e.next)).collect();
-        self.env.reset(&resets)?;
-        clock.lap(&mut time.render_ms);
-        let mut rgb = Vec::with_capacity(ended.len() * latentdrive_sim::RGB_BYTES);
-        for e in ended {
-            rgb.extend_from_slice(self.env.rgb(e.env));
-        }
-        let fresh = to_latents(&self.encoder.encode(&rgb, ended.len()));
-        for (e, latent) in ended.iter().zip(fresh) {
-            agent.restart(e.env, latent);
-        }
-        clock.lap(&mut time.encode_ms);
-        Ok(())
     }
 }
 

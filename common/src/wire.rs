@@ -501,16 +501,39 @@ pub fn encode(sender: u32, sequence: u64, message: &Message) -> Vec<u8> {
 ///
 /// As [`encode`].
 pub fn encode_transitions(sender: u32, sequence: u64, transitions: &[Transition]) -> Vec<u8> {
-    let payload_len = transitions_payload_len(transitions.len());
-    let mut out = start(Kind::Transitions, sender, sequence, payload_len);
-    write_transitions(transitions, &mut out);
-    debug_assert_eq!(out.len(), HEADER_BYTES + payload_len);
+    let mut out = Vec::new();
+    encode_transitions_into(&mut out, sender, sequence, transitions);
     out
 }
 
+/// As [`encode_transitions`], into `out` (cleared first): no allocation when `out` already has
+/// the capacity.
+///
+/// # Panics
+///
+/// As [`encode`].
+pub fn encode_transitions_into(
+    out: &mut Vec<u8>,
+    sender: u32,
+    sequence: u64,
+    transitions: &[Transition],
+) {
+    let payload_len = transitions_payload_len(transitions.len());
+    out.clear();
+    out.reserve(HEADER_BYTES + payload_len);
+    write_header(out, Kind::Transitions, sender, sequence, payload_len);
+    write_transitions(transitions, out);
+    debug_assert_eq!(out.len(), HEADER_BYTES + payload_len);
+}
+
 fn start(kind: Kind, sender: u32, sequence: u64, payload_len: usize) -> Vec<u8> {
-    let declared = u32::try_from(payload_len).expect("wire payload larger than u32::MAX bytes");
     let mut out = Vec::with_capacity(HEADER_BYTES + payload_len);
+    write_header(&mut out, kind, sender, sequence, payload_len);
+    out
+}
+
+fn write_header(out: &mut Vec<u8>, kind: Kind, sender: u32, sequence: u64, payload_len: usize) {
+    let declared = u32::try_from(payload_len).expect("wire payload larger than u32::MAX bytes");
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&WIRE_VERSION.to_le_bytes());
     out.push(kind as u8);
@@ -518,7 +541,6 @@ fn start(kind: Kind, sender: u32, sequence: u64, payload_len: usize) -> Vec<u8> 
     out.extend_from_slice(&sender.to_le_bytes());
     out.extend_from_slice(&sequence.to_le_bytes());
     out.extend_from_slice(&declared.to_le_bytes());
-    out
 }
 
 fn put_count(out: &mut Vec<u8>, count: usize) {

@@ -106,6 +106,18 @@ impl LatentEncoder {
         self.fast.encode(rgb, batch)
     }
 
+    /// As [`LatentEncoder::encode`], into `out` (cleared first; no allocation once the inference
+    /// path's buffers have the batch's size).
+    pub fn encode_into(&self, rgb: &[u8], batch: usize, out: &mut Vec<f32>) {
+        self.fast.encode_into(rgb, batch, out);
+    }
+
+    /// The matrix library's allocations in one encode of `batch` images, at most (see
+    /// [`FastEncoder::matrix_products`]).
+    pub fn matrix_products(&self, batch: usize) -> usize {
+        self.fast.matrix_products(batch)
+    }
+
     /// The same latents through burn's own forward (for tests and benchmarks).
     pub fn encode_reference(&self, rgb: &[u8], batch: usize) -> Vec<f32> {
         if batch == 0 {

@@ -285,6 +285,27 @@ impl FastEncoder {
         }
     }
 
+    /// The packing buffers the `gemm` crate allocates in one [`FastEncoder::encode_into`] of
+    /// `batch` images, at most: one per product of a tile, one per thread and one more for the
+    /// threaded product of every other layer. These are the only allocations of an encode once
+    /// its own buffers have the batch's size.
+    pub fn matrix_products(&self, batch: usize) -> usize {
+        let mut side = IMAGE_SIZE as usize;
+        let mut calls = 0;
+        for layer in &self.layers {
+            let out = layer.out_side(side);
+            let rows = batch * out * out;
+            let k = layer.kernel * layer.kernel * layer.cin;
+            calls += if layer.weight.len() <= TILED_WEIGHTS {
+                rows.div_ceil((TILE_FLOATS / k).max(16))
+            } else {
+                1 + rayon::current_num_threads()
+            };
+            side = out;
+        }
+        calls
+    }
+
     /// `batch` HWC RGB images (`batch × 128×128×3` bytes) → `batch × 64` latents, row-major.
     pub fn encode(&self, rgb: &[u8], batch: usize) -> Vec<f32> {
         let mut out = Vec::with_capacity(batch * LATENT);

@@ -13,6 +13,7 @@ use burn::tensor::activation::relu;
 use latentdrive_common::transition::LATENT_DIM;
 use safetensors::{Dtype, SafeTensors};
 use std::collections::BTreeMap;
+use std::sync::Mutex;
 
 /// Widths of the hidden layers, input side first.
 pub const HIDDEN: [usize; 5] = [100, 50, 25, 15, 8];
@@ -243,39 +244,56 @@ pub fn argmax(values: &[f32]) -> usize {
     best
 }
 
-/// An inference-only Q-network (plain device, no autodiff), for actors.
-#[derive(Clone, Debug)]
+/// An inference-only Q-network, for actors and evaluation: the network's weights as plain
+/// arrays and a forward pass of its own (for the actors' batches of a few latents a tensor
+/// library costs more in setting up than in arithmetic), into buffers kept between calls. It
+/// computes [`QNetwork::forward`] to float rounding (tested).
+#[derive(Debug)]
 pub struct QPolicy {
-    net: QNetwork,
-    device: Device,
+    /// `(d_in, d_out, weight [d_in × d_out] row-major, bias [d_out])` per layer, input first.
+    layers: Vec<(usize, usize, Vec<f32>, Vec<f32>)>,
     num_actions: usize,
+    /// The two activation buffers of the forward pass.
+    scratch: Mutex<[Vec<f32>; 2]>,
+}
+
+impl Clone for QPolicy {
+    fn clone(&self) -> Self {
+        QPolicy {
+            layers: self.layers.clone(),
+            num_actions: self.num_actions,
+            scratch: Mutex::default(),
+        }
+    }
 }
 
 impl QPolicy {
-    /// The policy of a network (copied without autodiff onto the plain device).
+    /// The policy of a network (its weights as they are now).
     pub fn new(net: &QNetwork) -> QPolicy {
-        let net = net.valid();
-        let device = net
+        let layers = net
             .layers
-            .first()
-            .map_or_else(Device::default, |l| l.weight.val().device());
-        let num_actions = net.num_actions();
+            .iter()
+            .map(|l| {
+                let [d_in, d_out] = l.weight.val().dims();
+                let w = to_f32(l.weight.val());
+                let b = l
+                    .bias
+                    .as_ref()
+                    .map_or_else(|| vec![0.0; d_out], |b| to_f32(b.val()));
+                (d_in, d_out, w, b)
+            })
+            .collect();
         QPolicy {
-            net,
-            device,
-            num_actions,
+            layers,
+            num_actions: net.num_actions(),
+            scratch: Mutex::default(),
         }
     }
 
-    /// A policy from a weights file (see [`QNetwork::from_bytes`]), on the default device.
+    /// A policy from a weights file (see [`QNetwork::from_bytes`]).
     pub fn from_bytes(bytes: &[u8], num_actions: usize) -> Result<QPolicy, QNetError> {
-        let device = Device::default();
-        let net = QNetwork::from_bytes(bytes, num_actions, &device)?;
-        Ok(QPolicy {
-            net,
-            device,
-            num_actions,
-        })
+        let net = QNetwork::from_bytes(bytes, num_actions, &Device::default())?;
+        Ok(QPolicy::new(&net))
     }
 
     /// Size of the action set.
@@ -290,24 +308,9 @@ impl QPolicy {
     ///
     /// If `latents.len() != batch * 64`.
     pub fn q_values(&self, latents: &[f32], batch: usize) -> Vec<f32> {
-        assert_eq!(
-            latents.len(),
-            batch * LATENT_DIM,
-            "q_values: {} floats for a batch of {batch} latents",
-            latents.len()
-        );
-        if batch == 0 {
-            return Vec::new();
-        }
-        let x = Tensor::<2>::from_data(
-            TensorData::new(latents.to_vec(), [batch, LATENT_DIM]),
-            &self.device,
-        );
-        self.net
-            .forward(x)
-            .into_data()
-            .try_into_vec::<f32>()
-            .expect("the network outputs f32")
+        let mut out = Vec::with_capacity(batch * self.num_actions);
+        self.forward(latents, batch, |q| out.extend_from_slice(q));
+        out
     }
 
     /// The greedy action of each latent (argmax of its Q-values; ties go to the lowest index).
@@ -316,11 +319,59 @@ impl QPolicy {
     ///
     /// If `latents.len() != batch * 64`.
     pub fn greedy(&self, latents: &[f32], batch: usize) -> Vec<usize> {
-        self.q_values(latents, batch)
-            .chunks_exact(self.num_actions)
-            .map(argmax)
-            .collect()
+        let mut out = Vec::with_capacity(batch);
+        self.greedy_into(latents, batch, &mut out);
+        out
     }
+
+    /// As [`QPolicy::greedy`], into `out` (cleared first; no allocation once the buffers have
+    /// the batch's size).
+    pub fn greedy_into(&self, latents: &[f32], batch: usize, out: &mut Vec<usize>) {
+        out.clear();
+        let k = self.num_actions;
+        self.forward(latents, batch, |q| {
+            out.extend(q.chunks_exact(k).map(argmax))
+        });
+    }
+
+    /// The forward pass; `take` sees the Q-values (`batch × num_actions`, row-major).
+    fn forward(&self, latents: &[f32], batch: usize, take: impl FnOnce(&[f32])) {
+        assert_eq!(
+            latents.len(),
+            batch * LATENT_DIM,
+            "q_values: {} floats for a batch of {batch} latents",
+            latents.len()
+        );
+        let mut guard = self.scratch.lock().unwrap_or_else(|p| p.into_inner());
+        let [a, b] = &mut *guard;
+        a.clear();
+        a.extend_from_slice(latents);
+        let last = self.layers.len() - 1;
+        for (i, (d_in, d_out, w, bias)) in self.layers.iter().enumerate() {
+            b.clear();
+            for x in a.chunks_exact(*d_in) {
+                let start = b.len();
+                b.extend_from_slice(bias);
+                let y = &mut b[start..];
+                for (xi, row) in x.iter().zip(w.chunks_exact(*d_out)) {
+                    for (yj, wij) in y.iter_mut().zip(row) {
+                        *yj += xi * wij;
+                    }
+                }
+                if i < last {
+                    y.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+            }
+            std::mem::swap(a, b);
+        }
+        take(a);
+    }
+}
+
+fn to_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .try_into_vec::<f32>()
+        .expect("the network's tensors are f32")
 }
 
 #[cfg(test)]

@@ -65,6 +65,36 @@ fn round_trip_gives_bit_identical_q_values() {
 }
 
 #[test]
+fn the_policys_forward_is_the_networks() {
+    for num_actions in [3, 5, 9] {
+        let device = Device::default();
+        let net = QNetwork::new(num_actions, &device);
+        let x = latents(16, 30 + num_actions as u64);
+        let reference: Vec<f32> = net
+            .forward(Tensor::<2>::from_data(
+                TensorData::new(x.clone(), [16, 64]),
+                &device,
+            ))
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        let ours = QPolicy::new(&net).q_values(&x, 16);
+        assert_eq!(ours.len(), reference.len());
+        for (a, b) in ours.iter().zip(&reference) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+        }
+        // Into a buffer, twice: the same actions, and the buffer reused.
+        let policy = QPolicy::new(&net);
+        let mut out = Vec::new();
+        policy.greedy_into(&x, 16, &mut out);
+        let first = out.clone();
+        policy.greedy_into(&x, 16, &mut out);
+        assert_eq!(out, first);
+        assert_eq!(out, policy.greedy(&x, 16));
+    }
+}
+
+#[test]
 fn policy_batch_one_matches_batch_n_and_greedy_is_the_argmax() {
     let policy = QPolicy::from_bytes(&net_bytes(5), 5).unwrap();
     let x = latents(9, 4);
