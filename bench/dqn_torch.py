@@ -12,7 +12,7 @@ Not run by CI. To run it:
 
     pip install torch          # the CPU wheel is enough:
                                # pip install torch --index-url https://download.pytorch.org/whl/cpu
-    OMP_WAIT_POLICY=PASSIVE python3 bench/dqn_torch.py [--seconds 10] [--threads 1 2]
+    OMP_WAIT_POLICY=PASSIVE python3 bench/dqn_torch.py [--seconds 10] [--threads 1 2] [--clip 10] [--compile]
 
 OMP_WAIT_POLICY=PASSIVE keeps idle OpenMP threads from spinning, which otherwise steals the
 core from whatever else runs on a 2-core machine and skews the 1-thread figure. For the
@@ -52,7 +52,8 @@ def random_batch(n: int, num_actions: int, gen: torch.Generator):
     return states, actions, rewards, next_states, dones, steps, weights
 
 
-def bench(threads: int, batch: int, seconds: float, gamma: float, num_actions: int) -> dict:
+def bench(threads: int, batch: int, seconds: float, gamma: float, num_actions: int,
+          clip: float = 0.0, compile_: bool = False) -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(1)
@@ -62,15 +63,26 @@ def bench(threads: int, batch: int, seconds: float, gamma: float, num_actions: i
     optimizer = torch.optim.Adam(q_net.parameters(), lr=1e-3, eps=1e-5)
     states, actions, rewards, next_states, dones, steps, weights = random_batch(batch, num_actions, gen)
 
-    def update() -> float:
+    def loss_and_td():
         with torch.no_grad():
             target_max, _ = target(next_states).max(dim=1)
             td_target = rewards + gamma**steps * target_max * (1 - dones)
         old_val = q_net(states).gather(1, actions.unsqueeze(1)).squeeze(1)
         td = td_target - old_val
-        loss = (weights * 0.5 * td.square()).mean()
+        return (weights * 0.5 * td.square()).mean(), td
+
+    # torch.compile of the forward and loss (the backward through AOTAutograd); the
+    # optimizer step stays eager.
+    compute = torch.compile(loss_and_td) if compile_ else loss_and_td
+
+    def update() -> float:
+        loss, td = compute()
         optimizer.zero_grad()
         loss.backward()
+        if clip > 0:
+            # As the learner's `max_grad_norm`: each parameter's gradient clipped on its own.
+            for p in q_net.parameters():
+                torch.nn.utils.clip_grad_norm_([p], clip)
         optimizer.step()
         # The learner reads the loss and |td| back every update; so does this.
         _ = td.detach().abs().tolist()
@@ -90,6 +102,8 @@ def bench(threads: int, batch: int, seconds: float, gamma: float, num_actions: i
         "threads": threads,
         "batch": batch,
         "seconds": round(elapsed, 3),
+        "clip": clip,
+        "compile": compile_,
         "updates_per_sec": n / elapsed,
     }
 
@@ -101,9 +115,13 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--gamma", type=float, default=0.999)
     p.add_argument("--actions", type=int, default=3)
+    p.add_argument("--clip", type=float, default=0.0,
+                   help="clip each parameter's gradient to this norm (the learner's default is 10)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the forward and loss")
     args = p.parse_args()
     for threads in args.threads:
-        print(json.dumps(bench(threads, args.batch, args.seconds, args.gamma, args.actions)), flush=True)
+        result = bench(threads, args.batch, args.seconds, args.gamma, args.actions, args.clip, args.compile)
+        print(json.dumps(result), flush=True)
 
 
 if __name__ == "__main__":

@@ -119,7 +119,7 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     assert!(first.env_steps >= 400, "{}", first.env_steps);
     let plan = std::fs::read_to_string(&plan_path)
         .unwrap()
-        .replace("max_steps = 400", "max_steps = 800");
+        .replace("max_steps = 400", "max_steps = 1600");
     std::fs::write(&plan_path, plan).unwrap();
     let out = run();
     assert!(
@@ -128,9 +128,9 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         String::from_utf8_lossy(&out.stdout)
     );
     let after = result(&result_path);
-    assert_eq!(after.max_steps, Some(800));
+    assert_eq!(after.max_steps, Some(1600));
     assert!(
-        after.env_steps >= 800 && after.env_steps > first.env_steps,
+        after.env_steps >= 1600 && after.env_steps > first.env_steps,
         "{} -> {}",
         first.env_steps,
         after.env_steps
@@ -159,7 +159,7 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         fresh[0].t_ms > longer[longer.len() - 1].t_ms,
         "the curve was appended to, not started over"
     );
-    assert_eq!(result(&result_path).max_steps, Some(800));
+    assert_eq!(result(&result_path).max_steps, Some(1600));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -189,9 +189,11 @@ fn two_runs_at_once_each_keep_their_own_results() {
         let run = dir.join(format!("out/paper/right-turn/seed-{seed}"));
         let r = result(&run.join("result.json"));
         assert_eq!(r.seed, seed);
-        // Each run's replay counted its own actors' steps only (the runs' keys are apart).
+        // Each run's replay counted its own actor's steps only (the runs' keys are apart): its
+        // budget of 400 and the stop's overshoot (under 500 steps: the actor runs at ~1 000
+        // steps/s before learning starts), where both actors' steps would be well over 1 200.
         assert!(
-            (400..800).contains(&r.env_steps),
+            (400..1200).contains(&r.env_steps),
             "seed {seed}: {} steps",
             r.env_steps
         );
