@@ -20,7 +20,10 @@ pub struct PresetBench {
     /// burn's own forward, the same function.
     pub burn_encode_ms_per_image_batch1: f64,
     pub burn_encode_ms_per_image_batch16: f64,
+    /// The training path (`crate::fast_train`).
     pub train_step_seconds_batch16: f64,
+    /// burn's autodiff and Adam, the same step.
+    pub burn_train_step_seconds_batch16: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -80,6 +83,9 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
         };
         let mut trainer =
             Trainer::new(&cfg, [1.0 / NUM_CLASSES as f64; NUM_CLASSES]).expect("preset is valid");
+        let burn_step = per_call(reps(3), || {
+            trainer.burn_step_on(&refs);
+        });
         let step = per_call(reps(3), || {
             trainer.step_on(&refs);
         });
@@ -92,6 +98,7 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
                 burn_encode_ms_per_image_batch1: burn_b1 * 1e3,
                 burn_encode_ms_per_image_batch16: burn_b16 * 1e3 / 16.0,
                 train_step_seconds_batch16: step,
+                burn_train_step_seconds_batch16: burn_step,
             },
         );
     }

@@ -61,7 +61,7 @@ impl LatentEncoder {
     pub fn load(dir: &Path) -> Result<LatentEncoder, StoreError> {
         let manifest = Manifest::load(dir)?;
         let device = device();
-        let mut encoder = Encoder::new(manifest.widths, &device);
+        let mut encoder = Encoder::empty(manifest.widths, &device);
         load_weights(
             &mut encoder,
             &dir.join(&manifest.encoder_weights),
@@ -73,8 +73,7 @@ impl LatentEncoder {
     /// An encoder with freshly initialized weights (tests and benchmarks).
     pub fn untrained(widths: Widths, seed: u64) -> LatentEncoder {
         let device = device();
-        device.seed(seed);
-        let encoder = Encoder::new(widths, &device).valid();
+        let encoder = Encoder::seeded(widths, seed, &device).valid();
         LatentEncoder::with(encoder, device, None)
     }
 

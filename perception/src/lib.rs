@@ -15,6 +15,7 @@ pub mod dataset;
 pub mod encoder;
 pub mod eval;
 pub mod fast;
+pub mod fast_train;
 pub mod model;
 pub mod store;
 pub mod train;

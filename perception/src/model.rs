@@ -6,12 +6,38 @@
 //! stride 1, padding 0) 1→4, then transposed convs (kernel 4, stride 2, padding 1) with
 //! BatchNorm and LeakyReLU between, 4→…→128, the last to 13 channels, softmax.
 
+use burn::module::{ModuleVisitor, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::prelude::*;
 use burn::tensor::activation::{leaky_relu, log_softmax, softmax};
 use latentdrive_common::classes::NUM_CLASSES;
 use serde::{Deserialize, Serialize};
+
+/// burn draws its initializations from one process-wide generator, and lazily (at a
+/// parameter's first use): seeding it, building and drawing every parameter under this lock
+/// makes a fresh model a function of its seed alone, whatever other threads build or use at
+/// the same time (tests run side by side; so may trainers in one process).
+static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Draws every lazily initialized parameter, in the module's order (that of the forward pass).
+struct Materialize;
+
+impl ModuleVisitor for Materialize {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let _ = param.val();
+    }
+}
+
+/// Builds with burn's generator seeded with `seed`, holding [`SEEDED`] until every parameter
+/// is drawn.
+fn seeded<T: Module>(seed: u64, device: &Device, build: impl FnOnce() -> T) -> T {
+    let _guard = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+    device.seed(seed);
+    let module = build();
+    module.visit(&mut Materialize);
+    module
+}
 
 /// Size of the latent state.
 pub const LATENT: usize = 64;
@@ -96,7 +122,18 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    pub fn new(widths: Widths, device: &Device) -> Self {
+    /// A freshly initialized encoder, a function of `seed` (see [`SEEDED`]).
+    pub fn seeded(widths: Widths, seed: u64, device: &Device) -> Self {
+        seeded(seed, device, || Encoder::build(widths, device))
+    }
+
+    /// An encoder to load weights into (initialized with seed 0).
+    pub fn empty(widths: Widths, device: &Device) -> Self {
+        Encoder::seeded(widths, 0, device)
+    }
+
+    /// Draws from burn's generator: only under [`SEEDED`].
+    fn build(widths: Widths, device: &Device) -> Self {
         let w = widths.0;
         let mut convs = vec![down(3, w[0], device)];
         let mut norms = Vec::new();
@@ -123,9 +160,14 @@ impl Encoder {
     }
 
     /// The stride-2 convolutions, the BatchNorms after all but the first, and the head (for
-    /// the inference path, [`crate::fast`]).
+    /// the inference and training paths, [`crate::fast`], [`crate::fast_train`]).
     pub fn parts(&self) -> (&[Conv2d], &[BatchNorm], &Conv2d) {
         (&self.convs, &self.norms, &self.head)
+    }
+
+    /// As [`Encoder::parts`], to write trained values back.
+    pub fn parts_mut(&mut self) -> (&mut [Conv2d], &mut [BatchNorm], &mut Conv2d) {
+        (&mut self.convs, &mut self.norms, &mut self.head)
     }
 
     /// `[B, 3, 128, 128]` in [-1, 1] → latent `[B, 64]`.
@@ -150,7 +192,8 @@ pub struct Decoder {
 }
 
 impl Decoder {
-    pub fn new(widths: Widths, device: &Device) -> Self {
+    /// Draws from burn's generator: only under [`SEEDED`].
+    fn build(widths: Widths, device: &Device) -> Self {
         let w = widths.0;
         let head = ConvTranspose2dConfig::new([LATENT, w[4]], [4, 4]).init(device);
         let mut ups = Vec::new();
@@ -161,6 +204,23 @@ impl Decoder {
         }
         ups.push(up(w[0], NUM_CLASSES, device));
         Decoder { head, ups, norms }
+    }
+
+    /// The head, the up-convolutions and the BatchNorms (the first after the head, then one
+    /// after every up-convolution but the last), for [`crate::fast_train`].
+    pub fn parts(&self) -> (&ConvTranspose2d, &[ConvTranspose2d], &[BatchNorm]) {
+        (&self.head, &self.ups, &self.norms)
+    }
+
+    /// As [`Decoder::parts`], to write trained values back.
+    pub fn parts_mut(
+        &mut self,
+    ) -> (
+        &mut ConvTranspose2d,
+        &mut [ConvTranspose2d],
+        &mut [BatchNorm],
+    ) {
+        (&mut self.head, &mut self.ups, &mut self.norms)
     }
 
     /// Latent `[B, 64]` → class logits `[B, 13, 128, 128]` and the maps before them.
@@ -197,11 +257,17 @@ pub struct Autoencoder {
 }
 
 impl Autoencoder {
-    pub fn new(widths: Widths, device: &Device) -> Self {
-        Autoencoder {
-            encoder: Encoder::new(widths, device),
-            decoder: Decoder::new(widths, device),
-        }
+    /// A freshly initialized model, a function of `seed` (see [`SEEDED`]).
+    pub fn seeded(widths: Widths, seed: u64, device: &Device) -> Self {
+        seeded(seed, device, || Autoencoder {
+            encoder: Encoder::build(widths, device),
+            decoder: Decoder::build(widths, device),
+        })
+    }
+
+    /// A model to load weights into (initialized with seed 0).
+    pub fn empty(widths: Widths, device: &Device) -> Self {
+        Autoencoder::seeded(widths, 0, device)
     }
 
     /// Class logits `[B, 13, H, W]`.

@@ -3,19 +3,19 @@
 //!
 //! A model folder holds `model.safetensors` (encoder and decoder, burn naming),
 //! `encoder.safetensors` (the encoder alone, PyTorch naming), `manifest.json`, `metrics.csv`,
-//! `grid.png` and `checkpoint/` (weights, optimizer state, step) to resume from.
+//! `grid.png` and `checkpoint/` (weights, Adam's state, step) to resume from.
 
 use crate::dataset::{
     Dataset, DatasetError, DatasetStats, Frame, class_weights, count_classes, read_dataset,
 };
 use crate::encoder::{device, rgb_to_tensor};
 use crate::eval::{SplitReport, confusion, predict};
+use crate::fast_train::FastTrain;
 use crate::model::{Autoencoder, Preset, weighted_cross_entropy};
 use crate::store::{Manifest, Naming, StoreError, load_weights, save_weights, write_atomic};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use burn::tensor::Bytes;
 use latentdrive_common::Rng;
 use latentdrive_common::classes::{NUM_CLASSES, colorize};
 use latentdrive_common::config::{PerceptionConfig, Weather};
@@ -42,6 +42,9 @@ pub enum TrainError {
     #[error("{0}")]
     Invalid(String),
 }
+
+/// Adam's state in a checkpoint (the training path's; burn's `optimizer.bin` before).
+const ADAM_FILE: &str = "adam.bin";
 
 /// Frames by role: trained on, validated on (seen weather, held-out episodes), and of
 /// held-out weather.
@@ -168,10 +171,19 @@ pub fn loss_weights(stats: Option<&DatasetStats>, train: &[&Frame]) -> [f64; NUM
 
 /// The training loop proper, on frames already in memory: `steps` Adam steps of batch
 /// `batch_size` drawn with `seed`, starting from `model` at step `start`.
+///
+/// Steps run on the training path ([`FastTrain`]); `model` (the burn module saved in
+/// checkpoints and evaluated) is brought up to date from it when it is read
+/// ([`Trainer::model`]).
 pub struct Trainer {
-    pub model: Autoencoder,
+    model: Autoencoder,
+    fast: FastTrain,
+    /// Whether `model` lags the training path.
+    stale: bool,
+    /// burn's optimizer, for [`Trainer::burn_step_on`] (benchmarks) only.
     optimizer: ModuleOptimizer,
     weights: Tensor<1>,
+    class_weights: [f32; NUM_CLASSES],
     device: Device,
     pub cfg: PerceptionConfig,
     pub step: u64,
@@ -181,17 +193,37 @@ impl Trainer {
     pub fn new(cfg: &PerceptionConfig, weights: [f64; NUM_CLASSES]) -> Result<Trainer, TrainError> {
         let preset: Preset = cfg.preset.parse().map_err(TrainError::Invalid)?;
         let device = device().autodiff();
-        device.seed(cfg.seed);
-        let model = Autoencoder::new(preset.widths(), &device);
-        let w: Vec<f32> = weights.iter().map(|&w| w as f32).collect();
+        let model = Autoencoder::seeded(preset.widths(), cfg.seed, &device);
+        let class_weights: [f32; NUM_CLASSES] = std::array::from_fn(|k| weights[k] as f32);
         Ok(Trainer {
+            fast: FastTrain::new(&model),
             model,
+            stale: false,
             optimizer: AdamConfig::new().init(),
-            weights: Tensor::from_data(TensorData::new(w, [NUM_CLASSES]), &device),
+            weights: Tensor::from_data(
+                TensorData::new(class_weights.to_vec(), [NUM_CLASSES]),
+                &device,
+            ),
+            class_weights,
             device,
             cfg: cfg.clone(),
             step: 0,
         })
+    }
+
+    /// The model as trained so far (the burn module).
+    pub fn model(&mut self) -> &Autoencoder {
+        if self.stale {
+            self.fast.write_into(&mut self.model);
+            self.stale = false;
+        }
+        &self.model
+    }
+
+    /// After `model` changed (loaded, or stepped by burn): the training path starts from it.
+    fn model_changed(&mut self) {
+        self.fast = FastTrain::new(&self.model);
+        self.stale = false;
     }
 
     /// The frames of step `step`: a function of the seed and the step alone, so that a resumed
@@ -203,36 +235,67 @@ impl Trainer {
             .collect()
     }
 
-    /// One update on `frames`; returns the loss before it.
+    /// The images (augmented when the configuration says so, with the step's own random
+    /// stream) and labels of a batch.
+    fn batch_bytes(&self, frames: &[&Frame]) -> (Vec<u8>, Vec<u8>) {
+        let mut rng = Rng::stream(self.cfg.seed ^ 0xA06, self.step);
+        let mut rgb = Vec::with_capacity(frames.len() * RGB_BYTES);
+        let mut labels = Vec::with_capacity(frames.len() * LABEL_BYTES);
+        for f in frames {
+            let at = rgb.len();
+            rgb.extend_from_slice(&f.rgb);
+            if self.cfg.augment {
+                augment(&mut rgb[at..], &mut rng);
+            }
+            labels.extend_from_slice(&f.labels);
+        }
+        (rgb, labels)
+    }
+
+    /// One update on `frames` on the training path; returns the loss before it.
     pub fn step_on(&mut self, frames: &[&Frame]) -> f32 {
+        let (rgb, labels) = self.batch_bytes(frames);
+        let loss = self.fast.step(
+            &rgb,
+            &labels,
+            frames.len(),
+            &self.class_weights,
+            self.cfg.learning_rate,
+        );
+        self.stale = true;
+        self.step += 1;
+        loss
+    }
+
+    /// The same update with burn's autodiff and Adam (for benchmarks: the training path's
+    /// Adam moments start over after it).
+    pub fn burn_step_on(&mut self, frames: &[&Frame]) -> f32 {
         let mut rng = Rng::stream(self.cfg.seed ^ 0xA06, self.step);
         let (x, y) = batch_tensors(frames, &self.device, self.cfg.augment.then_some(&mut rng));
-        let loss = weighted_cross_entropy(self.model.logits(x), y, self.weights.clone());
+        let model = self.model().clone();
+        let loss = weighted_cross_entropy(model.logits(x), y, self.weights.clone());
         let value = loss.clone().into_scalar::<f32>();
-        let grads = GradientsParams::from_grads(loss.backward(), &self.model);
-        self.model = self
-            .optimizer
-            .step(self.cfg.learning_rate, self.model.clone(), grads);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        self.model = self.optimizer.step(self.cfg.learning_rate, model, grads);
+        self.model_changed();
         self.step += 1;
         value
     }
 
     /// The model without autodiff, on the plain device, for evaluation.
-    pub fn inference_model(&self) -> Autoencoder {
-        self.model.valid()
+    pub fn inference_model(&mut self) -> Autoencoder {
+        self.model().valid()
     }
 
-    fn save_checkpoint(&self, dir: &Path) -> Result<(), TrainError> {
+    /// Writes weights, Adam's state and step to `dir/checkpoint` (state file last).
+    pub fn save_checkpoint(&mut self, dir: &Path) -> Result<(), TrainError> {
         let ck = dir.join("checkpoint");
         std::fs::create_dir_all(&ck).map_err(|source| TrainError::Io {
             path: ck.clone(),
             source,
         })?;
-        save_weights(&self.model, &ck.join("model.safetensors"), Naming::Burn)?;
-        let bytes = self.optimizer.into_bytes().map_err(|e| {
-            TrainError::Invalid(format!("cannot serialize the optimizer state: {e}"))
-        })?;
-        write_atomic(&ck.join("optimizer.bin"), &bytes[..])?;
+        save_weights(self.model(), &ck.join("model.safetensors"), Naming::Burn)?;
+        write_atomic(&ck.join(ADAM_FILE), &self.fast.adam_state())?;
         // The state file is written last: it is what says the checkpoint is complete.
         let state = CheckpointState {
             step: self.step,
@@ -269,11 +332,12 @@ impl Trainer {
             &dir.join(&manifest.model_weights),
             Naming::Burn,
         )?;
+        self.model_changed();
         Ok(())
     }
 
     /// Restores weights, optimizer state and step from `dir/checkpoint`, if one is complete.
-    fn load_checkpoint(&mut self, dir: &Path) -> Result<bool, TrainError> {
+    pub fn load_checkpoint(&mut self, dir: &Path) -> Result<bool, TrainError> {
         let ck = dir.join("checkpoint");
         let state_path = ck.join("state.json");
         let Ok(text) = std::fs::read_to_string(&state_path) else {
@@ -283,16 +347,26 @@ impl Trainer {
             .map_err(|e| TrainError::Invalid(format!("{}: {e}", state_path.display())))?;
         self.check_preset(&state.config.preset, &state_path)?;
         load_weights(&mut self.model, &ck.join("model.safetensors"), Naming::Burn)?;
-        let opt_path = ck.join("optimizer.bin");
-        let bytes = std::fs::read(&opt_path).map_err(|source| TrainError::Io {
-            path: opt_path.clone(),
-            source,
-        })?;
-        let optimizer = AdamConfig::new()
-            .init()
-            .from_bytes(Bytes::from_bytes_vec(bytes))
-            .map_err(|e| TrainError::Invalid(format!("{}: {e}", opt_path.display())))?;
-        self.optimizer = optimizer;
+        self.model_changed();
+        let adam_path = ck.join(ADAM_FILE);
+        match std::fs::read(&adam_path) {
+            Ok(bytes) => self
+                .fast
+                .restore_adam(&bytes)
+                .map_err(|e| TrainError::Invalid(format!("{}: {e}", adam_path.display())))?,
+            // A checkpoint of burn's optimizer (before the training path): its weights go on,
+            // Adam's moments start over.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => tracing::warn!(
+                checkpoint = %ck.display(),
+                "no {ADAM_FILE}: a checkpoint of the earlier format; Adam's moments start over"
+            ),
+            Err(source) => {
+                return Err(TrainError::Io {
+                    path: adam_path,
+                    source,
+                });
+            }
+        }
         self.step = state.step;
         Ok(true)
     }
@@ -502,7 +576,7 @@ pub fn train(
 pub fn load_model(dir: &Path) -> Result<(Autoencoder, Manifest), StoreError> {
     let manifest = Manifest::load(dir)?;
     let device = device();
-    let mut model = Autoencoder::new(manifest.widths, &device);
+    let mut model = Autoencoder::empty(manifest.widths, &device);
     load_weights(&mut model, &dir.join(&manifest.model_weights), Naming::Burn)?;
     Ok((model.valid(), manifest))
 }

@@ -3,6 +3,7 @@
 
 use burn::module::Module;
 use burn::prelude::*;
+use burn::store::ModuleSnapshot;
 use latentdrive_common::config::{PerceptionConfig, TrackKind, Weather};
 use latentdrive_perception::LatentEncoder;
 use latentdrive_perception::dataset::{Frame, FrameInfo};
@@ -24,7 +25,7 @@ fn shapes_layer_by_layer() {
     for preset in Preset::ALL {
         let w = preset.widths().0;
         let dev = device();
-        let model = Autoencoder::new(preset.widths(), &dev);
+        let model = Autoencoder::empty(preset.widths(), &dev);
         let x = Tensor::<4>::zeros([2, 3, 128, 128], &dev);
         let enc: Vec<[usize; 4]> = model
             .encoder
@@ -126,16 +127,14 @@ fn training_on_four_frames_halves_the_loss() {
 fn save_then_load_gives_bit_identical_outputs() {
     let dir = temp_dir("saveload");
     let dev = device();
-    dev.seed(3);
-    let model = Autoencoder::new(Preset::Tiny.widths(), &dev).valid();
+    let model = Autoencoder::seeded(Preset::Tiny.widths(), 3, &dev).valid();
     let f = frames();
     let mut rgb = f[0].rgb.clone();
     rgb.extend_from_slice(&f[1].rgb);
     let x = rgb_to_tensor(&rgb, 2, &dev);
     let before = model.logits(x.clone()).into_data();
     save_weights(&model, &dir.join("model.safetensors"), Naming::Burn).unwrap();
-    dev.seed(99);
-    let mut other = Autoencoder::new(Preset::Tiny.widths(), &dev).valid();
+    let mut other = Autoencoder::seeded(Preset::Tiny.widths(), 99, &dev).valid();
     assert_ne!(
         other.logits(x.clone()).into_data(),
         before,
@@ -168,7 +167,7 @@ fn save_then_load_gives_bit_identical_outputs() {
     assert!(gap < 1e-6, "batch of one vs row of two: {gap:e}");
 
     // A wrong architecture is refused with the file's name.
-    let mut wrong = Encoder::new(Preset::Slim.widths(), &dev);
+    let mut wrong = Encoder::empty(Preset::Slim.widths(), &dev);
     let err = load_weights(
         &mut wrong,
         &dir.join("encoder.safetensors"),
@@ -205,8 +204,7 @@ fn augmentation_changes_colours_deterministically() {
 fn fine_tuning_starts_from_the_given_models_weights() {
     let dir = temp_dir("init");
     let dev = device();
-    dev.seed(5);
-    let model = Autoencoder::new(Preset::Tiny.widths(), &dev).valid();
+    let model = Autoencoder::seeded(Preset::Tiny.widths(), 5, &dev).valid();
     save_weights(&model, &dir.join("model.safetensors"), Naming::Burn).unwrap();
     Manifest::new("tiny", Preset::Tiny.widths(), None, 0, 5)
         .save(&dir)
@@ -243,4 +241,113 @@ fn fine_tuning_starts_from_the_given_models_weights() {
         "{err}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Every tensor of a model (weights and BatchNorm statistics), by name, as bytes.
+fn tensors(model: &Autoencoder) -> Vec<(String, Vec<u8>)> {
+    let mut out: Vec<(String, Vec<u8>)> = ModuleSnapshot::collect(model, None, None, false)
+        .into_iter()
+        .map(|t| (t.name.clone(), t.to_bytes().expect("tensor bytes").to_vec()))
+        .collect();
+    out.sort();
+    out
+}
+
+/// Training k steps, checkpointing, and going on in a new trainer gives the uninterrupted run's
+/// weights to the bit (weights, BatchNorm statistics, Adam's moments, the batch and
+/// augmentation streams).
+#[test]
+fn resumed_training_is_bit_identical_to_uninterrupted() {
+    let f = frames();
+    let refs: Vec<&Frame> = f.iter().collect();
+    let cfg = PerceptionConfig {
+        preset: "tiny".into(),
+        batch_size: 2,
+        seed: 3,
+        augment: true,
+        ..PerceptionConfig::default()
+    };
+    let run = |t: &mut Trainer, steps: u64| {
+        for _ in 0..steps {
+            let batch = t.batch(&refs, t.step);
+            t.step_on(&batch);
+        }
+    };
+    let mut whole = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+    run(&mut whole, 4);
+
+    let dir = temp_dir("resume");
+    let mut first = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+    run(&mut first, 2);
+    first.save_checkpoint(&dir).unwrap();
+    let mut second = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+    assert!(
+        second.load_checkpoint(&dir).unwrap(),
+        "a complete checkpoint"
+    );
+    assert_eq!(second.step, 2);
+    run(&mut second, 2);
+
+    let (a, b) = (tensors(whole.model()), tensors(second.model()));
+    assert_eq!(a.len(), b.len());
+    assert!(a.len() > 20, "{} tensors", a.len());
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{name} differs after resuming");
+    }
+    // Adam's moments too: one more step from each stays identical.
+    run(&mut whole, 1);
+    run(&mut second, 1);
+    assert!(
+        tensors(whole.model()) == tensors(second.model()),
+        "the step after"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// burn initializes lazily from one process-wide generator: two trainers of one seed start
+/// from and step to the same weights while another thread builds and trains beside them.
+#[test]
+fn a_trainer_is_a_function_of_its_seed_while_others_train() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let f = frames();
+    let refs: Vec<&Frame> = f.iter().collect();
+    let cfg = PerceptionConfig {
+        preset: "tiny".into(),
+        batch_size: 2,
+        seed: 3,
+        ..PerceptionConfig::default()
+    };
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let busy = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let f = frames();
+            let refs: Vec<&Frame> = f.iter().collect();
+            let mut seed = 100;
+            while !stop.load(Ordering::Relaxed) {
+                let cfg = PerceptionConfig {
+                    preset: "tiny".into(),
+                    batch_size: 2,
+                    seed,
+                    ..PerceptionConfig::default()
+                };
+                let mut t = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+                t.step_on(&refs);
+                seed += 1;
+            }
+        })
+    };
+    let mut a = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+    let mut b = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+    let same_start = tensors(a.model()) == tensors(b.model());
+    let mut same_steps = true;
+    for _ in 0..2 {
+        let (ba, bb) = (a.batch(&refs, a.step), b.batch(&refs, b.step));
+        same_steps &= a.step_on(&ba) == b.step_on(&bb);
+        same_steps &= tensors(a.model()) == tensors(b.model());
+    }
+    stop.store(true, Ordering::Relaxed);
+    busy.join().unwrap();
+    assert!(same_start, "the same initial weights");
+    assert!(same_steps, "the same losses and weights after each step");
 }
