@@ -3,6 +3,7 @@
 
 use crate::dataset::{Frame, FrameInfo};
 use crate::encoder::LatentEncoder;
+use crate::fast_train::StageTime;
 use crate::train::Trainer;
 use latentdrive_common::classes::NUM_CLASSES;
 use latentdrive_common::config::{PerceptionConfig, TrackKind, Weather};
@@ -24,6 +25,8 @@ pub struct PresetBench {
     pub train_step_seconds_batch16: f64,
     /// burn's autodiff and Adam, the same step.
     pub burn_train_step_seconds_batch16: f64,
+    /// The training path's step by stage (encoder, decoder, loss), seconds per step.
+    pub train_stages_batch16: Vec<StageTime>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -86,9 +89,20 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
         let burn_step = per_call(reps(3), || {
             trainer.burn_step_on(&refs);
         });
-        let step = per_call(reps(3), || {
+        // The training path starts over after burn's steps: these are its only steps.
+        let steps = reps(3) + 1;
+        let step = per_call(steps - 1, || {
             trainer.step_on(&refs);
         });
+        let stages = trainer
+            .stage_times()
+            .into_iter()
+            .map(|s| StageTime {
+                forward_seconds: s.forward_seconds / steps as f64,
+                backward_seconds: s.backward_seconds / steps as f64,
+                ..s
+            })
+            .collect();
         out.insert(
             preset.name().to_string(),
             PresetBench {
@@ -99,6 +113,7 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
                 burn_encode_ms_per_image_batch16: burn_b16 * 1e3 / 16.0,
                 train_step_seconds_batch16: step,
                 burn_train_step_seconds_batch16: burn_step,
+                train_stages_batch16: stages,
             },
         );
     }

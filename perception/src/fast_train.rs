@@ -18,6 +18,7 @@ use burn::prelude::*;
 use latentdrive_common::classes::NUM_CLASSES;
 use latentdrive_sim::{IMAGE_SIZE, LABEL_BYTES, RGB_BYTES};
 use rayon::prelude::*;
+use std::time::Instant;
 
 /// The Adam state file's magic and version.
 const ADAM_MAGIC: &[u8; 8] = b"LDADAM\0\0";
@@ -114,6 +115,17 @@ struct Kept {
     /// Normalized pre-activations and 1/σ per channel (BatchNorm stages).
     xhat: Vec<f32>,
     inv_std: Vec<f32>,
+    /// Seconds spent in the stage's forward and backward passes, summed over steps.
+    seconds: (f64, f64),
+}
+
+/// Where a training step's time goes, per stage (see [`FastTrain::stage_times`]).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct StageTime {
+    /// E.g. `conv 16→32 64→32` or `convT 16→13 64→128` (channels, then sides).
+    pub stage: String,
+    pub forward_seconds: f64,
+    pub backward_seconds: f64,
 }
 
 /// The training state: the stages of encoder then decoder, what each kept, the buffers.
@@ -125,6 +137,8 @@ pub struct FastTrain {
     grad: Vec<f32>,
     grad_next: Vec<f32>,
     step: i32,
+    /// Seconds in the loss (forward and gradient), summed over steps.
+    loss_seconds: f64,
 }
 
 fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -251,7 +265,38 @@ impl FastTrain {
             grad: Vec::new(),
             grad_next: Vec::new(),
             step: 0,
+            loss_seconds: 0.0,
         }
+    }
+
+    /// Seconds per stage (and the loss, last) since the start, summed over steps.
+    pub fn stage_times(&self) -> Vec<StageTime> {
+        let mut out: Vec<StageTime> = self
+            .stages
+            .iter()
+            .zip(&self.kept)
+            .map(|(st, kept)| {
+                let l = &st.linear;
+                StageTime {
+                    stage: format!(
+                        "{} {}→{} {}→{}",
+                        if l.transposed { "convT" } else { "conv" },
+                        l.cin,
+                        l.cout,
+                        st.side_in,
+                        st.side_out
+                    ),
+                    forward_seconds: kept.seconds.0,
+                    backward_seconds: kept.seconds.1,
+                }
+            })
+            .collect();
+        out.push(StageTime {
+            stage: "loss".into(),
+            forward_seconds: self.loss_seconds,
+            backward_seconds: 0.0,
+        });
+        out
     }
 
     /// Steps taken (Adam's time).
@@ -278,12 +323,18 @@ impl FastTrain {
         self.input
             .extend(rgb.iter().map(|&px| px as f32 / 127.5 - 1.0));
         for i in 0..self.stages.len() {
+            let t = Instant::now();
             self.forward_stage(i, batch);
+            self.kept[i].seconds.0 += t.elapsed().as_secs_f64();
         }
         let n = self.stages.len();
+        let t = Instant::now();
         let loss = cross_entropy(&self.kept[n - 1].out, labels, weights, &mut self.grad);
+        self.loss_seconds += t.elapsed().as_secs_f64();
         for i in (0..n).rev() {
+            let t = Instant::now();
             self.backward_stage(i, batch, i > 0);
+            self.kept[i].seconds.1 += t.elapsed().as_secs_f64();
             std::mem::swap(&mut self.grad, &mut self.grad_next);
         }
         loss
@@ -324,9 +375,9 @@ impl FastTrain {
         let l = &st.linear;
         let rows_out = batch * st.side_out * st.side_out;
         let k = l.k * l.k;
-        kept.out.clear();
-        kept.out.resize(rows_out * l.cout, 0.0);
         if l.transposed {
+            // col2im adds into it.
+            zeroed(&mut kept.out, rows_out * l.cout);
             // cols[rows_in, k·k·cout] = input × W, scattered into the output.
             let rows_in = batch * st.side_in * st.side_in;
             self.cols.resize(rows_in * k * l.cout, 0.0);
@@ -353,6 +404,7 @@ impl FastTrain {
                 l.cout,
             );
         } else {
+            sized(&mut kept.out, rows_out * l.cout);
             self.cols.resize(rows_out * k * l.cin, 0.0);
             im2col(
                 input,
@@ -494,8 +546,7 @@ impl FastTrain {
                     Transposed(l.cout),
                     false,
                 );
-                dx.clear();
-                dx.resize(rows_in * l.cin, 0.0);
+                zeroed(dx, rows_in * l.cin);
                 col2im(
                     &self.cols,
                     dx,
@@ -868,6 +919,17 @@ fn col2im(
         });
 }
 
+/// `buf` with `n` floats whose values are about to be overwritten (not cleared).
+fn sized(buf: &mut Vec<f32>, n: usize) {
+    buf.resize(n, 0.0);
+}
+
+/// `buf` with `n` zeros.
+fn zeroed(buf: &mut Vec<f32>, n: usize) {
+    buf.clear();
+    buf.resize(n, 0.0);
+}
+
 /// Adds `bias` to every row of `x`.
 fn add_rows(x: &mut [f32], bias: &[f32]) {
     let c = bias.len();
@@ -884,16 +946,24 @@ fn add_rows(x: &mut [f32], bias: &[f32]) {
 /// threads (blocks are summed in parallel, then in order).
 const BLOCK_ROWS: usize = 1024;
 
-/// Per-channel sums over the rows of `[rows, c]` of `f(row index within x, channel)`, in f64,
-/// deterministic: fixed blocks, summed in order.
-fn channel_sums(rows: usize, c: usize, f: impl Fn(usize, usize) -> f64 + Sync) -> Vec<f64> {
-    let partials: Vec<Vec<f64>> = (0..rows.div_ceil(BLOCK_ROWS))
-        .into_par_iter()
-        .map(|b| {
+/// Per-channel sums over the rows of `a` and `b` (both `[rows, c]`) of `f(a, b, channel)`, in
+/// f64, deterministic: fixed blocks, summed in order.
+fn channel_sums(
+    a: &[f32],
+    b: &[f32],
+    c: usize,
+    f: impl Fn(f32, f32, usize) -> f64 + Sync,
+) -> Vec<f64> {
+    assert_eq!(a.len(), b.len());
+    let block = BLOCK_ROWS * c;
+    let partials: Vec<Vec<f64>> = a
+        .par_chunks(block)
+        .zip(b.par_chunks(block))
+        .map(|(a, b)| {
             let mut acc = vec![0f64; c];
-            for r in b * BLOCK_ROWS..((b + 1) * BLOCK_ROWS).min(rows) {
-                for (ch, a) in acc.iter_mut().enumerate() {
-                    *a += f(r, ch);
+            for (ra, rb) in a.chunks_exact(c).zip(b.chunks_exact(c)) {
+                for (ch, ((s, &x), &y)) in acc.iter_mut().zip(ra).zip(rb).enumerate() {
+                    *s += f(x, y, ch);
                 }
             }
             acc
@@ -908,8 +978,7 @@ fn channel_sums(rows: usize, c: usize, f: impl Fn(usize, usize) -> f64 + Sync) -
 
 /// Per-column sums of the rows of `x` into `out` (its length is the column count).
 fn sum_rows(x: &[f32], out: &mut [f32]) {
-    let c = out.len();
-    let sums = channel_sums(x.len() / c, c, |r, ch| x[r * c + ch] as f64);
+    let sums = channel_sums(x, x, out.len(), |v, _, _| v as f64);
     for (o, s) in out.iter_mut().zip(sums) {
         *o = s as f32;
     }
@@ -924,8 +993,8 @@ fn batch_norm_forward(n: &mut Norm, x: &mut [f32], xhat: &mut Vec<f32>, inv_std:
     let mut mean = vec![0f32; c];
     sum_rows(x, &mut mean);
     mean.iter_mut().for_each(|m| *m /= rows as f32);
-    let squares: Vec<f32> = channel_sums(rows, c, |r, ch| {
-        let d = (x[r * c + ch] - mean[ch]) as f64;
+    let squares: Vec<f32> = channel_sums(x, x, c, |v, _, ch| {
+        let d = (v - mean[ch]) as f64;
         d * d
     })
     .iter()
@@ -937,8 +1006,7 @@ fn batch_norm_forward(n: &mut Norm, x: &mut [f32], xhat: &mut Vec<f32>, inv_std:
         n.mean[ch] = n.mean[ch] * (1.0 - n.momentum) + mean[ch] * n.momentum;
         n.var[ch] = n.var[ch] * (1.0 - n.momentum) + squares[ch] * n.momentum;
     }
-    xhat.clear();
-    xhat.resize(x.len(), 0.0);
+    sized(xhat, x.len());
     let (gamma, beta, inv) = (&n.gamma.value, &n.beta.value, &*inv_std);
     x.par_chunks_mut(c * 256)
         .zip(xhat.par_chunks_mut(c * 256))
@@ -958,8 +1026,8 @@ fn batch_norm_forward(n: &mut Norm, x: &mut [f32], xhat: &mut Vec<f32>, inv_std:
 fn batch_norm_backward(n: &mut Norm, dy: &mut [f32], xhat: &[f32], inv_std: &[f32]) {
     let c = inv_std.len();
     let rows = dy.len() / c;
-    let sum_dy = channel_sums(rows, c, |r, ch| dy[r * c + ch] as f64);
-    let sum_dy_xhat = channel_sums(rows, c, |r, ch| (dy[r * c + ch] * xhat[r * c + ch]) as f64);
+    let sum_dy = channel_sums(dy, dy, c, |g, _, _| g as f64);
+    let sum_dy_xhat = channel_sums(dy, xhat, c, |g, h, _| (g * h) as f64);
     for ch in 0..c {
         n.beta.grad[ch] = sum_dy[ch] as f32;
         n.gamma.grad[ch] = sum_dy_xhat[ch] as f32;
@@ -990,8 +1058,7 @@ fn cross_entropy(
     grad: &mut Vec<f32>,
 ) -> f32 {
     let pixels = labels.len();
-    grad.clear();
-    grad.resize(logits.len(), 0.0);
+    sized(grad, logits.len());
     let per_task = BLOCK_ROWS;
     let partials: Vec<f64> = grad
         .par_chunks_mut(NUM_CLASSES * per_task)

@@ -252,6 +252,11 @@ impl Trainer {
         (rgb, labels)
     }
 
+    /// Where the training path's time went since it last started over (per stage, summed).
+    pub fn stage_times(&self) -> Vec<crate::fast_train::StageTime> {
+        self.fast.stage_times()
+    }
+
     /// One update on `frames` on the training path; returns the loss before it.
     pub fn step_on(&mut self, frames: &[&Frame]) -> f32 {
         let (rgb, labels) = self.batch_bytes(frames);
