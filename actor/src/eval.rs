@@ -108,8 +108,9 @@ pub fn step_budget(cfg: &Config, episodes: usize) -> u64 {
 }
 
 /// Runs `episodes` greedy episodes, `cfg.eval.envs` at a time, with track seeds
-/// `cfg.eval.seed + k`. After every step `progress` hears how much of the [`step_budget`] is
-/// done (an episode that ends early counts its remaining steps as done).
+/// `cfg.eval.seed + k`, in `cfg.eval.lanes` groups (see [`Lane`]). After every step `progress`
+/// hears how much of the [`step_budget`] is done (an episode that ends early counts its
+/// remaining steps as done).
 pub fn evaluate(
     e: &Evaluation<'_>,
     episodes: usize,
@@ -123,7 +124,7 @@ pub fn evaluate(
     let mut totals = Totals::default();
     let limit = e.cfg.sim.max_episode_steps as u64;
     let done = std::cell::Cell::new(0u64);
-    let mut env: Option<VecEnv> = None;
+    let mut lanes: Vec<Lane> = Vec::new();
     let mut start = 0;
     while start < episodes {
         let n = wave.min(episodes - start);
@@ -134,35 +135,19 @@ pub fn evaluate(
                 seed: e.cfg.eval.seed + k as u64,
             })
             .collect();
-        let venv = match env.as_mut() {
-            Some(v) if v.len() == n => {
-                v.reset(&scenarios.iter().copied().enumerate().collect::<Vec<_>>())?;
-                v
-            }
-            _ => env.insert(VecEnv::new(
-                e.cfg.sim.clone(),
-                &scenarios,
-                Some(e.gpu.clone()),
-            )?),
-        };
-        let wave = Wave {
-            env: venv,
-            scenarios: &scenarios,
-            first_episode: start,
-        };
-        drive_wave(
-            e,
-            wave,
-            recorder.as_mut(),
-            |tally, last| {
+        Lane::fill(&mut lanes, e, &scenarios, start)?;
+        let mut book = Book {
+            recorder: recorder.as_mut(),
+            finished: |tally: &EpisodeTally, last: &StepInfo| {
                 totals.add(tally, last, e.cfg);
                 done.set(done.get() + limit.saturating_sub(tally.steps as u64));
             },
-            |steps| {
+            stepped: |steps| {
                 done.set(done.get() + steps);
                 progress(done.get());
             },
-        )?;
+        };
+        drive_wave(e, &mut lanes, &mut book)?;
         start += n;
     }
     if let Some(rec) = recorder {
@@ -171,58 +156,180 @@ pub fn evaluate(
     Ok(totals.report(episodes, e.track, e.weather))
 }
 
-/// One wave of episodes: one per env of `env`, already reset to `scenarios`, numbered from
-/// `first_episode`.
-struct Wave<'a> {
-    env: &'a mut VecEnv,
-    scenarios: &'a [Scenario],
-    first_episode: usize,
+/// Where a wave's steps are told: the recorder, each finished episode's tally and last step,
+/// and how many episodes took each step.
+struct Book<'r, F, S> {
+    recorder: Option<&'r mut DatasetWriter>,
+    finished: F,
+    stepped: S,
 }
 
-/// Drives a wave to the ends of its episodes; `finished` hears each episode's tally and last
-/// step, `stepped` how many episodes took a step, after each step.
-fn drive_wave(
-    e: &Evaluation<'_>,
-    wave: Wave<'_>,
-    mut recorder: Option<&mut DatasetWriter>,
-    mut finished: impl FnMut(&EpisodeTally, &StepInfo),
-    mut stepped: impl FnMut(u64),
-) -> Result<(), EvalError> {
-    let Wave {
-        env,
-        scenarios,
-        first_episode,
-    } = wave;
-    let n = scenarios.len();
-    let mut tallies = vec![EpisodeTally::default(); n];
-    let mut active = vec![true; n];
-    let (mut latents, mut actions) = (Vec::new(), Vec::new());
-    while active.iter().any(|a| *a) {
-        e.encoder.encode_into(env.rgb_batch(), n, &mut latents);
-        debug_assert_eq!(latents.len(), n * LATENT_DIM);
-        e.policy.greedy_into(&latents, n, &mut actions);
-        // Finished episodes are parked on a fresh copy of their scenario (ignored).
-        let parked: Vec<(usize, Scenario)> = (0..n)
-            .filter(|&i| !active[i] && env.infos()[i].done())
-            .map(|i| (i, scenarios[i]))
+/// A group of a wave's environments, encoded and stepped together. With two lanes one lane's
+/// cameras render while the other's frames are encoded and its actions chosen: each
+/// environment still goes frame → latent → action → step in turn, so the episodes are the
+/// same as with one lane (`tests/eval.rs` holds them equal).
+struct Lane {
+    env: VecEnv,
+    /// The number of the lane's first episode.
+    first_episode: usize,
+    scenarios: Vec<Scenario>,
+    tallies: Vec<EpisodeTally>,
+    active: Vec<bool>,
+    /// Whether it stepped since it was last booked.
+    stepped: bool,
+    latents: Vec<f32>,
+    actions: Vec<usize>,
+}
+
+impl Lane {
+    /// `e.cfg.eval.lanes` lanes (as many as there are scenarios, at most) for a wave of
+    /// `scenarios`, episodes numbered from `first_episode`; the environments of `lanes` are
+    /// reset and reused where the sizes match.
+    fn fill(
+        lanes: &mut Vec<Lane>,
+        e: &Evaluation<'_>,
+        scenarios: &[Scenario],
+        first_episode: usize,
+    ) -> Result<(), SimError> {
+        let n = scenarios.len();
+        let count = e.cfg.eval.lanes.clamp(1, 2).min(n.max(1));
+        let sizes: Vec<usize> = (0..count)
+            .map(|k| n / count + usize::from(k < n % count))
+            .collect();
+        if lanes.len() != count || lanes.iter().zip(&sizes).any(|(l, &s)| l.env.len() != s) {
+            lanes.clear();
+        }
+        let mut at = 0;
+        for (k, &size) in sizes.iter().enumerate() {
+            let own = &scenarios[at..at + size];
+            match lanes.get_mut(k) {
+                Some(lane) => {
+                    lane.env
+                        .reset(&own.iter().copied().enumerate().collect::<Vec<_>>())?;
+                    lane.start(own, first_episode + at);
+                }
+                None => {
+                    let env = VecEnv::new(e.cfg.sim.clone(), own, Some(e.gpu.clone()))?;
+                    let mut lane = Lane {
+                        env,
+                        first_episode: 0,
+                        scenarios: Vec::new(),
+                        tallies: Vec::new(),
+                        active: Vec::new(),
+                        stepped: false,
+                        latents: Vec::new(),
+                        actions: Vec::new(),
+                    };
+                    lane.start(own, first_episode + at);
+                    lanes.push(lane);
+                }
+            }
+            at += size;
+        }
+        Ok(())
+    }
+
+    /// New episodes on `scenarios` (the environments already reset to them).
+    fn start(&mut self, scenarios: &[Scenario], first_episode: usize) {
+        self.first_episode = first_episode;
+        self.scenarios = scenarios.to_vec();
+        self.tallies = vec![EpisodeTally::default(); scenarios.len()];
+        self.active = vec![true; scenarios.len()];
+        self.stepped = false;
+    }
+
+    fn busy(&self) -> bool {
+        self.active.iter().any(|a| *a)
+    }
+
+    /// Encodes the frames the environments show and chooses the actions.
+    fn think(&mut self, e: &Evaluation<'_>) {
+        if !self.busy() {
+            return;
+        }
+        let n = self.scenarios.len();
+        e.encoder
+            .encode_into(self.env.rgb_batch(), n, &mut self.latents);
+        debug_assert_eq!(self.latents.len(), n * LATENT_DIM);
+        e.policy.greedy_into(&self.latents, n, &mut self.actions);
+    }
+
+    /// Steps every environment with its chosen action; finished episodes are parked on a
+    /// fresh copy of their scenario (and ignored).
+    fn step(&mut self) -> Result<(), SimError> {
+        if !self.busy() {
+            return Ok(());
+        }
+        let parked: Vec<(usize, Scenario)> = (0..self.scenarios.len())
+            .filter(|&i| !self.active[i] && self.env.infos()[i].done())
+            .map(|i| (i, self.scenarios[i]))
             .collect();
         if !parked.is_empty() {
-            env.reset(&parked)?;
+            self.env.reset(&parked)?;
         }
-        let infos = env.step(&actions)?.to_vec();
-        stepped(active.iter().filter(|a| **a).count() as u64);
-        for (i, info) in infos.iter().enumerate() {
-            if !active[i] {
+        self.env.step(&self.actions)?;
+        self.stepped = true;
+        Ok(())
+    }
+
+    /// Tallies (and records) the step just taken, in environment order.
+    fn book<F, S>(&mut self, book: &mut Book<'_, F, S>) -> Result<(), EvalError>
+    where
+        F: FnMut(&EpisodeTally, &StepInfo),
+        S: FnMut(u64),
+    {
+        if !std::mem::take(&mut self.stepped) {
+            return Ok(());
+        }
+        (book.stepped)(self.active.iter().filter(|a| **a).count() as u64);
+        for i in 0..self.scenarios.len() {
+            if !self.active[i] {
                 continue;
             }
-            tallies[i].add(info);
-            if let Some(rec) = recorder.as_deref_mut() {
-                record_step(rec, first_episode + i, scenarios[i].seed, info, env, i)?;
+            let info = self.env.infos()[i];
+            self.tallies[i].add(&info);
+            if let Some(rec) = book.recorder.as_deref_mut() {
+                let (episode, seed) = (self.first_episode + i, self.scenarios[i].seed);
+                record_step(rec, episode, seed, &info, &self.env, i)?;
             }
             if info.done() {
-                active[i] = false;
-                finished(&tallies[i], info);
+                self.active[i] = false;
+                (book.finished)(&self.tallies[i], &info);
             }
+        }
+        Ok(())
+    }
+}
+
+/// Drives a wave to the ends of its episodes. With two lanes, each lane steps while the other
+/// thinks (`rayon::join`: the render on one core, the encoder on the other); with one, a lane
+/// thinks, steps and is booked in turn.
+fn drive_wave<F, S>(
+    e: &Evaluation<'_>,
+    lanes: &mut [Lane],
+    book: &mut Book<'_, F, S>,
+) -> Result<(), EvalError>
+where
+    F: FnMut(&EpisodeTally, &StepInfo),
+    S: FnMut(u64),
+{
+    lanes[0].think(e);
+    while lanes.iter().any(Lane::busy) {
+        match lanes {
+            [lane] => {
+                lane.step()?;
+                lane.book(book)?;
+                lane.think(e);
+            }
+            [a, b] => {
+                let (stepped, ()) = rayon::join(|| a.step(), || b.think(e));
+                stepped?;
+                a.book(book)?;
+                let (stepped, ()) = rayon::join(|| b.step(), || a.think(e));
+                stepped?;
+                b.book(book)?;
+            }
+            _ => unreachable!("`Lane::fill` makes one or two lanes"),
         }
     }
     Ok(())

@@ -1,7 +1,8 @@
 //! The actor's loop allocates nothing per step of its own: choosing the actions, building the
 //! transitions and gathering them into the outbox's messages run in buffers kept between steps
 //! (a counting allocator over every thread of the process). Encoding allocates only the `gemm`
-//! crate's packing buffers, one per matrix product and thread (asserted: no more than those). The
+//! crate's packing buffers, one per matrix product and thread, and the blocks of rayon's queue
+//! for work handed to its pool (asserted: no more than those). The
 //! simulator's step (physics and the wgpu camera) is counted apart and reported, not asserted:
 //! what wgpu and Mesa allocate inside a frame is theirs.
 
@@ -135,10 +136,15 @@ fn a_step_of_the_loop_allocates_nothing() {
         in_loop, 0,
         "allocations in the actor's loop over {steps} steps"
     );
+    // rayon's queue for work handed to its pool from outside (crossbeam's `Injector`) takes a
+    // new block of 63 slots when one fills: an encode of 8 images hands over about 16 jobs, so
+    // one more allocation every fourth step (measured: 83, 82, 82, 82, …). An allocation of our
+    // own per step would be 50 over the window, beyond this allowance.
+    let injector_blocks = steps.div_ceil(3);
     assert!(
-        in_encode <= products * steps,
+        in_encode <= products * steps + injector_blocks,
         "{in_encode} allocations encoding over {steps} steps, more than the {products} packing \
-         buffers a step"
+         buffers a step and {injector_blocks} blocks of rayon's injector"
     );
     assert!(outbox.transitions >= 8 * 50, "{}", outbox.transitions);
 }

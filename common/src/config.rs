@@ -790,6 +790,10 @@ pub struct EvalConfig {
     pub seed: u64,
     /// Environments evaluated together.
     pub envs: usize,
+    /// Groups the environments are split into: while one group's cameras render, the next
+    /// group's frames are encoded and its actions chosen (1: one group, nothing overlapped).
+    /// The results do not depend on it.
+    pub lanes: usize,
 }
 
 impl EvalConfig {
@@ -799,6 +803,9 @@ impl EvalConfig {
         }
         if self.envs == 0 || self.envs > 256 {
             return Err(invalid("eval.envs", "must be between 1 and 256"));
+        }
+        if !(1..=2).contains(&self.lanes) {
+            return Err(invalid("eval.lanes", "must be 1 or 2"));
         }
         Ok(())
     }
@@ -810,6 +817,7 @@ impl Default for EvalConfig {
             episodes: 100,
             seed: 1_000_000,
             envs: 16,
+            lanes: 2,
         }
     }
 }
