@@ -103,6 +103,7 @@ fn report(args: &LoopBenchArgs, envs: usize, a: &Moment, b: &Moment) -> LoopRepo
         &[
             ("render", d(&|s| s.time.render_ms)),
             ("encode", d(&|s| s.time.encode_ms)),
+            ("render_and_encode", d(&|s| s.time.overlap_ms)),
             ("act", d(&|s| s.time.act_ms)),
             ("publish", d(&|s| s.time.publish_ms)),
             ("paused_for_replay", d(&|s| s.time.paused_ms)),

@@ -106,10 +106,7 @@ pub fn run(
         status.epsilon = epsilon.at(global);
         let actions = agent.act(policy.as_ref(), status.epsilon);
         clock.lap(&mut status.time.act_ms);
-        world.step(actions)?;
-        clock.lap(&mut status.time.render_ms);
-        world.encode(&mut next);
-        clock.lap(&mut status.time.encode_ms);
+        world.step_and_encode(actions, &mut next, &mut clock, &mut status.time)?;
         status.env_steps += agent.len() as u64;
         transitions.clear();
         ended.clear();
@@ -215,7 +212,7 @@ impl Links {
             t_ms: unix_ms(),
         };
         for e in ended {
-            let scenario = &world.env.episode(e.env).scenario;
+            let scenario = &world.episode(e.env).scenario;
             self.episode(&e.summary(status.id, scenario, moment));
         }
         status.episodes += ended.len() as u64;

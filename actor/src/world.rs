@@ -1,47 +1,94 @@
 //! The environments and the encoder, for the actor's loop: actions in, step reports and latents
 //! out, through buffers kept between steps (`actor/tests/alloc.rs` counts the allocations).
+//!
+//! The environments may run in two lanes (`actor.lanes`): the second lane's cameras render while
+//! the first lane's frames are encoded. Every environment's frame, latent and step are what one
+//! lane gives; only the order in which the work is done changes.
 
-use crate::agent::{Agent, Ended, latents_into};
+use crate::agent::{Agent, Ended};
 use latentdrive_common::config::Config;
 use latentdrive_common::net::Clock;
 use latentdrive_common::status::ActorTimes;
 use latentdrive_common::transition::{LATENT_DIM, Latent};
 use latentdrive_perception::LatentEncoder;
-use latentdrive_sim::{Gpu, Scenario, SimError, StepInfo, VecEnv};
+use latentdrive_sim::{Episode, Gpu, Scenario, SimError, StepInfo, VecEnv};
 use std::sync::Arc;
 
 /// The environments and the encoder: actions in, step reports and latents out, through buffers
 /// kept between steps.
 pub struct World {
-    pub env: VecEnv,
+    /// Consecutive groups of the environments (one, or two of nearly equal size).
+    lanes: Vec<VecEnv>,
     encoder: LatentEncoder,
     /// The last step's reports.
     pub infos: Vec<StepInfo>,
-    flat: Vec<f32>,
+    /// Each lane's latents, flat.
+    flat: [Vec<f32>; 2],
     rgb: Vec<u8>,
 }
 
 impl World {
-    /// `cfg.sim`'s environments on `scenarios`, rendered on `gpu`, encoded by `encoder`.
+    /// `cfg.sim`'s environments on `scenarios`, rendered on `gpu`, encoded by `encoder`, in
+    /// `cfg.actor.lanes` lanes.
     pub fn new(
         cfg: &Config,
         scenarios: &[Scenario],
         encoder: LatentEncoder,
         gpu: Arc<Gpu>,
     ) -> Result<World, SimError> {
-        let env = VecEnv::new(cfg.sim.clone(), scenarios, Some(gpu))?;
-        Ok(World {
-            env,
+        let n = scenarios.len();
+        let count = cfg.actor.lanes.clamp(1, 2).min(n.max(1));
+        let first = n.div_ceil(count);
+        let lanes = scenarios
+            .chunks(first.max(1))
+            .map(|own| VecEnv::new(cfg.sim.clone(), own, Some(gpu.clone())))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut world = World {
+            lanes,
             encoder,
-            infos: Vec::new(),
-            flat: Vec::new(),
+            infos: Vec::with_capacity(n),
+            flat: [Vec::new(), Vec::new()],
             rgb: Vec::new(),
-        })
+        };
+        world.gather_infos();
+        Ok(world)
     }
 
     /// The encoder.
     pub fn encoder(&self) -> &LatentEncoder {
         &self.encoder
+    }
+
+    /// The environments.
+    pub fn len(&self) -> usize {
+        self.lanes.iter().map(VecEnv::len).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Environment `i`'s lane and its index there.
+    fn locate(&self, mut i: usize) -> (usize, usize) {
+        for (k, lane) in self.lanes.iter().enumerate() {
+            if i < lane.len() {
+                return (k, i);
+            }
+            i -= lane.len();
+        }
+        panic!("env index out of range")
+    }
+
+    /// Environment `i`'s episode.
+    pub fn episode(&self, i: usize) -> &Episode {
+        let (k, j) = self.locate(i);
+        self.lanes[k].episode(j)
+    }
+
+    /// Environment `i`'s latest RGB image.
+    pub fn rgb(&self, i: usize) -> &[u8] {
+        let (k, j) = self.locate(i);
+        self.lanes[k].rgb(j)
     }
 
     /// The latents of the frames the envs show now.
@@ -51,20 +98,80 @@ impl World {
         out
     }
 
+    fn gather_infos(&mut self) {
+        self.infos.clear();
+        for lane in &self.lanes {
+            self.infos.extend_from_slice(lane.infos());
+        }
+    }
+
     /// One step of every env (physics, reward, cameras); the reports land in `infos`.
     pub fn step(&mut self, actions: &[usize]) -> Result<(), SimError> {
-        let infos = self.env.step(actions)?;
-        self.infos.clear();
-        self.infos.extend_from_slice(infos);
+        if actions.len() != self.len() {
+            return Err(SimError::WrongActionCount {
+                got: actions.len(),
+                want: self.len(),
+            });
+        }
+        let mut at = 0;
+        for lane in &mut self.lanes {
+            lane.step(&actions[at..at + lane.len()])?;
+            at += lane.len();
+        }
+        self.gather_infos();
         Ok(())
     }
 
     /// The latents of every env's current frame, into `into`.
     pub fn encode(&mut self, into: &mut Vec<Latent>) {
-        let n = self.env.len();
-        self.encoder
-            .encode_into(self.env.rgb_batch(), n, &mut self.flat);
-        latents_into(&self.flat, into);
+        into.clear();
+        for (lane, flat) in self.lanes.iter().zip(&mut self.flat) {
+            self.encoder.encode_into(lane.rgb_batch(), lane.len(), flat);
+            append_latents(flat, into);
+        }
+    }
+
+    /// [`World::step`] then [`World::encode`], with the second lane's step overlapped with the
+    /// first lane's encode (one lane: the two in turn). The clock's laps go to render, encode and
+    /// (the overlapped part) `overlap_ms`.
+    pub fn step_and_encode(
+        &mut self,
+        actions: &[usize],
+        into: &mut Vec<Latent>,
+        clock: &mut Clock,
+        time: &mut ActorTimes,
+    ) -> Result<(), SimError> {
+        let [a, b] = &mut self.lanes[..] else {
+            self.step(actions)?;
+            clock.lap(&mut time.render_ms);
+            self.encode(into);
+            clock.lap(&mut time.encode_ms);
+            return Ok(());
+        };
+        if actions.len() != a.len() + b.len() {
+            return Err(SimError::WrongActionCount {
+                got: actions.len(),
+                want: a.len() + b.len(),
+            });
+        }
+        let (first, second) = actions.split_at(a.len());
+        a.step(first)?;
+        clock.lap(&mut time.render_ms);
+        let [flat_a, flat_b] = &mut self.flat;
+        let encoder = &self.encoder;
+        let (stepped, ()) = rayon::join(
+            || b.step(second),
+            || encoder.encode_into(a.rgb_batch(), a.len(), flat_a),
+        );
+        stepped?;
+        clock.lap(&mut time.overlap_ms);
+        encoder.encode_into(b.rgb_batch(), b.len(), flat_b);
+        into.clear();
+        append_latents(flat_a, into);
+        append_latents(flat_b, into);
+        self.gather_infos();
+        clock.lap(&mut time.encode_ms);
+        Ok(())
     }
 
     /// Resets the envs whose episodes ended to their next scenarios and starts the agent's
@@ -79,16 +186,26 @@ impl World {
         if ended.is_empty() {
             return Ok(());
         }
-        let resets: Vec<_> = ended.iter().map(|e| (e.env, e.next)).collect();
-        self.env.reset(&resets)?;
+        for k in 0..self.lanes.len() {
+            let resets: Vec<_> = ended
+                .iter()
+                .map(|e| (self.locate(e.env), e.next))
+                .filter(|((lane, _), _)| *lane == k)
+                .map(|((_, j), next)| (j, next))
+                .collect();
+            if !resets.is_empty() {
+                self.lanes[k].reset(&resets)?;
+            }
+        }
         clock.lap(&mut time.render_ms);
         self.rgb.clear();
         for e in ended {
-            self.rgb.extend_from_slice(self.env.rgb(e.env));
+            let (k, j) = self.locate(e.env);
+            self.rgb.extend_from_slice(self.lanes[k].rgb(j));
         }
-        self.encoder
-            .encode_into(&self.rgb, ended.len(), &mut self.flat);
-        for (e, latent) in ended.iter().zip(self.flat.chunks_exact(LATENT_DIM)) {
+        let flat = &mut self.flat[0];
+        self.encoder.encode_into(&self.rgb, ended.len(), flat);
+        for (e, latent) in ended.iter().zip(flat.chunks_exact(LATENT_DIM)) {
             let mut l = [0f32; LATENT_DIM];
             l.copy_from_slice(latent);
             agent.restart(e.env, l);
@@ -96,4 +213,13 @@ impl World {
         clock.lap(&mut time.encode_ms);
         Ok(())
     }
+}
+
+/// Appends the latents of `flat` (row-major, 64 floats each) to `into`.
+fn append_latents(flat: &[f32], into: &mut Vec<Latent>) {
+    into.extend(flat.chunks_exact(LATENT_DIM).map(|c| {
+        let mut l = [0f32; LATENT_DIM];
+        l.copy_from_slice(c);
+        l
+    }));
 }

@@ -88,6 +88,9 @@ fn a_step_of_the_loop_allocates_nothing() {
     let mut cfg = Config::default();
     cfg.sim.track = TrackKind::Straight;
     cfg.actor.envs = 8;
+    // One lane: the simulator's and the encoder's allocations counted apart (two lanes make the
+    // same calls, the second lane's step beside the first lane's encode).
+    cfg.actor.lanes = 1;
     let encoder = LatentEncoder::load(&root.join("models/encoder-default")).unwrap();
     let mut agent = Agent::new(&cfg, 0);
     let scenarios = agent.first_scenarios();

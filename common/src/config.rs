@@ -693,6 +693,9 @@ impl LearnerConfig {
 pub struct ActorConfig {
     /// Environments per actor process (stepped and rendered together).
     pub envs: usize,
+    /// Groups the environments are split into: while the second group's cameras render, the
+    /// first group's frames are encoded (1: one group, nothing overlapped).
+    pub lanes: usize,
     /// Transitions per published message.
     pub publish_batch: usize,
     /// Messages held while no replay service is alive; beyond this the oldest are dropped
@@ -725,6 +728,7 @@ impl Default for ActorConfig {
     fn default() -> Self {
         ActorConfig {
             envs: 8,
+            lanes: 2,
             publish_batch: 64,
             outbox_batches: 4096,
             encoder: "models/encoder-default".into(),
@@ -745,6 +749,9 @@ impl ActorConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.envs == 0 || self.envs > 256 {
             return Err(invalid("actor.envs", "must be between 1 and 256"));
+        }
+        if !(1..=2).contains(&self.lanes) {
+            return Err(invalid("actor.lanes", "must be 1 or 2"));
         }
         if self.publish_batch == 0 || self.publish_batch > 4096 {
             return Err(invalid("actor.publish_batch", "must be between 1 and 4096"));

@@ -50,6 +50,9 @@ pub struct ActorTimes {
     pub render_ms: f64,
     /// The encoder, on every new frame.
     pub encode_ms: f64,
+    /// One lane's cameras rendering while the other lane's frames are encoded (`actor.lanes`).
+    #[serde(default)]
+    pub overlap_ms: f64,
     /// Choosing the actions (the Q-network and ε) and building the transitions.
     pub act_ms: f64,
     /// Publishing transitions, episode summaries and status; taking in weights.

@@ -166,30 +166,54 @@ impl Layer {
         let (kernel, cin, stride, pad) = (self.kernel, self.cin, self.stride, self.pad);
         let k = kernel * kernel * cin;
         let image = side * side * cin;
+        let window = Window {
+            side,
+            kernel,
+            channels: cin,
+            stride,
+            pad,
+        };
         for (j, row) in cols.chunks_exact_mut(k).enumerate() {
             let r = first + j;
             let (b, pixel) = (r / (out * out), r % (out * out));
             let (oy, ox) = (pixel / out, pixel % out);
-            let src = &input[b * image..(b + 1) * image];
-            let x0 = (ox * stride) as isize - pad as isize;
-            for ky in 0..kernel {
-                let iy = (oy * stride + ky) as isize - pad as isize;
-                let dst = &mut row[ky * kernel * cin..(ky + 1) * kernel * cin];
-                if iy < 0 || iy >= side as isize {
-                    dst.fill(0.0);
-                } else if x0 >= 0 && x0 + kernel as isize <= side as isize {
-                    let at = (iy as usize * side + x0 as usize) * cin;
-                    dst.copy_from_slice(&src[at..at + kernel * cin]);
-                } else {
-                    for kx in 0..kernel {
-                        let ix = x0 + kx as isize;
-                        let d = &mut dst[kx * cin..(kx + 1) * cin];
-                        if ix < 0 || ix >= side as isize {
-                            d.fill(0.0);
-                        } else {
-                            let at = (iy as usize * side + ix as usize) * cin;
-                            d.copy_from_slice(&src[at..at + cin]);
-                        }
+            window.gather(&input[b * image..(b + 1) * image], oy, ox, row);
+        }
+    }
+}
+
+/// A convolution's window over one channels-last image.
+pub(crate) struct Window {
+    /// The image's side (pixels).
+    pub side: usize,
+    pub kernel: usize,
+    pub channels: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl Window {
+    /// One im2col row: `dst[(ky, kx, c)] = image[oy·s − p + ky, ox·s − p + kx, c]`, 0 outside.
+    pub fn gather(&self, image: &[f32], oy: usize, ox: usize, dst: &mut [f32]) {
+        let (side, kernel, cin) = (self.side, self.kernel, self.channels);
+        let x0 = (ox * self.stride) as isize - self.pad as isize;
+        for ky in 0..kernel {
+            let iy = (oy * self.stride + ky) as isize - self.pad as isize;
+            let dst = &mut dst[ky * kernel * cin..(ky + 1) * kernel * cin];
+            if iy < 0 || iy >= side as isize {
+                dst.fill(0.0);
+            } else if x0 >= 0 && x0 + kernel as isize <= side as isize {
+                let at = (iy as usize * side + x0 as usize) * cin;
+                dst.copy_from_slice(&image[at..at + kernel * cin]);
+            } else {
+                for kx in 0..kernel {
+                    let ix = x0 + kx as isize;
+                    let d = &mut dst[kx * cin..(kx + 1) * cin];
+                    if ix < 0 || ix >= side as isize {
+                        d.fill(0.0);
+                    } else {
+                        let at = (iy as usize * side + ix as usize) * cin;
+                        d.copy_from_slice(&image[at..at + cin]);
                     }
                 }
             }

@@ -10,6 +10,7 @@
 //! took 5–6× PyTorch's time for this step (BENCHMARKS.md), most of it in its own convolution
 //! loops.
 
+use crate::fast::Window;
 use crate::model::{Autoencoder, SLOPE};
 use burn::module::{Param, RunningState};
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
@@ -839,6 +840,13 @@ fn im2col(
     let image = side_big * side_big * c;
     let rows = batch * side_out * side_out;
     let per_task = rows.div_ceil(4 * rayon::current_num_threads()).max(1);
+    let window = Window {
+        side: side_big,
+        kernel: k,
+        channels: c,
+        stride: s,
+        pad: p,
+    };
     cols[..rows * row]
         .par_chunks_mut(row * per_task)
         .enumerate()
@@ -848,28 +856,7 @@ fn im2col(
                 let (b, pixel) = (r / (side_out * side_out), r % (side_out * side_out));
                 let (oy, ox) = (pixel / side_out, pixel % side_out);
                 let src = &big[b * image..(b + 1) * image];
-                let x0 = (ox * s) as isize - p as isize;
-                for ky in 0..k {
-                    let iy = (oy * s + ky) as isize - p as isize;
-                    let d = &mut dst[ky * k * c..(ky + 1) * k * c];
-                    if iy < 0 || iy >= side_big as isize {
-                        d.fill(0.0);
-                    } else if x0 >= 0 && x0 + k as isize <= side_big as isize {
-                        let at = (iy as usize * side_big + x0 as usize) * c;
-                        d.copy_from_slice(&src[at..at + k * c]);
-                    } else {
-                        for kx in 0..k {
-                            let ix = x0 + kx as isize;
-                            let dd = &mut d[kx * c..(kx + 1) * c];
-                            if ix < 0 || ix >= side_big as isize {
-                                dd.fill(0.0);
-                            } else {
-                                let at = (iy as usize * side_big + ix as usize) * c;
-                                dd.copy_from_slice(&src[at..at + c]);
-                            }
-                        }
-                    }
-                }
+                window.gather(src, oy, ox, dst);
             }
         });
 }

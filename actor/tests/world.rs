@@ -1,0 +1,64 @@
+//! The actor's environments in two lanes (the second lane rendering while the first lane's
+//! frames are encoded) step, show and encode what one lane does: the same reports every step,
+//! the same latents, across episode ends and restarts.
+
+use latentdrive_actor::agent::Agent;
+use latentdrive_actor::world::World;
+use latentdrive_common::config::{Config, TrackKind};
+use latentdrive_common::net::Clock;
+use latentdrive_common::status::ActorTimes;
+use latentdrive_common::transition::Latent;
+use latentdrive_perception::LatentEncoder;
+use latentdrive_sim::Gpu;
+use std::path::Path;
+
+fn world(lanes: usize, cfg: &mut Config, gpu: &std::sync::Arc<Gpu>) -> (World, Agent) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    cfg.actor.lanes = lanes;
+    let encoder = LatentEncoder::load(&root.join("models/encoder-default")).unwrap();
+    let agent = Agent::new(cfg, 0);
+    let world = World::new(cfg, &agent.first_scenarios(), encoder, gpu.clone()).unwrap();
+    (world, agent)
+}
+
+#[test]
+fn two_lanes_step_and_encode_as_one_lane() {
+    let mut cfg = Config::default();
+    cfg.sim.track = TrackKind::RightTurn;
+    cfg.actor.envs = 5; // lanes of 3 and 2
+    let gpu = Gpu::new().unwrap();
+    let (mut one, mut agent_one) = world(1, &mut cfg, &gpu);
+    let (mut two, mut agent_two) = world(2, &mut cfg, &gpu);
+    assert_eq!(two.len(), 5);
+    agent_one.start(one.latents_now());
+    agent_two.start(two.latents_now());
+    assert_eq!(agent_one.latents(), agent_two.latents());
+    let (mut next_one, mut next_two): (Vec<Latent>, Vec<Latent>) = (Vec::new(), Vec::new());
+    let (mut time, mut restarts) = (ActorTimes::default(), 0);
+    for step in 0..120 {
+        // Hard right on every env: episodes end (off the road) and restart along the way.
+        let actions = vec![cfg.sim.actions.len() - 1; 5];
+        let mut clock = Clock::start();
+        one.step_and_encode(&actions, &mut next_one, &mut clock, &mut time)
+            .unwrap();
+        two.step_and_encode(&actions, &mut next_two, &mut clock, &mut time)
+            .unwrap();
+        assert_eq!(one.infos, two.infos, "reports at step {step}");
+        assert_eq!(next_one, next_two, "latents at step {step}");
+        for i in 0..5 {
+            assert_eq!(one.rgb(i), two.rgb(i), "env {i}'s frame at step {step}");
+        }
+        let (mut t1, mut e1, mut t2, mut e2) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        agent_one.observe_into(&one.infos, &mut next_one, 1, &mut t1, &mut e1);
+        agent_two.observe_into(&two.infos, &mut next_two, 1, &mut t2, &mut e2);
+        assert_eq!(e1, e2);
+        restarts += e1.len();
+        one.restart(&e1, &mut agent_one, &mut clock, &mut time)
+            .unwrap();
+        two.restart(&e2, &mut agent_two, &mut clock, &mut time)
+            .unwrap();
+        assert_eq!(agent_one.latents(), agent_two.latents());
+    }
+    assert!(restarts >= 5, "only {restarts} episodes ended");
+    assert!(time.overlap_ms > 0.0);
+}
