@@ -149,7 +149,9 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
         let key = keys.transitions(k as u32);
         let sent = sent.clone();
         let seconds = args.seconds;
-        pubs.push(std::thread::spawn(move || -> Result<()> {
+        // Each thread hands its session back: closing a session drops what its queues still
+        // hold, so the sessions stay open until every transition is counted.
+        pubs.push(std::thread::spawn(move || -> Result<zenoh::Session> {
             let publisher = session
                 .declare_publisher(key)
                 .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -166,18 +168,23 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
                 seq += 1;
                 sent.fetch_add(batch as u64, Ordering::SeqCst);
             }
-            Ok(())
+            drop(publisher);
+            Ok(session)
         }));
     }
+    let mut sessions = Vec::new();
     for p in pubs {
-        p.join()
-            .map_err(|_| anyhow::anyhow!("publisher panicked"))??;
+        sessions.push(
+            p.join()
+                .map_err(|_| anyhow::anyhow!("publisher panicked"))??,
+        );
     }
     let total = sent.load(Ordering::SeqCst);
     let deadline = Instant::now() + Duration::from_secs(60);
     while accepted.load(Ordering::SeqCst) < total && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(20));
     }
+    drop(sessions);
     let ingest_secs = t0.elapsed().as_secs_f64() - 1.0; // status arrives up to 1 s late
     let got = accepted.load(Ordering::SeqCst);
     let ingest = got as f64 / ingest_secs.max(1e-3);
@@ -237,6 +244,7 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
         "publishers": args.publishers,
         "transitions_sent": total,
         "transitions_accepted": got,
+        "all_accepted": got == total,
         "requests_in_flight": cfg.learner.requests_in_flight,
         "next_batch_wait_ms_p50": p(0.5),
         "next_batch_wait_ms_p90": p(0.9),
