@@ -238,16 +238,52 @@ fn rows_per_task(rows: usize) -> usize {
 
 /// `dst[m, n] = lhs[m, k] × rhs[k, n]`, all row-major; `threaded`: on the pool's threads.
 fn matmul(lhs: &[f32], rhs: &[f32], dst: &mut [f32], m: usize, k: usize, n: usize, threaded: bool) {
-    assert!(lhs.len() >= m * k && rhs.len() >= k * n && dst.len() >= m * n);
+    let (lhs, rhs) = ((lhs, Operand::RowMajor(k)), (rhs, Operand::RowMajor(n)));
+    matmul_with(dst, [m, n, k], lhs, rhs, false, threaded);
+}
+
+/// A matrix operand: row-major with this row length, or the transpose of a row-major matrix
+/// with this row length.
+#[derive(Clone, Copy)]
+pub(crate) enum Operand {
+    RowMajor(usize),
+    Transposed(usize),
+}
+
+impl Operand {
+    /// (row stride, column stride) of the operand as gemm reads it.
+    fn strides(self) -> (isize, isize) {
+        match self {
+            Operand::RowMajor(n) => (n as isize, 1),
+            Operand::Transposed(n) => (1, n as isize),
+        }
+    }
+}
+
+/// `dst[m, n] (+)= lhs[m, k] × rhs[k, n]` (`accumulate`: added to what `dst` holds); `dst`
+/// row-major, the operands as their layouts say; `threaded`: on the pool's threads when the
+/// product is large enough to pay for them. The one call into `gemm` of both paths.
+pub(crate) fn matmul_with(
+    dst: &mut [f32],
+    [m, n, k]: [usize; 3],
+    (lhs, lhs_layout): (&[f32], Operand),
+    (rhs, rhs_layout): (&[f32], Operand),
+    accumulate: bool,
+    threaded: bool,
+) {
+    assert!(dst.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
+    let (lrs, lcs) = lhs_layout.strides();
+    let (rrs, rcs) = rhs_layout.strides();
     let threads = rayon::current_num_threads();
     let parallelism = if threaded && threads > 1 && m * n * k >= 1 << 18 {
         gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: the three buffers hold at least m×k, k×n and m×n floats (checked above), the
-    // strides describe row-major matrices of those shapes, and `dst` is borrowed mutably (no
-    // overlap with the inputs). With `read_dst` false, `dst`'s old contents are not read.
+    // SAFETY: the buffers hold at least m×n, m×k and k×n floats (checked above); the strides
+    // describe matrices of those shapes inside them (row-major, or the transpose of one);
+    // `dst` is borrowed mutably, so it overlaps neither input. Without `accumulate`, `dst`'s
+    // old contents are not read.
     unsafe {
         gemm::gemm(
             m,
@@ -256,14 +292,14 @@ fn matmul(lhs: &[f32], rhs: &[f32], dst: &mut [f32], m: usize, k: usize, n: usiz
             dst.as_mut_ptr(),
             1,
             n as isize,
-            false,
+            accumulate,
             lhs.as_ptr(),
-            1,
-            k as isize,
+            lcs,
+            lrs,
             rhs.as_ptr(),
-            1,
-            n as isize,
-            0.0,
+            rcs,
+            rrs,
+            1.0,
             1.0,
             false,
             false,

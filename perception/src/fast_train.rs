@@ -10,6 +10,7 @@
 //! took 5–6× PyTorch's time for this step (BENCHMARKS.md), most of it in its own convolution
 //! loops.
 
+use crate::fast::Operand::{self, RowMajor, Transposed};
 use crate::fast::Window;
 use crate::model::{Autoencoder, SLOPE};
 use burn::module::{Param, RunningState};
@@ -754,26 +755,7 @@ fn write_norm(bn: &mut BatchNorm, n: &Norm, device: &Device) {
     ));
 }
 
-/// A matrix operand: row-major with this row length, or the transpose of a row-major matrix
-/// with this row length.
-#[derive(Clone, Copy)]
-enum Operand {
-    RowMajor(usize),
-    Transposed(usize),
-}
-use Operand::{RowMajor, Transposed};
-
-impl Operand {
-    /// (row stride, column stride) of the operand as gemm reads it.
-    fn strides(self) -> (isize, isize) {
-        match self {
-            RowMajor(n) => (n as isize, 1),
-            Transposed(n) => (1, n as isize),
-        }
-    }
-}
-
-/// `dst[m, n] (+)= lhs[m, k] × rhs[k, n]`; `dst` row-major.
+/// `dst[m, n] (+)= lhs[m, k] × rhs[k, n]`; `dst` row-major; on the pool's threads when large.
 #[allow(clippy::too_many_arguments)]
 fn matmul(
     dst: &mut [f32],
@@ -786,41 +768,8 @@ fn matmul(
     rhs_layout: Operand,
     accumulate: bool,
 ) {
-    assert!(dst.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
-    let (lrs, lcs) = lhs_layout.strides();
-    let (rrs, rcs) = rhs_layout.strides();
-    let threads = rayon::current_num_threads();
-    let parallelism = if threads > 1 && m * n * k >= 1 << 18 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: the buffers hold at least m×n, m×k and k×n floats (checked above); the strides
-    // describe matrices of those shapes inside them (row-major, or the transpose of one);
-    // `dst` is borrowed mutably, so it overlaps neither input.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lcs,
-            lrs,
-            rhs.as_ptr(),
-            rcs,
-            rrs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
+    let (lhs, rhs) = ((lhs, lhs_layout), (rhs, rhs_layout));
+    crate::fast::matmul_with(dst, [m, n, k], lhs, rhs, accumulate, true);
 }
 
 /// `cols[b·out·out + pixel, (ky, kx, c)] = big[b, oy·s − p + ky, ox·s − p + kx, c]` (0 outside).
