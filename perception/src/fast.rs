@@ -34,53 +34,38 @@ struct Layer {
 impl Layer {
     /// The layer of `conv`, followed by `norm` (folded in) when given.
     fn new(conv: &Conv2d, norm: Option<&BatchNorm>, leaky: bool) -> Layer {
-        let [cout, cin, kh, kw] = conv.weight.val().dims();
-        assert_eq!(kh, kw, "square kernels only");
-        let w = to_vec(conv.weight.val());
-        let mut bias = conv
-            .bias
-            .as_ref()
-            .map_or_else(|| vec![0.0; cout], |b| to_vec(b.val()));
+        let ConvMatrix {
+            mut weight,
+            mut bias,
+            kernel,
+            stride,
+            pad,
+            cin,
+            cout,
+        } = ConvMatrix::of(conv);
         // BatchNorm in inference: y = γ·(x − μ)/√(σ² + ε) + β, i.e. a scale and a shift per
         // output channel, folded into the weights and bias.
-        let mut scale = vec![1.0f32; cout];
         if let Some(n) = norm {
             let (gamma, beta) = (to_vec(n.gamma.val()), to_vec(n.beta.val()));
             let (mean, var) = (
                 to_vec(n.running_mean.value()),
                 to_vec(n.running_var.value()),
             );
+            let scale: Vec<f32> = (0..cout)
+                .map(|o| gamma[o] / (var[o] + n.epsilon as f32).sqrt())
+                .collect();
             for o in 0..cout {
-                scale[o] = gamma[o] / (var[o] + n.epsilon as f32).sqrt();
                 bias[o] = (bias[o] - mean[o]) * scale[o] + beta[o];
             }
-        }
-        let mut weight = vec![0.0f32; kh * kw * cin * cout];
-        for o in 0..cout {
-            for c in 0..cin {
-                for ky in 0..kh {
-                    for kx in 0..kw {
-                        let row = (ky * kw + kx) * cin + c;
-                        weight[row * cout + o] = w[((o * cin + c) * kh + ky) * kw + kx] * scale[o];
-                    }
+            for row in weight.chunks_exact_mut(cout) {
+                for (w, s) in row.iter_mut().zip(&scale) {
+                    *w *= s;
                 }
             }
         }
-        let pad = match conv.padding {
-            PaddingConfig2d::Explicit(top, left, bottom, right) => {
-                assert!(
-                    top == left && left == bottom && bottom == right,
-                    "symmetric padding only"
-                );
-                top
-            }
-            PaddingConfig2d::Valid => 0,
-            ref other => panic!("padding {other:?} is not used by the encoder"),
-        };
-        assert_eq!(conv.stride[0], conv.stride[1], "equal strides only");
         Layer {
-            kernel: kh,
-            stride: conv.stride[0],
+            kernel,
+            stride,
             pad,
             cin,
             cout,
@@ -309,10 +294,67 @@ pub(crate) fn matmul_with(
     }
 }
 
-fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+pub(crate) fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data()
         .try_into_vec::<f32>()
-        .expect("the encoder's tensors are f32")
+        .expect("the model's tensors are f32")
+}
+
+/// A convolution as one matrix product: its weights as `[(ky, kx, c), cout]` (the im2col row
+/// order, channels last), its bias, and its shape.
+pub(crate) struct ConvMatrix {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub kernel: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub cin: usize,
+    pub cout: usize,
+}
+
+impl ConvMatrix {
+    /// burn's `[cout, cin, k, k]` weights reordered; square kernels, equal strides and
+    /// symmetric padding only (the encoder's).
+    pub fn of(conv: &Conv2d) -> ConvMatrix {
+        let [cout, cin, kh, kw] = conv.weight.val().dims();
+        assert_eq!(kh, kw, "square kernels only");
+        assert_eq!(conv.stride[0], conv.stride[1], "equal strides only");
+        let w = to_vec(conv.weight.val());
+        let mut weight = vec![0.0f32; kh * kw * cin * cout];
+        for o in 0..cout {
+            for c in 0..cin {
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let row = (ky * kw + kx) * cin + c;
+                        weight[row * cout + o] = w[((o * cin + c) * kh + ky) * kw + kx];
+                    }
+                }
+            }
+        }
+        let pad = match conv.padding {
+            PaddingConfig2d::Explicit(top, left, bottom, right) => {
+                assert!(
+                    top == left && left == bottom && bottom == right,
+                    "symmetric padding only"
+                );
+                top
+            }
+            PaddingConfig2d::Valid => 0,
+            ref other => panic!("padding {other:?} is not used by the encoder"),
+        };
+        ConvMatrix {
+            weight,
+            bias: conv
+                .bias
+                .as_ref()
+                .map_or_else(|| vec![0.0; cout], |b| to_vec(b.val())),
+            kernel: kh,
+            stride: conv.stride[0],
+            pad,
+            cin,
+            cout,
+        }
+    }
 }
 
 /// Buffers reused between calls: the input, and for each layer its im2col matrix and output.

@@ -11,11 +11,11 @@
 //! loops.
 
 use crate::fast::Operand::{self, RowMajor, Transposed};
-use crate::fast::Window;
+use crate::fast::{ConvMatrix, Window, to_vec};
 use crate::model::{Autoencoder, SLOPE};
 use burn::module::{Param, RunningState};
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
-use burn::nn::{BatchNorm, PaddingConfig2d};
+use burn::nn::BatchNorm;
 use burn::prelude::*;
 use latentdrive_common::classes::NUM_CLASSES;
 use latentdrive_sim::{IMAGE_SIZE, LABEL_BYTES, RGB_BYTES};
@@ -143,43 +143,17 @@ pub struct FastTrain {
     loss_seconds: f64,
 }
 
-fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .try_into_vec::<f32>()
-        .expect("the model's tensors are f32")
-}
-
 fn conv_linear(conv: &Conv2d) -> Linear {
-    let [cout, cin, k, _] = conv.weight.val().dims();
-    let w = to_vec(conv.weight.val());
-    let mut weight = vec![0.0; k * k * cin * cout];
-    for o in 0..cout {
-        for c in 0..cin {
-            for ky in 0..k {
-                for kx in 0..k {
-                    weight[((ky * k + kx) * cin + c) * cout + o] =
-                        w[((o * cin + c) * k + ky) * k + kx];
-                }
-            }
-        }
-    }
-    let p = match conv.padding {
-        PaddingConfig2d::Explicit(p, ..) => p,
-        _ => 0,
-    };
-    let bias = conv
-        .bias
-        .as_ref()
-        .map_or(vec![0.0; cout], |b| to_vec(b.val()));
+    let m = ConvMatrix::of(conv);
     Linear {
         transposed: false,
-        k,
-        s: conv.stride[0],
-        p,
-        cin,
-        cout,
-        weight: Weight::new(weight),
-        bias: Weight::new(bias),
+        k: m.kernel,
+        s: m.stride,
+        p: m.pad,
+        cin: m.cin,
+        cout: m.cout,
+        weight: Weight::new(m.weight),
+        bias: Weight::new(m.bias),
     }
 }
 
