@@ -390,6 +390,14 @@ pub struct EvalArgs {
     /// Data set to evaluate on (recorded with another seed than the training one).
     #[arg(long)]
     pub data: PathBuf,
+    /// A label-autoencoder model folder (trained with `perception.input = "labels"`, e.g. by
+    /// config/encoder-ceiling.toml): its IoU on the same frames, the ceiling of any RGB
+    /// encoder with this bottleneck, is reported beside the model's.
+    #[arg(long)]
+    pub ceiling: Option<PathBuf>,
+    /// Write one picture per weather (grid-<weather>.png: RGB | truth | prediction) here.
+    #[arg(long)]
+    pub grids: Option<PathBuf>,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -423,7 +431,7 @@ pub struct WorldArgs {
     /// Track layout: straight, right-turn, left-turn, curvy [default: the config's].
     #[arg(long)]
     pub track: Option<TrackKind>,
-    /// Weather: clear, overcast, wet, sunset, fog [default: the config's].
+    /// Weather: clear, overcast, wet, sunset, fog, night, heavy-rain [default: the config's].
     #[arg(long)]
     pub weather: Option<Weather>,
 }
@@ -460,7 +468,7 @@ pub struct BenchArgs {
 
 #[derive(Debug, Args)]
 pub struct DemoArgs {
-    /// Weather: clear, overcast, wet, sunset, fog [default: the config's].
+    /// Weather: clear, overcast, wet, sunset, fog, night, heavy-rain [default: the config's].
     #[arg(long)]
     pub weather: Option<Weather>,
     /// Seed the tracks are built from.

@@ -11,8 +11,8 @@ use crate::progress::Progress;
 use crate::roles::RoleSpec;
 use anyhow::{Context, Result};
 use latentdrive_common::classes::colorize;
-use latentdrive_common::config::NetMode;
 use latentdrive_common::config::{Config, TrackKind};
+use latentdrive_common::config::{NetMode, PerceptionInput};
 use latentdrive_common::image::{hstack, vstack, write_rgb_png};
 use latentdrive_common::keys::Role;
 use latentdrive_common::status::RoleStatus;
@@ -310,9 +310,26 @@ fn toml_section<T: serde::Serialize>(name: &str, value: &T) -> String {
 }
 
 fn perception_eval(config: Config, args: EvalArgs) -> Result<()> {
+    use latentdrive_perception::{eval, train};
     latentdrive_perception::encoder::set_threads(config.perception.threads);
-    let (model, manifest) = latentdrive_perception::train::load_model(&args.model)?;
-    let data = latentdrive_perception::dataset::read_dataset(&args.data)?;
+    let (model, manifest) = train::load_model(&args.model)
+        .with_context(|| format!("loading the model {}", args.model.display()))?;
+    let ceiling = match &args.ceiling {
+        Some(dir) => {
+            let (m, mf) = train::load_model(dir)
+                .with_context(|| format!("loading the ceiling model {}", dir.display()))?;
+            anyhow::ensure!(
+                mf.reads == PerceptionInput::Labels,
+                "{}: not a label autoencoder (it reads the camera); train one with \
+                 perception.input = \"labels\" (config/encoder-ceiling.toml)",
+                dir.display()
+            );
+            Some((dir, m))
+        }
+        None => None,
+    };
+    let data = latentdrive_perception::dataset::read_dataset(&args.data)
+        .with_context(|| format!("reading {}", args.data.display()))?;
     let held_out = manifest
         .dataset
         .as_ref()
@@ -320,30 +337,84 @@ fn perception_eval(config: Config, args: EvalArgs) -> Result<()> {
             s.held_out_weather.clone()
         });
     let device = latentdrive_perception::encoder::device();
-    let bar = Progress::new(data.frames.len() as u64, "frames");
-    let report =
-        latentdrive_perception::eval::evaluate(&model, &data.frames, &held_out, &device, |k| {
-            bar.set(k as u64)
+    let total = data.frames.len() * if ceiling.is_some() { 2 } else { 1 };
+    let bar = Progress::new(total as u64, "frames");
+    let mut report = eval::evaluate(
+        &model,
+        manifest.reads,
+        &data.frames,
+        &held_out,
+        &device,
+        |k| bar.set(k as u64),
+    );
+    if let Some((dir, m)) = &ceiling {
+        let all: Vec<_> = data.frames.iter().collect();
+        let n = data.frames.len();
+        let c = eval::confusion(m, PerceptionInput::Labels, &all, 16, &device, |k| {
+            bar.set((n + k) as u64)
         });
+        report.ceiling = Some(eval::Ceiling {
+            model: dir.display().to_string(),
+            report: c.report(n),
+        });
+    }
     bar.finish();
+    if let Some(dir) = &args.grids {
+        for path in train::weather_grids(&model, manifest.reads, &data.frames, dir)? {
+            tracing::info!(grid = %path.display(), "written");
+        }
+    }
     if args.json {
         crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
-        for (name, split) in [
-            ("seen weather", &report.seen),
-            ("held-out weather", &report.held_out),
-        ] {
-            crate::outln!(
-                "{name}: {} frames, mIoU {:.3}, pixel accuracy {:.3}",
-                split.frames,
-                split.miou,
-                split.pixel_acc
-            )?;
-            for (class, iou) in &split.iou {
-                crate::outln!("  {class:<13} {iou:.3}")?;
-            }
-        }
+        print_iou_table(&report)?;
     }
+    Ok(())
+}
+
+/// `perception eval`'s table: one row per class, one column per weather (held-out ones marked
+/// *), then the seen and held-out splits and the ceiling when there is one.
+fn print_iou_table(report: &latentdrive_perception::eval::EvalReport) -> Result<()> {
+    let mut cols: Vec<(String, &latentdrive_perception::eval::SplitReport)> = report
+        .by_weather
+        .iter()
+        .map(|(w, r)| {
+            let held = report.held_out_weather.iter().any(|h| h.name() == w);
+            (format!("{w}{}", if held { "*" } else { "" }), r)
+        })
+        .collect();
+    cols.push(("seen".into(), &report.seen));
+    cols.push(("held out*".into(), &report.held_out));
+    if let Some(c) = &report.ceiling {
+        cols.push(("ceiling".into(), &c.report));
+    }
+    let head: Vec<&str> = cols.iter().map(|(n, _)| n.as_str()).collect();
+    crate::outln!("| class | {} |", head.join(" | "))?;
+    crate::outln!("| --- |{}", " --- |".repeat(cols.len()))?;
+    let cell = |r: &latentdrive_perception::eval::SplitReport, class: &str| {
+        r.iou
+            .get(class)
+            .map_or("—".to_string(), |v| format!("{v:.3}"))
+    };
+    for class in latentdrive_common::Class::ALL {
+        let row: Vec<String> = cols.iter().map(|(_, r)| cell(r, class.name())).collect();
+        crate::outln!("| {} | {} |", class.name(), row.join(" | "))?;
+    }
+    let row = |f: &dyn Fn(&latentdrive_perception::eval::SplitReport) -> String| {
+        cols.iter()
+            .map(|(_, r)| f(r))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    };
+    crate::outln!(
+        "| **mean IoU** | {} |",
+        row(&|r| format!("**{:.3}**", r.miou))
+    )?;
+    crate::outln!(
+        "| pixel accuracy | {} |",
+        row(&|r| format!("{:.3}", r.pixel_acc))
+    )?;
+    crate::outln!("| frames | {} |", row(&|r| r.frames.to_string()))?;
     Ok(())
 }
 

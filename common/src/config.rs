@@ -68,15 +68,21 @@ pub enum Weather {
     Wet,
     Sunset,
     Fog,
+    /// Dark, lit by the car's own headlights.
+    Night,
+    /// Dense spray, streaks of rain across the image, a soaked road.
+    HeavyRain,
 }
 
 impl Weather {
-    pub const ALL: [Weather; 5] = [
+    pub const ALL: [Weather; 7] = [
         Weather::Clear,
         Weather::Overcast,
         Weather::Wet,
         Weather::Sunset,
         Weather::Fog,
+        Weather::Night,
+        Weather::HeavyRain,
     ];
 
     pub fn name(self) -> &'static str {
@@ -86,6 +92,8 @@ impl Weather {
             Weather::Wet => "wet",
             Weather::Sunset => "sunset",
             Weather::Fog => "fog",
+            Weather::Night => "night",
+            Weather::HeavyRain => "heavy-rain",
         }
     }
 }
@@ -308,13 +316,15 @@ pub struct PerceptionConfig {
     /// Random photometric changes of training images (colour cast, brightness, contrast,
     /// desaturation, haze) so that the latent ignores weather-like changes.
     pub augment: bool,
+    /// What the model reads: "rgb" (the camera) or "labels" (the label autoencoder).
+    pub input: PerceptionInput,
 }
 
 impl Default for PerceptionConfig {
     fn default() -> Self {
         PerceptionConfig {
             preset: "tiny".into(),
-            held_out_weather: vec![Weather::Sunset],
+            held_out_weather: vec![Weather::Sunset, Weather::Night, Weather::HeavyRain],
             batch_size: 16,
             learning_rate: 1e-3,
             train_steps: 6000,
@@ -322,6 +332,7 @@ impl Default for PerceptionConfig {
             seed: 7,
             threads: 0,
             augment: true,
+            input: PerceptionInput::Rgb,
         }
     }
 }
@@ -351,6 +362,17 @@ impl PerceptionConfig {
         }
         Ok(())
     }
+}
+
+/// What a perception model reads: the camera image, or (the label autoencoder, whose IoU is
+/// the ceiling of any RGB encoder with the same bottleneck) the true label image, drawn in the
+/// class colours of [`crate::classes::colorize`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PerceptionInput {
+    #[default]
+    Rgb,
+    Labels,
 }
 
 /// `[run]`: where a run lives and what it is called on the network.

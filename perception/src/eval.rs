@@ -6,10 +6,21 @@ use crate::model::Autoencoder;
 use burn::prelude::*;
 use latentdrive_common::Class;
 use latentdrive_common::classes::NUM_CLASSES;
-use latentdrive_common::config::Weather;
+use latentdrive_common::classes::colorize;
+use latentdrive_common::config::{PerceptionInput, Weather};
 use latentdrive_sim::{LABEL_BYTES, RGB_BYTES};
 use serde::Serialize;
+use std::borrow::Cow;
 use std::collections::BTreeMap;
+
+/// What a model reading `input` is shown of `frame`: its camera image, or its label image in
+/// the class colours (the label autoencoder).
+pub fn model_input(input: PerceptionInput, frame: &Frame) -> Cow<'_, [u8]> {
+    match input {
+        PerceptionInput::Rgb => Cow::Borrowed(&frame.rgb),
+        PerceptionInput::Labels => Cow::Owned(colorize(&frame.labels)),
+    }
+}
 
 /// Pixel counts by (true class, predicted class).
 #[derive(Clone, Debug, PartialEq)]
@@ -37,6 +48,15 @@ impl Confusion {
         for (&t, &p) in truth.iter().zip(pred) {
             if (t as usize) < NUM_CLASSES && (p as usize) < NUM_CLASSES {
                 self.0[t as usize][p as usize] += 1;
+            }
+        }
+    }
+
+    /// Adds `other`'s counts.
+    pub fn merge(&mut self, other: &Confusion) {
+        for (row, o) in self.0.iter_mut().zip(&other.0) {
+            for (x, y) in row.iter_mut().zip(o) {
+                *x += y;
             }
         }
     }
@@ -80,6 +100,21 @@ pub struct EvalReport {
     pub seen: SplitReport,
     pub held_out: SplitReport,
     pub held_out_weather: Vec<Weather>,
+    /// Each weather of the data set alone, by name.
+    pub by_weather: BTreeMap<String, SplitReport>,
+    /// The label autoencoder's figures on the same frames, when `perception eval --ceiling`
+    /// names one: labels are the same in every weather, so one split.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ceiling: Option<Ceiling>,
+}
+
+/// The label autoencoder's figures: the IoU no RGB encoder with the same bottleneck can pass.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Ceiling {
+    /// Its model folder.
+    pub model: String,
+    #[serde(flatten)]
+    pub report: SplitReport,
 }
 
 /// Predicted class ids (argmax of the logits) of `batch` RGB images.
@@ -96,10 +131,11 @@ pub fn predict(model: &Autoencoder, rgb: &[u8], batch: usize, device: &Device) -
         .collect()
 }
 
-/// Confusion of `model` over `frames`, in batches of `batch`; `progress` hears the frames done
-/// after each batch.
+/// Confusion of `model` (reading `input`) over `frames`, in batches of `batch`; `progress`
+/// hears the frames done after each batch.
 pub fn confusion(
     model: &Autoencoder,
+    input: PerceptionInput,
     frames: &[&Frame],
     batch: usize,
     device: &Device,
@@ -110,7 +146,7 @@ pub fn confusion(
     for chunk in frames.chunks(batch.max(1)) {
         let mut rgb = Vec::with_capacity(chunk.len() * RGB_BYTES);
         for f in chunk {
-            rgb.extend_from_slice(&f.rgb);
+            rgb.extend_from_slice(&model_input(input, f));
         }
         let pred = predict(model, &rgb, chunk.len(), device);
         for (k, f) in chunk.iter().enumerate() {
@@ -122,23 +158,42 @@ pub fn confusion(
     conf
 }
 
-/// Evaluates `model` on `frames`, split by whether their weather is held out; `progress` hears
-/// the frames done of all (seen weather first).
+/// Evaluates `model` (reading `input`) on `frames`, weather by weather, and split by whether
+/// their weather is held out; `progress` hears the frames done of all.
 pub fn evaluate(
     model: &Autoencoder,
+    input: PerceptionInput,
     frames: &[Frame],
     held_out: &[Weather],
     device: &Device,
     mut progress: impl FnMut(usize),
 ) -> EvalReport {
-    let (out, seen): (Vec<&Frame>, Vec<&Frame>) = frames
-        .iter()
-        .partition(|f| held_out.contains(&f.info.weather));
-    let n_seen = seen.len();
+    let (mut seen, mut out) = (Confusion::default(), Confusion::default());
+    let (mut n_seen, mut n_out) = (0, 0);
+    let mut by_weather = BTreeMap::new();
+    let mut done = 0;
+    for w in Weather::ALL {
+        let of_w: Vec<&Frame> = frames.iter().filter(|f| f.info.weather == w).collect();
+        if of_w.is_empty() {
+            continue;
+        }
+        let c = confusion(model, input, &of_w, 16, device, |k| progress(done + k));
+        done += of_w.len();
+        if held_out.contains(&w) {
+            out.merge(&c);
+            n_out += of_w.len();
+        } else {
+            seen.merge(&c);
+            n_seen += of_w.len();
+        }
+        by_weather.insert(w.name().to_string(), c.report(of_w.len()));
+    }
     EvalReport {
-        seen: confusion(model, &seen, 16, device, &mut progress).report(seen.len()),
-        held_out: confusion(model, &out, 16, device, |k| progress(n_seen + k)).report(out.len()),
+        seen: seen.report(n_seen),
+        held_out: out.report(n_out),
         held_out_weather: held_out.to_vec(),
+        by_weather,
+        ceiling: None,
     }
 }
 
@@ -158,5 +213,16 @@ mod tests {
         assert!((r.iou["sidewalk"] - 0.5).abs() < 1e-12);
         assert_eq!(r.iou.len(), 2, "absent classes are not averaged");
         assert!((r.miou - (2.0 / 3.0 + 0.5) / 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn merged_confusions_count_both() {
+        let (mut a, mut b) = (Confusion::default(), Confusion::default());
+        a.add(&[7, 7], &[7, 8]);
+        b.add(&[8, 7], &[8, 7]);
+        a.merge(&b);
+        let mut whole = Confusion::default();
+        whole.add(&[7, 7, 8, 7], &[7, 8, 8, 7]);
+        assert_eq!(a, whole);
     }
 }

@@ -5,6 +5,7 @@ use crate::model::{LATENT, Widths};
 use burn::module::Module;
 use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
 use latentdrive_common::Class;
+use latentdrive_common::config::PerceptionInput;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -97,6 +98,10 @@ pub struct Manifest {
     /// Input: `[3, 128, 128]` RGB, channels first, `x / 127.5 − 1`.
     pub input: [usize; 3],
     pub input_scaling: String,
+    /// What the model reads: the camera, or (the label autoencoder) the label image drawn in
+    /// the class colours, scaled the same way. Manifests from before it read the camera.
+    #[serde(default)]
+    pub reads: PerceptionInput,
     pub latent: usize,
     /// Class ids and names of the 13 output channels.
     pub classes: Vec<(u8, String)>,
@@ -131,6 +136,7 @@ impl Manifest {
                 latentdrive_sim::IMAGE_SIZE as usize,
             ],
             input_scaling: "rgb / 127.5 - 1".into(),
+            reads: PerceptionInput::Rgb,
             latent: LATENT,
             classes: Class::ALL
                 .iter()

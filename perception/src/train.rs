@@ -9,7 +9,7 @@ use crate::dataset::{
     Dataset, DatasetError, DatasetStats, Frame, class_weights, count_classes, read_dataset,
 };
 use crate::encoder::{device, rgb_to_tensor};
-use crate::eval::{SplitReport, confusion, predict};
+use crate::eval::{SplitReport, confusion, model_input, predict};
 use crate::fast_train::FastTrain;
 use crate::model::{Autoencoder, Preset, weighted_cross_entropy};
 use crate::store::{Manifest, Naming, StoreError, load_weights, save_weights, write_atomic};
@@ -18,7 +18,7 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use latentdrive_common::Rng;
 use latentdrive_common::classes::{NUM_CLASSES, colorize};
-use latentdrive_common::config::{PerceptionConfig, Weather};
+use latentdrive_common::config::{PerceptionConfig, PerceptionInput, Weather};
 use latentdrive_common::image::{ImageError, hstack, vstack, write_rgb_png};
 use latentdrive_sim::{IMAGE_SIZE, LABEL_BYTES, RGB_BYTES};
 use serde::{Deserialize, Serialize};
@@ -243,8 +243,9 @@ impl Trainer {
         let mut labels = Vec::with_capacity(frames.len() * LABEL_BYTES);
         for f in frames {
             let at = rgb.len();
-            rgb.extend_from_slice(&f.rgb);
-            if self.cfg.augment {
+            rgb.extend_from_slice(&model_input(self.cfg.input, f));
+            // Photometric changes are the camera's: a label image is never altered.
+            if self.cfg.augment && self.cfg.input == PerceptionInput::Rgb {
                 augment(&mut rgb[at..], &mut rng);
             }
             labels.extend_from_slice(&f.labels);
@@ -351,6 +352,14 @@ impl Trainer {
         let state: CheckpointState = serde_json::from_str(&text)
             .map_err(|e| TrainError::Invalid(format!("{}: {e}", state_path.display())))?;
         self.check_preset(&state.config.preset, &state_path)?;
+        if state.config.input != self.cfg.input {
+            return Err(TrainError::Invalid(format!(
+                "{}: a checkpoint of a model reading {:?}, the configuration reads {:?}",
+                state_path.display(),
+                state.config.input,
+                self.cfg.input
+            )));
+        }
         load_weights(&mut self.model, &ck.join("model.safetensors"), Naming::Burn)?;
         self.model_changed();
         let adam_path = ck.join(ADAM_FILE);
@@ -377,9 +386,10 @@ impl Trainer {
     }
 }
 
-/// A picture of `frames`: one row each, RGB | truth | prediction.
+/// A picture of `frames`: one row each, RGB | truth | prediction (of `model` reading `input`).
 pub fn prediction_grid(
     model: &Autoencoder,
+    input: PerceptionInput,
     frames: &[&Frame],
     path: &Path,
 ) -> Result<(), TrainError> {
@@ -387,7 +397,7 @@ pub fn prediction_grid(
     let model = model.clone().to_device(&device);
     let mut rows = Vec::new();
     for f in frames {
-        let pred = predict(&model, &f.rgb, 1, &device);
+        let pred = predict(&model, &model_input(input, f), 1, &device);
         let truth = colorize(&f.labels);
         let pred = colorize(&pred);
         let (row, _) = hstack(
@@ -406,6 +416,31 @@ pub fn prediction_grid(
     let (img, height) = vstack(&parts, width, 2);
     write_rgb_png(path, width, height, &img)?;
     Ok(())
+}
+
+/// One picture per weather of `frames` (`grid-<weather>.png` in `dir`, six rows each, spread
+/// over the data set): RGB | truth | prediction. Returns the files written.
+pub fn weather_grids(
+    model: &Autoencoder,
+    input: PerceptionInput,
+    frames: &[Frame],
+    dir: &Path,
+) -> Result<Vec<PathBuf>, TrainError> {
+    std::fs::create_dir_all(dir).map_err(|source| TrainError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let mut written = Vec::new();
+    for w in Weather::ALL {
+        let of_w: Vec<&Frame> = frames.iter().filter(|f| f.info.weather == w).collect();
+        if of_w.is_empty() {
+            continue;
+        }
+        let path = dir.join(format!("grid-{}.png", w.name()));
+        prediction_grid(model, input, &every_nth(&of_w, 6), &path)?;
+        written.push(path);
+    }
+    Ok(written)
 }
 
 fn every_nth<'a>(frames: &[&'a Frame], n: usize) -> Vec<&'a Frame> {
@@ -484,6 +519,7 @@ pub fn train(
         cfg.train_steps,
         cfg.seed,
     );
+    manifest.reads = cfg.input;
     // A resumed run started where its first part did; a fresh one from `init`, if given.
     manifest.initialized_from = if resumed {
         Manifest::load(out).ok().and_then(|m| m.initialized_from)
@@ -522,8 +558,10 @@ pub fn train(
                 (String::new(), String::new(), String::new());
             if checkpoint {
                 let model = trainer.inference_model().to_device(&plain);
-                let s = confusion(&model, &val_seen, 16, &plain, |_| {}).report(val_seen.len());
-                let o = confusion(&model, &val_out, 16, &plain, |_| {}).report(val_out.len());
+                let s = confusion(&model, cfg.input, &val_seen, 16, &plain, |_| {})
+                    .report(val_seen.len());
+                let o = confusion(&model, cfg.input, &val_out, 16, &plain, |_| {})
+                    .report(val_out.len());
                 seen_miou = format!("{:.4}", s.miou);
                 out_miou = format!("{:.4}", o.miou);
                 seen_acc = format!("{:.4}", s.pixel_acc);
@@ -564,7 +602,7 @@ pub fn train(
     )?;
     let mut grid_frames = every_nth(&val_out, 4);
     grid_frames.extend(every_nth(&val_seen, 4));
-    prediction_grid(&model, &grid_frames, &out.join("grid.png"))?;
+    prediction_grid(&model, cfg.input, &grid_frames, &out.join("grid.png"))?;
     let seconds = start.elapsed().as_secs_f64();
     let steps_done = trainer.step - first_step;
     Ok(TrainReport {
@@ -572,8 +610,10 @@ pub fn train(
         final_loss: loss,
         seconds,
         seconds_per_step: seconds / steps_done.max(1) as f64,
-        val_seen: confusion(&model, &val_seen, 16, &plain, |_| {}).report(val_seen.len()),
-        val_held_out: confusion(&model, &val_out, 16, &plain, |_| {}).report(val_out.len()),
+        val_seen: confusion(&model, cfg.input, &val_seen, 16, &plain, |_| {})
+            .report(val_seen.len()),
+        val_held_out: confusion(&model, cfg.input, &val_out, 16, &plain, |_| {})
+            .report(val_out.len()),
     })
 }
 

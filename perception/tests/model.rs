@@ -351,3 +351,44 @@ fn a_trainer_is_a_function_of_its_seed_while_others_train() {
     assert!(same_start, "the same initial weights");
     assert!(same_steps, "the same losses and weights after each step");
 }
+
+#[test]
+fn a_label_autoencoder_reads_the_labels_in_class_colours_and_never_the_camera() {
+    use latentdrive_common::config::PerceptionInput;
+    // These frames' camera images are their label images in the class colours, so a label
+    // autoencoder (whose photometric augmentation must stay off) and an unaugmented camera
+    // model see the same bytes: the same losses, bit for bit.
+    let frames = frames();
+    let losses = |cfg: &PerceptionConfig, frames: &[Frame]| {
+        let refs: Vec<&Frame> = frames.iter().collect();
+        let mut t = Trainer::new(cfg, loss_weights(None, &refs)).unwrap();
+        (0..3).map(|_| t.step_on(&refs)).collect::<Vec<f32>>()
+    };
+    let base = PerceptionConfig {
+        preset: "tiny".into(),
+        batch_size: 4,
+        ..PerceptionConfig::default()
+    };
+    let labels = PerceptionConfig {
+        input: PerceptionInput::Labels,
+        augment: true,
+        ..base.clone()
+    };
+    let camera = PerceptionConfig {
+        input: PerceptionInput::Rgb,
+        augment: false,
+        ..base
+    };
+    let of_labels = losses(&labels, &frames);
+    assert_eq!(of_labels, losses(&camera, &frames));
+    // Another camera image, the same labels: the label autoencoder does not notice, a camera
+    // model does.
+    let mut scrambled = frames.clone();
+    for f in &mut scrambled {
+        for (i, b) in f.rgb.iter_mut().enumerate() {
+            *b = (i * 31 % 251) as u8;
+        }
+    }
+    assert_eq!(of_labels, losses(&labels, &scrambled));
+    assert_ne!(of_labels, losses(&camera, &scrambled));
+}

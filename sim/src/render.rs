@@ -141,6 +141,10 @@ struct ViewUniform {
     sky: [f32; 4],
     fog: [f32; 4],
     params: [f32; 4],
+    /// xyz: where the headlights point (the heading, 8° down), w: their strength.
+    head: [f32; 4],
+    /// x: rain streaks.
+    extra: [f32; 4],
 }
 
 fn v4(a: [f32; 3], w: f32) -> [f32; 4] {
@@ -456,6 +460,14 @@ impl Renderer {
                     w.exposure,
                     if view.dashed_centre { 1.0 } else { 0.0 },
                 ],
+                // Dipped beams: along the heading, aimed 8° down at the road.
+                head: [
+                    view.camera.yaw.cos() * 0.990,
+                    view.camera.yaw.sin() * 0.990,
+                    -0.139,
+                    w.headlights,
+                ],
+                extra: [w.rain, 0.0, 0.0, 0.0],
             };
             let at = i * UNIFORM_STRIDE as usize;
             self.uniform_scratch[at..at + std::mem::size_of::<ViewUniform>()]

@@ -13,6 +13,10 @@ struct View {
     fog: vec4<f32>,
     // x: wetness, y: saturation, z: exposure, w: 1 if the centre line is dashed
     params: vec4<f32>,
+    // xyz: where the headlights point (unit), w: their strength (0: off)
+    head: vec4<f32>,
+    // x: rain streaks, 0 … 1
+    extra: vec4<f32>,
 };
 
 @group(0) @binding(0) var<uniform> view: View;
@@ -113,13 +117,28 @@ fn fs_main(in: VsOut) -> FsOut {
     }
 
     let diffuse = max(dot(n, normalize(view.sun_dir.xyz)), 0.0);
-    var color = albedo * (view.ambient.rgb + view.sun_color.rgb * diffuse);
+    // Headlights: a cone from the camera, fading with distance.
+    let beam = smoothstep(0.78, 0.95, dot(-v, view.head.xyz));
+    let lamp = view.head.w * beam * max(dot(n, v), 0.0) / (1.0 + dist * dist / 400.0);
+    var color = albedo * (view.ambient.rgb + view.sun_color.rgb * diffuse
+        + vec3<f32>(1.0, 0.95, 0.85) * lamp);
     // Wet and glassy surfaces reflect the sky, most at grazing angles.
     let c = 1.0 - max(dot(n, v), 0.0);
     color = mix(color, view.sky.rgb, gloss * (0.15 + 0.6 * c * c * c * c));
     color = mix(view.fog.rgb, color, exp(-view.fog.a * dist));
     let grey = dot(color, vec3<f32>(0.299, 0.587, 0.114));
     color = mix(vec3<f32>(grey), color, view.params.y) * view.params.z;
+    // Rain: slanted streaks in screen space (one column in three may carry one), moving with
+    // the car so that no two frames share them.
+    let rain = view.extra.x;
+    if (rain > 0.0) {
+        let px = in.clip.xy;
+        let col = floor(px.x + 0.25 * px.y);
+        let shift = 37.0 * hash2(vec2<f32>(col, 7.0)) + 3.0 * (view.eye.x + view.eye.y);
+        let seg = (px.y + shift) / 19.0;
+        let on = hash2(vec2<f32>(col, floor(seg))) < 0.3 * rain && fract(seg) < 0.45;
+        color = select(color, mix(color, vec3<f32>(0.78, 0.8, 0.84), 0.45), on);
+    }
 
     var out: FsOut;
     out.rgb = vec4<f32>(clamp(color, vec3<f32>(0.0), vec3<f32>(1.0)), 1.0);

@@ -21,6 +21,10 @@ pub struct WeatherParams {
     pub saturation: f32,
     /// Overall exposure multiplier.
     pub exposure: f32,
+    /// Strength of the car's headlights (0: off), a cone ahead of the camera.
+    pub headlights: f32,
+    /// Rain streaks across the image, 0 (none) … 1 (a downpour).
+    pub rain: f32,
 }
 
 impl WeatherParams {
@@ -36,6 +40,8 @@ impl WeatherParams {
                 wetness: 0.0,
                 saturation: 1.0,
                 exposure: 1.0,
+                headlights: 0.0,
+                rain: 0.0,
             },
             Weather::Overcast => WeatherParams {
                 sun_dir: [0.1, 0.2, 0.97],
@@ -47,6 +53,8 @@ impl WeatherParams {
                 wetness: 0.1,
                 saturation: 0.65,
                 exposure: 0.95,
+                headlights: 0.0,
+                rain: 0.0,
             },
             Weather::Wet => WeatherParams {
                 sun_dir: [-0.3, 0.4, 0.86],
@@ -58,6 +66,8 @@ impl WeatherParams {
                 wetness: 1.0,
                 saturation: 0.75,
                 exposure: 0.85,
+                headlights: 0.0,
+                rain: 0.0,
             },
             Weather::Sunset => WeatherParams {
                 sun_dir: [-0.9, 0.25, 0.12],
@@ -69,6 +79,8 @@ impl WeatherParams {
                 wetness: 0.0,
                 saturation: 1.1,
                 exposure: 0.95,
+                headlights: 0.0,
+                rain: 0.0,
             },
             Weather::Fog => WeatherParams {
                 sun_dir: [0.2, 0.3, 0.93],
@@ -80,6 +92,34 @@ impl WeatherParams {
                 wetness: 0.3,
                 saturation: 0.7,
                 exposure: 1.0,
+                headlights: 0.0,
+                rain: 0.0,
+            },
+            Weather::Night => WeatherParams {
+                sun_dir: [0.3, -0.4, 0.86],
+                sun_color: [0.05, 0.06, 0.1],
+                ambient: [0.05, 0.06, 0.09],
+                sky_horizon: [0.03, 0.04, 0.08],
+                fog_color: [0.02, 0.03, 0.05],
+                fog_density: 0.015,
+                wetness: 0.2,
+                saturation: 0.7,
+                exposure: 1.0,
+                headlights: 2.2,
+                rain: 0.0,
+            },
+            Weather::HeavyRain => WeatherParams {
+                sun_dir: [0.1, 0.3, 0.95],
+                sun_color: [0.18, 0.18, 0.2],
+                ambient: [0.36, 0.38, 0.42],
+                sky_horizon: [0.4, 0.42, 0.46],
+                fog_color: [0.42, 0.44, 0.48],
+                fog_density: 0.03,
+                wetness: 1.0,
+                saturation: 0.5,
+                exposure: 0.75,
+                headlights: 0.4,
+                rain: 0.8,
             },
         }
     }

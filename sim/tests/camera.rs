@@ -297,3 +297,59 @@ fn stepping_rejects_bad_input_without_panicking() {
     );
     assert!(env.step(&[1]).is_ok());
 }
+
+fn mean_luma(rgb: &[u8], rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) -> f64 {
+    let side = IMAGE_SIZE as usize;
+    let (mut sum, mut n) = (0.0, 0usize);
+    for r in rows {
+        for c in cols.clone() {
+            let p = &rgb[(r * side + c) * 3..(r * side + c) * 3 + 3];
+            sum += 0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64;
+            n += 1;
+        }
+    }
+    sum / n as f64
+}
+
+#[test]
+fn night_is_dark_but_for_the_headlights_and_rain_streaks_the_image() {
+    let cfg = SimConfig::default();
+    let weathers = [Weather::Clear, Weather::Night, Weather::HeavyRain];
+    let scenarios: Vec<Scenario> = weathers
+        .iter()
+        .map(|&w| scenario(TrackKind::Straight, w, 3))
+        .collect();
+    let env = VecEnv::new(cfg, &scenarios, Some(gpu())).unwrap();
+    let (clear, night, rain) = (env.rgb(0), env.rgb(1), env.rgb(2));
+    let whole = |img| mean_luma(img, 0..128, 0..128);
+    assert!(
+        whole(night) < 0.35 * whole(clear),
+        "night {:.1} against clear {:.1}",
+        whole(night),
+        whole(clear)
+    );
+    // The road just ahead (bottom centre) is lit; the sky above the horizon is not.
+    let ahead = mean_luma(night, 84..120, 44..84);
+    let sky = mean_luma(night, 0..12, 0..128);
+    assert!(ahead > 2.0 * sky, "road ahead {ahead:.1}, sky {sky:.1}");
+    // Rain: streaks one pixel wide, so pixels brighter than both their left and right
+    // neighbours; clear air has next to none.
+    let peaks = |img: &[u8]| {
+        let side = IMAGE_SIZE as usize;
+        let luma = |r: usize, c: usize| mean_luma(img, r..r + 1, c..c + 1);
+        let mut n = 0;
+        for r in 0..side {
+            for c in 1..side - 1 {
+                let p = luma(r, c);
+                n += usize::from(p > luma(r, c - 1) + 12.0 && p > luma(r, c + 1) + 12.0);
+            }
+        }
+        n as f64 / (side * (side - 2)) as f64
+    };
+    assert!(
+        peaks(rain) > 0.03 && peaks(rain) > 5.0 * peaks(clear),
+        "streak pixels: rain {:.4}, clear {:.4}",
+        peaks(rain),
+        peaks(clear)
+    );
+}
