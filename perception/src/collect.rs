@@ -177,10 +177,11 @@ mod tests {
     #[test]
     fn every_track_meets_every_weather() {
         let mut pairs = std::collections::HashSet::new();
-        for k in 0..40 {
+        let all = (TrackKind::ALL.len() * Weather::ALL.len()) as u64;
+        for k in 0..2 * all {
             let s = scenario_of(k, 1);
             pairs.insert((s.track, s.weather));
         }
-        assert_eq!(pairs.len(), 20);
+        assert_eq!(pairs.len() as u64, all);
     }
 }
