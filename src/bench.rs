@@ -118,7 +118,14 @@ pub(crate) fn transitions(actor: u32, n: usize) -> Vec<Transition> {
 pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     let (mut cfg, endpoint) = bench_config("bench-replay")?;
     cfg.replay.samples_per_insert = 0.0;
-    cfg.replay.snapshot_every_s = 3600.0;
+    cfg.replay.capacity = args.capacity;
+    cfg.replay.min_size = cfg.replay.min_size.min(args.capacity);
+    anyhow::ensure!(
+        args.snapshot_every.is_none_or(|s| s > 0.0),
+        "--snapshot-every must be positive"
+    );
+    cfg.replay.snapshot_every_s = args.snapshot_every.unwrap_or(3600.0);
+    cfg.validate().context("the bench's replay settings")?;
     let stop = Arc::new(AtomicBool::new(false));
     let mut replay_cfg = cfg.clone();
     replay_cfg.net.listen = vec![endpoint.clone()];
@@ -128,11 +135,16 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     let observer = peer(&cfg, None, Some(&endpoint))?;
     let accepted = Arc::new(AtomicU64::new(0));
     let acc = accepted.clone();
+    let last_status = Arc::new(std::sync::Mutex::new(None::<ReplayStatus>));
+    let last = last_status.clone();
     let _st = observer
         .declare_subscriber(keys.status(latentdrive_common::keys::Role::Replay, "0"))
         .callback(move |s| {
             if let Ok(status) = serde_json::from_slice::<ReplayStatus>(&s.payload().to_bytes()) {
                 acc.store(status.env_steps, Ordering::SeqCst);
+                if let Ok(mut l) = last.lock() {
+                    *l = Some(status);
+                }
             }
         })
         .wait()
@@ -190,6 +202,7 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     let ingest = got as f64 / ingest_secs.max(1e-3);
 
     // Remote sampling.
+    let snapshots_before = snapshots_taken(&last_status);
     let learner_session = peer(&cfg, None, Some(&endpoint))?;
     let mut remote = RemoteReplay::new(
         &learner_session,
@@ -214,6 +227,13 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
         }
     }
     let batches_per_sec = served as f64 / t1.elapsed().as_secs_f64();
+    // The status of the last second of sampling, then the service stops.
+    std::thread::sleep(Duration::from_millis(1100));
+    let snapshots = last_status
+        .lock()
+        .ok()
+        .and_then(|l| l.as_ref().map(|s| s.snapshots.clone()))
+        .unwrap_or_default();
     stop.store(true, Ordering::SeqCst);
     let _ = replay.join();
 
@@ -248,6 +268,13 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
         "requests_in_flight": cfg.learner.requests_in_flight,
         "next_batch_wait_ms_p50": p(0.5),
         "next_batch_wait_ms_p90": p(0.9),
+        "next_batch_wait_ms_p99": p(0.99),
+        "next_batch_wait_ms_max": lat.last().copied().unwrap_or(0.0),
+        "capacity": args.capacity,
+        "snapshot_every_s": args.snapshot_every,
+        "snapshots_while_sampling": snapshots.taken.saturating_sub(snapshots_before),
+        "snapshot_ms_max": snapshots.max_ms,
+        "snapshot_bytes": snapshots.last_bytes,
     });
     if args.json {
         crate::outln!("{report}")?;
@@ -255,6 +282,14 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
         crate::outln!("{}", serde_json::to_string_pretty(&report)?)?;
     }
     Ok(())
+}
+
+fn snapshots_taken(status: &std::sync::Mutex<Option<ReplayStatus>>) -> u64 {
+    status
+        .lock()
+        .ok()
+        .and_then(|l| l.as_ref().map(|s| s.snapshots.taken))
+        .unwrap_or(0)
 }
 
 /// Weight broadcast latency: the learner publishes; N actors decode and build their policy;

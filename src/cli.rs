@@ -316,6 +316,13 @@ pub struct ReplayBenchArgs {
     /// Seconds per phase.
     #[arg(long, default_value_t = 3.0)]
     pub seconds: f64,
+    /// The table's capacity (filled by the ingest phase when it is small enough).
+    #[arg(long, default_value_t = 7500)]
+    pub capacity: usize,
+    /// Snapshot the table every this many seconds (as replay.snapshot_every_s does), to see
+    /// what snapshots cost sampling [default: none during the bench].
+    #[arg(long)]
+    pub snapshot_every: Option<f64>,
     #[arg(long)]
     pub json: bool,
 }

@@ -138,6 +138,19 @@ pub struct ActorRecord {
     pub max_policy_version: u64,
 }
 
+/// The replay service's snapshots since it started (each one holds sampling up while it is
+/// written).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SnapshotStats {
+    /// Snapshots written.
+    pub taken: u64,
+    /// How long the last one took, and the longest, in milliseconds.
+    pub last_ms: f64,
+    pub max_ms: f64,
+    /// Bytes of the last one.
+    pub last_bytes: u64,
+}
+
 /// `status/replay/<id>`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ReplayStatus {
@@ -160,6 +173,9 @@ pub struct ReplayStatus {
     pub actors: BTreeMap<u32, ActorRecord>,
     pub rejected: WireStats,
     pub memory_bytes: u64,
+    /// Absent in statuses of services from before it.
+    #[serde(default)]
+    pub snapshots: SnapshotStats,
     pub t_ms: u64,
 }
 
@@ -351,6 +367,12 @@ mod tests {
             actors,
             rejected: WireStats::default(),
             memory_bytes: 1 << 20,
+            snapshots: SnapshotStats {
+                taken: 3,
+                last_ms: 12.5,
+                max_ms: 40.0,
+                last_bytes: 4 << 20,
+            },
             t_ms: 9,
         };
         let bytes = serde_json::to_vec(&replay).unwrap();

@@ -10,7 +10,7 @@ use crate::persist::{Durable, Meta, PersistError};
 use crate::table::{SampleError, Table};
 use latentdrive_common::config::ReplayConfig;
 use latentdrive_common::sequence;
-use latentdrive_common::status::ActorRecord;
+use latentdrive_common::status::{ActorRecord, SnapshotStats};
 use latentdrive_common::transition::{SampledTransition, Transition};
 use latentdrive_common::wire::{self, Limits, Message, WireStats};
 use std::collections::{BTreeMap, VecDeque};
@@ -25,6 +25,8 @@ pub struct Ingest {
     pub actors: BTreeMap<u32, ActorRecord>,
     pending: VecDeque<(u32, u64, Vec<Transition>)>,
     pub wire: WireStats,
+    /// Snapshots written since the service started.
+    pub snapshots: SnapshotStats,
     limits: Limits,
 }
 
@@ -77,6 +79,7 @@ impl Ingest {
             actors,
             pending: VecDeque::new(),
             wire: WireStats::default(),
+            snapshots: SnapshotStats::default(),
             limits: Limits {
                 num_actions,
                 ..Limits::default()
@@ -216,7 +219,14 @@ impl Ingest {
     /// Writes a snapshot (when the table is durable).
     pub fn snapshot(&mut self) -> Result<(), PersistError> {
         if let Some(d) = &mut self.durable {
-            d.snapshot(&self.table, &self.meta)?;
+            let start = std::time::Instant::now();
+            let bytes = d.snapshot(&self.table, &self.meta)?;
+            let ms = start.elapsed().as_secs_f64() * 1e3;
+            let s = &mut self.snapshots;
+            s.taken += 1;
+            s.last_ms = ms;
+            s.max_ms = s.max_ms.max(ms);
+            s.last_bytes = bytes;
         }
         Ok(())
     }

@@ -189,14 +189,15 @@ impl Durable {
     }
 
     /// Writes a snapshot of `table` and `meta` atomically (temporary file, fsync, rename), then
-    /// starts the log over. `table` must hold every batch recorded so far. After an error the
-    /// log may not be fit to append to: reopen the directory.
-    pub fn snapshot(&mut self, table: &Table, meta: &Meta) -> Result<(), PersistError> {
+    /// starts the log over; returns the snapshot's size in bytes. `table` must hold every
+    /// batch recorded so far. After an error the log may not be fit to append to: reopen the
+    /// directory.
+    pub fn snapshot(&mut self, table: &Table, meta: &Meta) -> Result<u64, PersistError> {
         let generation = self.generation + 1;
         let tmp_path = self.dir.join(SNAPSHOT_TMP_FILE);
         let mut tmp = File::create(&tmp_path).map_err(io_error(&tmp_path))?;
-        tmp.write_all(&encode_snapshot(generation, meta, table))
-            .map_err(io_error(&tmp_path))?;
+        let bytes = encode_snapshot(generation, meta, table);
+        tmp.write_all(&bytes).map_err(io_error(&tmp_path))?;
         tmp.sync_all().map_err(io_error(&tmp_path))?;
         let snapshot_path = self.dir.join(SNAPSHOT_FILE);
         fs::rename(&tmp_path, &snapshot_path).map_err(io_error(&snapshot_path))?;
@@ -204,7 +205,7 @@ impl Durable {
         let wal_path = self.dir.join(WAL_FILE);
         restart_wal(&mut self.wal, generation).map_err(io_error(&wal_path))?;
         self.wal_len = WAL_HEADER_LEN as u64;
-        Ok(())
+        Ok(bytes.len() as u64)
     }
 
     /// Size of the log in bytes (to decide when a snapshot is due).

@@ -295,6 +295,7 @@ fn build_status(
         actors: ingest.actors.clone(),
         rejected: ingest.wire.clone(),
         memory_bytes: resident_bytes(),
+        snapshots: ingest.snapshots.clone(),
         t_ms: unix_ms(),
     }
 }
