@@ -215,15 +215,18 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     let t1 = Instant::now();
     let mut served = 0u64;
     let mut lat = Vec::new();
+    // The wait for each batch runs from the previous batch (or the start): `next_batch` gives
+    // up after a short wait and is called again, so one call's time would hide a long stall.
+    let mut since = Instant::now();
     while t1.elapsed().as_secs_f64() < args.seconds {
-        let t = Instant::now();
         if remote
             .next_batch()
             .map_err(|e| anyhow::anyhow!("{e}"))?
             .is_some()
         {
             served += 1;
-            lat.push(t.elapsed().as_secs_f64() * 1e3);
+            lat.push(since.elapsed().as_secs_f64() * 1e3);
+            since = Instant::now();
         }
     }
     let batches_per_sec = served as f64 / t1.elapsed().as_secs_f64();
