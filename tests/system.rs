@@ -162,34 +162,57 @@ fn killed_replay_service_and_router_come_back_without_losing_accepted_data() {
         || replay(&statuses).is_some_and(|r| r.env_steps >= 500),
     );
 
-    // SIGKILL: no final snapshot; the write-ahead log must carry everything accepted.
-    std::thread::sleep(Duration::from_millis(500));
-    let accepted = replay(&statuses).unwrap().env_steps;
-    procs.get("replay").kill().unwrap();
-    let _ = procs.get("replay").wait();
-    statuses.lock().unwrap().remove("status/replay/0");
-    std::thread::sleep(Duration::from_secs(2));
-    procs.spawn("replay-again", &config, &["replay"], &logs);
-    wait_for(
-        "the restarted replay service to report",
-        Duration::from_secs(30),
-        &logs,
-        || replay(&statuses).is_some(),
-    );
-    let recovered = replay(&statuses).unwrap().env_steps;
-    assert!(
-        recovered >= accepted,
-        "accepted {accepted} before the kill, {recovered} after the restart"
-    );
-    wait_for(
-        "the actor to deliver to the new replay service and the learner to sample from it",
-        Duration::from_secs(60),
-        &logs,
-        || {
-            replay(&statuses)
-                .is_some_and(|r| r.env_steps > recovered + 200 && r.batches_served > 50)
-        },
-    );
+    // SIGKILL, twice in a row (the second right after a restore): no final snapshot; the
+    // write-ahead log must carry everything accepted, and the counters must not go back.
+    let mut current = "replay".to_string();
+    for round in 0..2 {
+        std::thread::sleep(Duration::from_millis(500));
+        let before = replay(&statuses).unwrap();
+        procs.get(&current).kill().unwrap();
+        let _ = procs.get(&current).wait();
+        statuses.lock().unwrap().remove("status/replay/0");
+        std::thread::sleep(Duration::from_secs(2));
+        current = format!("replay-again-{round}");
+        procs.spawn(&current, &config, &["replay"], &logs);
+        wait_for(
+            "the restarted replay service to report",
+            Duration::from_secs(30),
+            &logs,
+            || replay(&statuses).is_some(),
+        );
+        let after = replay(&statuses).unwrap();
+        assert!(
+            after.env_steps >= before.env_steps
+                && after.table.inserts >= before.table.inserts
+                && after.table.size >= before.table.size,
+            "kill {round}: accepted {}, inserted {}, held {} before; {}, {}, {} after",
+            before.env_steps,
+            before.table.inserts,
+            before.table.size,
+            after.env_steps,
+            after.table.inserts,
+            after.table.size
+        );
+        // What the actor sent while no service listened is counted as lost, per actor.
+        assert_eq!(
+            after
+                .actors
+                .get(&0)
+                .map(|a| a.last_sequence >= before.actors[&0].last_sequence),
+            Some(true),
+            "kill {round}: the actor's last accepted sequence number went back"
+        );
+        let recovered = after.env_steps;
+        wait_for(
+            "the actor to deliver to the new replay service and the learner to sample from it",
+            Duration::from_secs(60),
+            &logs,
+            || {
+                replay(&statuses)
+                    .is_some_and(|r| r.env_steps > recovered + 200 && r.batches_served > 50)
+            },
+        );
+    }
 
     // The router goes away and comes back on the same port: every client reconnects.
     drop(router.take());
