@@ -240,3 +240,89 @@ fn killed_replay_service_and_router_come_back_without_losing_accepted_data() {
     drop(procs);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Resident memory of process `pid`, bytes (Linux).
+fn rss_bytes(pid: u32) -> u64 {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    text.lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse::<u64>().ok())
+        .map_or(0, |kb| kb * 1024)
+}
+
+fn signal(pid: u32, sig: &str) {
+    let ok = std::process::Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(ok, "kill {sig} {pid}");
+}
+
+#[test]
+fn a_frozen_replay_service_stalls_nobody_and_the_run_resumes_after_it_thaws() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (dir, config, run) = setup("frozen", &endpoint, "");
+    let logs = dir.join("logs");
+    let statuses = Statuses::default();
+    let _router = Router::start(&endpoint, &run, statuses.clone());
+    let mut procs = Procs(Vec::new());
+    procs.spawn("replay", &config, &["replay"], &logs);
+    procs.spawn("learner", &config, &["learner"], &logs);
+    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+    wait_for(
+        "the learner to update",
+        Duration::from_secs(150),
+        &logs,
+        || learner(&statuses).is_some_and(|l| l.updates > 100),
+    );
+    let pids = ["learner", "actor0"].map(|n| procs.get(n).id());
+    let rss_before = pids.map(rss_bytes);
+
+    // SIGSTOP for longer than zenoh's 10 s lease: the others must neither hang nor grow.
+    let replay_pid = procs.get("replay").id();
+    let before = replay(&statuses).unwrap();
+    let frozen_at = actor(&statuses, 0).unwrap().t_ms;
+    signal(replay_pid, "-STOP");
+    std::thread::sleep(Duration::from_secs(14));
+    let during = actor(&statuses, 0).unwrap();
+    let rss_during = pids.map(rss_bytes);
+    signal(replay_pid, "-CONT");
+    // The actor kept reporting (it was not blocked on a dead peer).
+    assert!(
+        during.t_ms > frozen_at + 8_000,
+        "the actor's status stopped while the replay service was frozen ({} → {})",
+        frozen_at,
+        during.t_ms
+    );
+    for ((name, b), d) in ["learner", "actor"].iter().zip(rss_before).zip(rss_during) {
+        assert!(
+            d < b + (256 << 20),
+            "{name}: resident memory {b} → {d} bytes while the replay service was frozen"
+        );
+    }
+    // Thawed, without a restart: inserts and sampling go on.
+    wait_for(
+        "transitions and samples to flow again after SIGCONT",
+        Duration::from_secs(60),
+        &logs,
+        || {
+            replay(&statuses).is_some_and(|r| {
+                r.env_steps > before.env_steps + 200
+                    && r.batches_served > before.batches_served + 50
+            })
+        },
+    );
+    let updates = learner(&statuses).unwrap().updates;
+    wait_for(
+        "the learner to update again",
+        Duration::from_secs(60),
+        &logs,
+        || learner(&statuses).is_some_and(|l| l.updates > updates + 100),
+    );
+    assert!(
+        procs.get("replay").try_wait().unwrap().is_none(),
+        "the replay service exited"
+    );
+    drop(procs);
+    let _ = std::fs::remove_dir_all(&dir);
+}
