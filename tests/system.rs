@@ -278,7 +278,7 @@ fn a_frozen_replay_service_stalls_nobody_and_the_run_resumes_after_it_thaws() {
     let pids = ["learner", "actor0"].map(|n| procs.get(n).id());
     let rss_before = pids.map(rss_bytes);
 
-    // SIGSTOP for longer than zenoh's 10 s lease: the others must neither hang nor grow.
+    // SIGSTOP for longer than the 3 s zenoh lease: the others must neither hang nor grow.
     let replay_pid = procs.get("replay").id();
     let before = replay(&statuses).unwrap();
     let frozen_at = actor(&statuses, 0).unwrap().t_ms;
