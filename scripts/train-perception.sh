@@ -2,7 +2,8 @@
 # Reproduces a shipped encoder: records the data set (seed 1) and a test set (seed 2), trains
 # with a recipe, evaluates it on the test set, and copies the model into a models/ folder.
 #   scripts/train-perception.sh [OUT_DIR] [CONFIG] [INIT] [DEST]
-# BIN=PATH uses that binary instead of building one. CEILING=DIR (a label autoencoder's model folder) adds its IoU to the evaluation.
+# CEILING=DIR (a label autoencoder's model folder) adds its IoU to the evaluation; BIN=PATH
+# uses that binary instead of building one.
 # Defaults: runs/perception, config/encoder-default.toml (the default preset and seed, 3000
 # steps, no augmentation: models/encoder-default, about half an hour on 2 cores), no INIT
 # (random initialization), DEST models/encoder-default. INIT is a trained model folder to

@@ -133,18 +133,14 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     let replay = std::thread::spawn(move || latentdrive_replay::service::run(&replay_cfg, "0", s2));
     let keys = Keys::new(&cfg.run.name).context("run name")?;
     let observer = peer(&cfg, None, Some(&endpoint))?;
-    let accepted = Arc::new(AtomicU64::new(0));
-    let acc = accepted.clone();
+    // The replay service's newest status: accepted transitions and snapshots come from it.
     let last_status = Arc::new(std::sync::Mutex::new(None::<ReplayStatus>));
     let last = last_status.clone();
     let _st = observer
         .declare_subscriber(keys.status(latentdrive_common::keys::Role::Replay, "0"))
         .callback(move |s| {
             if let Ok(status) = serde_json::from_slice::<ReplayStatus>(&s.payload().to_bytes()) {
-                acc.store(status.env_steps, Ordering::SeqCst);
-                if let Ok(mut l) = last.lock() {
-                    *l = Some(status);
-                }
+                *last.lock().unwrap_or_else(|e| e.into_inner()) = Some(status);
             }
         })
         .wait()
@@ -193,16 +189,16 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     }
     let total = sent.load(Ordering::SeqCst);
     let deadline = Instant::now() + Duration::from_secs(60);
-    while accepted.load(Ordering::SeqCst) < total && Instant::now() < deadline {
+    while newest(&last_status).env_steps < total && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(20));
     }
     drop(sessions);
     let ingest_secs = t0.elapsed().as_secs_f64() - 1.0; // status arrives up to 1 s late
-    let got = accepted.load(Ordering::SeqCst);
+    let got = newest(&last_status).env_steps;
     let ingest = got as f64 / ingest_secs.max(1e-3);
 
     // Remote sampling.
-    let snapshots_before = snapshots_taken(&last_status);
+    let snapshots_before = newest(&last_status).snapshots.taken;
     let learner_session = peer(&cfg, None, Some(&endpoint))?;
     let mut remote = RemoteReplay::new(
         &learner_session,
@@ -232,11 +228,7 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     let batches_per_sec = served as f64 / t1.elapsed().as_secs_f64();
     // The status of the last second of sampling, then the service stops.
     std::thread::sleep(Duration::from_millis(1100));
-    let snapshots = last_status
-        .lock()
-        .ok()
-        .and_then(|l| l.as_ref().map(|s| s.snapshots.clone()))
-        .unwrap_or_default();
+    let snapshots = newest(&last_status).snapshots;
     stop.store(true, Ordering::SeqCst);
     let _ = replay.join();
 
@@ -287,12 +279,21 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     Ok(())
 }
 
-fn snapshots_taken(status: &std::sync::Mutex<Option<ReplayStatus>>) -> u64 {
-    status
-        .lock()
-        .ok()
-        .and_then(|l| l.as_ref().map(|s| s.snapshots.taken))
-        .unwrap_or(0)
+/// The figures of the newest status heard (zeros before the first).
+struct Heard {
+    env_steps: u64,
+    snapshots: latentdrive_common::status::SnapshotStats,
+}
+
+fn newest(status: &std::sync::Mutex<Option<ReplayStatus>>) -> Heard {
+    let guard = status.lock().unwrap_or_else(|e| e.into_inner());
+    Heard {
+        env_steps: guard.as_ref().map_or(0, |s| s.env_steps),
+        snapshots: guard
+            .as_ref()
+            .map(|s| s.snapshots.clone())
+            .unwrap_or_default(),
+    }
 }
 
 /// Weight broadcast latency: the learner publishes; N actors decode and build their policy;

@@ -4,6 +4,8 @@
 //! falls below the thresholds in its `regression.toml`. A freshly initialized model fails the
 //! same check (tested below).
 
+mod shipped;
+
 use latentdrive_common::config::{CollectConfig, SimConfig, TrackKind, Weather};
 use latentdrive_perception::dataset::{Frame, read_dataset};
 use latentdrive_perception::encoder::device;
@@ -44,24 +46,14 @@ struct Measured {
 /// room for a renderer or a library that rounds differently).
 const MARGIN: f64 = 0.03;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 fn shipped_encoders() -> Vec<PathBuf> {
-    let mut out: Vec<PathBuf> = std::fs::read_dir(root().join("models"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
+    shipped::model_folders("encoder-")
+        .into_iter()
         .filter(|p| {
-            p.file_name().is_some_and(|n| {
-                let n = n.to_string_lossy();
-                n.starts_with("encoder-") && !WITHOUT_DECODER.contains(&n.as_ref())
-            })
+            p.file_name()
+                .is_some_and(|n| !WITHOUT_DECODER.contains(&n.to_string_lossy().as_ref()))
         })
-        .collect();
-    out.sort();
-    out
+        .collect()
 }
 
 fn regression(model: &Path) -> Regression {

@@ -3,6 +3,8 @@
 //! written beside it, in its folder's `regression.toml`. A policy that drives into every wall
 //! fails the same check (tested below with random weights).
 
+mod shipped;
+
 use latentdrive::evaluate::Driver;
 use latentdrive::progress::Progress;
 use latentdrive_common::config::{Config, TrackKind, Weather};
@@ -46,22 +48,8 @@ fn threshold(m: &Measured, n: usize) -> f64 {
     count.floor().max(0.0) / n
 }
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 fn shipped_policies() -> Vec<PathBuf> {
-    let mut out: Vec<PathBuf> = std::fs::read_dir(root().join("models"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            p.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with("policy-"))
-        })
-        .collect();
-    out.sort();
-    out
+    shipped::model_folders("policy-")
 }
 
 fn regression(policy: &Path) -> Regression {
@@ -139,7 +127,7 @@ fn a_policy_that_drives_into_walls_fails_the_check() {
     let dir = std::env::temp_dir().join(format!("latentdrive-wall-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     // The shipped paper policy's configuration and encoder, with untrained weights.
-    let shipped = root().join("models/policy-paper-right-turn");
+    let shipped = shipped::models_dir().join("policy-paper-right-turn");
     let cfg = Config::load(&shipped.join("config.toml")).unwrap();
     let untrained = QNetwork::new(3, &Default::default()).to_bytes();
     let state = PolicyState {

@@ -22,6 +22,23 @@ pub fn model_input(input: PerceptionInput, frame: &Frame) -> Cow<'_, [u8]> {
     }
 }
 
+/// `frames` grouped by weather, in [`Weather::ALL`]'s order; weathers without frames left out.
+pub fn frames_by_weather(frames: &[Frame]) -> Vec<(Weather, Vec<&Frame>)> {
+    Weather::ALL
+        .into_iter()
+        .map(|w| {
+            (
+                w,
+                frames
+                    .iter()
+                    .filter(|f| f.info.weather == w)
+                    .collect::<Vec<_>>(),
+            )
+        })
+        .filter(|(_, of_w)| !of_w.is_empty())
+        .collect()
+}
+
 /// Pixel counts by (true class, predicted class).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Confusion(pub [[u64; NUM_CLASSES]; NUM_CLASSES]);
@@ -172,11 +189,7 @@ pub fn evaluate(
     let (mut n_seen, mut n_out) = (0, 0);
     let mut by_weather = BTreeMap::new();
     let mut done = 0;
-    for w in Weather::ALL {
-        let of_w: Vec<&Frame> = frames.iter().filter(|f| f.info.weather == w).collect();
-        if of_w.is_empty() {
-            continue;
-        }
+    for (w, of_w) in frames_by_weather(frames) {
         let c = confusion(model, input, &of_w, 16, device, |k| progress(done + k));
         done += of_w.len();
         if held_out.contains(&w) {

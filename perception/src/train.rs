@@ -9,7 +9,7 @@ use crate::dataset::{
     Dataset, DatasetError, DatasetStats, Frame, class_weights, count_classes, read_dataset,
 };
 use crate::encoder::{device, rgb_to_tensor};
-use crate::eval::{SplitReport, confusion, model_input, predict};
+use crate::eval::{SplitReport, confusion, frames_by_weather, model_input, predict};
 use crate::fast_train::FastTrain;
 use crate::model::{Autoencoder, Preset, weighted_cross_entropy};
 use crate::store::{Manifest, Naming, StoreError, load_weights, save_weights, write_atomic};
@@ -431,11 +431,7 @@ pub fn weather_grids(
         source,
     })?;
     let mut written = Vec::new();
-    for w in Weather::ALL {
-        let of_w: Vec<&Frame> = frames.iter().filter(|f| f.info.weather == w).collect();
-        if of_w.is_empty() {
-            continue;
-        }
+    for (w, of_w) in frames_by_weather(frames) {
         let path = dir.join(format!("grid-{}.png", w.name()));
         prediction_grid(model, input, &every_nth(&of_w, 6), &path)?;
         written.push(path);
