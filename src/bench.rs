@@ -269,6 +269,8 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
         "snapshot_every_s": args.snapshot_every,
         "snapshots_while_sampling": snapshots.taken.saturating_sub(snapshots_before),
         "snapshot_ms_max": snapshots.max_ms,
+        "snapshot_pause_ms_max": snapshots.pause_ms_max,
+        "snapshot_failures": snapshots.failed,
         "snapshot_bytes": snapshots.last_bytes,
     });
     if args.json {

@@ -22,6 +22,8 @@ pub struct ColocatedReplay {
     ingest: Ingest,
     rx: mpsc::Receiver<Vec<u8>>,
     batch_size: usize,
+    /// How often the table is snapshotted (so that its log does not grow without end).
+    snapshot_every: Duration,
     _sub: Option<zenoh::pubsub::Subscriber<()>>,
 }
 
@@ -36,6 +38,7 @@ impl ColocatedReplay {
             ingest,
             rx,
             batch_size,
+            snapshot_every: Duration::MAX,
             _sub: None,
         }
     }
@@ -58,6 +61,8 @@ impl ColocatedReplay {
             .wait()
             .map_err(source_error)?;
         let mut source = ColocatedReplay::new(ingest, rx, cfg.learner.batch_size);
+        source.snapshot_every =
+            Duration::try_from_secs_f64(cfg.replay.snapshot_every_s).unwrap_or(Duration::MAX);
         source._sub = Some(sub);
         Ok(source)
     }
@@ -78,6 +83,8 @@ impl ColocatedReplay {
 impl SampleSource for ColocatedReplay {
     fn next_batch(&mut self) -> Result<Option<Vec<SampledTransition>>, SourceError> {
         let deadline = Instant::now() + WAIT;
+        // In the background: this waits only while the table is copied.
+        self.ingest.snapshot_tick(self.snapshot_every);
         loop {
             while let Ok(bytes) = self.rx.try_recv() {
                 self.take(&bytes)?;

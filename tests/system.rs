@@ -326,3 +326,356 @@ fn a_frozen_replay_service_stalls_nobody_and_the_run_resumes_after_it_thaws() {
     drop(procs);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Writes zeros to `path` until the file system is full; returns the bytes written.
+fn fill(path: &std::path::Path) -> u64 {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).unwrap();
+    let chunk = vec![0u8; 64 << 10];
+    let mut written = 0;
+    while let Ok(n) = f.write(&chunk) {
+        if n == 0 {
+            break;
+        }
+        written += n as u64;
+    }
+    let _ = f.sync_all();
+    written
+}
+
+/// Copies the replay service's files from `from` to `to` (the service frozen meanwhile, so
+/// that they are what a crash would leave) and recovers a table from them.
+fn recover_copy(
+    pid: u32,
+    from: &std::path::Path,
+    to: &std::path::Path,
+) -> (
+    latentdrive_replay::table::Table,
+    latentdrive_replay::persist::Meta,
+) {
+    use latentdrive_replay::persist::{Durable, SNAPSHOT_FILE, WAL_FILE, WAL_PREV_FILE};
+    let _ = std::fs::remove_dir_all(to);
+    std::fs::create_dir_all(to).unwrap();
+    signal(pid, "-STOP");
+    for f in [SNAPSHOT_FILE, WAL_PREV_FILE, WAL_FILE] {
+        if from.join(f).exists() {
+            std::fs::copy(from.join(f), to.join(f)).unwrap();
+        }
+    }
+    signal(pid, "-CONT");
+    let cfg = latentdrive_common::config::ReplayConfig {
+        capacity: 1000,
+        ..Default::default()
+    };
+    let (_, table, meta) = Durable::open(to, cfg)
+        .unwrap_or_else(|e| panic!("what the full disk holds does not recover: {e}"));
+    (table, meta)
+}
+
+#[test]
+fn a_full_disk_under_the_replay_service_is_reported_serving_goes_on_and_durability_returns() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (dir, config, run) = setup("diskfull", &endpoint, "");
+    let logs = dir.join("logs");
+    let statuses = Statuses::default();
+    let _router = Router::start(&endpoint, &run, statuses.clone());
+    let mut procs = Procs(Vec::new());
+    // The replay service in a mount namespace of its own, its folder an 8 MB tmpfs.
+    let table_dir = dir.join("replay");
+    std::fs::create_dir_all(&table_dir).unwrap();
+    let mut cmd = std::process::Command::new("unshare");
+    // Root needs only a mount namespace; anyone else a user namespace too.
+    let root = std::process::Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| o.stdout.starts_with(b"0\n"));
+    cmd.arg(if root { "-m" } else { "-Urm" })
+        .arg("sh")
+        .arg("-c")
+        .arg(r#"mount -t tmpfs -o size=8m tmpfs "$1" && exec "$2" --config "$3" replay"#)
+        .arg("sh")
+        .arg(&table_dir)
+        .arg(env!("CARGO_BIN_EXE_latentdrive"))
+        .arg(&config);
+    procs.spawn_command("replay", cmd, &logs);
+    procs.spawn("learner", &config, &["learner"], &logs);
+    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+    wait_for(
+        "500 accepted transitions and a snapshot",
+        Duration::from_secs(150),
+        &logs,
+        || replay(&statuses).is_some_and(|r| r.env_steps >= 500 && r.snapshots.taken >= 1),
+    );
+    let pid = procs.get("replay").id();
+    // The service's view of its folder (its mount namespace's).
+    let inside = std::path::PathBuf::from(format!("/proc/{pid}/root")).join(
+        table_dir
+            .strip_prefix("/")
+            .expect("an absolute temporary folder"),
+    );
+    let filler = inside.join("filler");
+    let filled = fill(&filler);
+    assert!(filled > 1 << 20, "only {filled} bytes filled the tmpfs");
+
+    wait_for(
+        "the replay service to report accepted batches not on disk",
+        Duration::from_secs(30),
+        &logs,
+        || replay(&statuses).is_some_and(|r| r.snapshots.unlogged_batches > 0),
+    );
+    let full = replay(&statuses).unwrap();
+    let error = full.snapshots.last_error.clone().unwrap_or_default();
+    assert!(error.contains("No space left"), "last error: {error:?}");
+    // Serving and learning go on meanwhile.
+    let updates = learner(&statuses).unwrap().updates;
+    wait_for(
+        "inserts, samples and updates to go on while the disk is full",
+        Duration::from_secs(60),
+        &logs,
+        || {
+            replay(&statuses).is_some_and(|r| {
+                r.env_steps > full.env_steps + 200
+                    && r.batches_served > full.batches_served + 20
+                    && r.snapshots.unlogged_batches > full.snapshots.unlogged_batches
+            }) && learner(&statuses).is_some_and(|l| l.updates > updates + 20)
+        },
+    );
+    // What is on the full disk is whole: it recovers, to at least what was durable before.
+    let copy = dir.join("copy");
+    let (table, meta) = recover_copy(pid, &inside, &copy);
+    let durable_before = full.env_steps - 16 * full.snapshots.unlogged_batches;
+    assert!(
+        meta.accepted_transitions >= durable_before.min(1000) && !table.is_empty(),
+        "recovered {} accepted ({} held) from the full disk; {} were durable",
+        meta.accepted_transitions,
+        table.len(),
+        durable_before
+    );
+
+    // Space returns: a snapshot holds everything again, and the log is appended to again.
+    std::fs::remove_file(&filler).unwrap();
+    let taken = full.snapshots.taken;
+    wait_for(
+        "durability to return once space is back",
+        Duration::from_secs(30),
+        &logs,
+        || {
+            replay(&statuses).is_some_and(|r| {
+                r.snapshots.unlogged_batches == 0
+                    && r.snapshots.last_error.is_none()
+                    && r.snapshots.taken > taken
+            })
+        },
+    );
+    let back = replay(&statuses).unwrap();
+    std::thread::sleep(Duration::from_secs(1));
+    let (_, meta) = recover_copy(pid, &inside, &copy);
+    eprintln!(
+        "disk full: {} batches not on disk at most, {} snapshot failures; served {} → {} batches meanwhile; {} accepted recover after space returned",
+        back.snapshots
+            .unlogged_batches
+            .max(full.snapshots.unlogged_batches),
+        back.snapshots.failed,
+        full.batches_served,
+        back.batches_served,
+        meta.accepted_transitions
+    );
+    assert!(
+        meta.accepted_transitions >= back.env_steps,
+        "after space returned the service reported {} accepted and all durable; {} recover",
+        back.env_steps,
+        meta.accepted_transitions
+    );
+    assert!(
+        procs.get("replay").try_wait().unwrap().is_none(),
+        "the replay service exited"
+    );
+    drop(procs);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_learner_killed_mid_run_resumes_from_its_checkpoint_and_no_actor_goes_back() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (dir, config, run) = setup("learner-kill", &endpoint, "");
+    // A rate limiter that holds the actors back within 100 inserts of the learner's last
+    // sample (32 samples per insert), and checkpoints every 400 updates.
+    let text = std::fs::read_to_string(&config)
+        .unwrap()
+        .replace(
+            "samples_per_insert = 0.0",
+            "samples_per_insert = 32.0\nrate_tolerance = 100.0",
+        )
+        .replace("checkpoint_every = 1000", "checkpoint_every = 400");
+    std::fs::write(&config, text).unwrap();
+    let logs = dir.join("logs");
+    let statuses = Statuses::default();
+    let _router = Router::start(&endpoint, &run, statuses.clone());
+    let mut procs = Procs(Vec::new());
+    procs.spawn("replay", &config, &["replay"], &logs);
+    procs.spawn("learner", &config, &["learner"], &logs);
+    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+    wait_for(
+        "the learner to pass 1 000 updates",
+        Duration::from_secs(150),
+        &logs,
+        || learner(&statuses).is_some_and(|l| l.updates > 1000 && l.checkpoints >= 2),
+    );
+    let last_checkpoint = learner(&statuses).unwrap().updates / 400 * 400;
+    let (mut version, mut epsilon) = {
+        let a = actor(&statuses, 0).unwrap();
+        (a.policy_version, a.epsilon)
+    };
+    procs.get("learner").kill().unwrap();
+    let _ = procs.get("learner").wait();
+    statuses.lock().unwrap().remove("status/learner/0");
+    // Without a learner the limiter holds the actor back: wait until it does.
+    wait_for(
+        "the rate limiter to hold inserts back",
+        Duration::from_secs(60),
+        &logs,
+        || replay(&statuses).is_some_and(|r| r.insert_blocked),
+    );
+    let restarted = std::time::Instant::now();
+    procs.spawn("learner-again", &config, &["learner", "--resume"], &logs);
+    // Every actor status until then: its weights version and ε never go back.
+    let (mut first, mut reported) = (None, Duration::ZERO);
+    let deadline = restarted + Duration::from_secs(90);
+    while std::time::Instant::now() < deadline {
+        if let Some(a) = actor(&statuses, 0) {
+            assert!(
+                a.policy_version >= version,
+                "the actor's weights went back from version {version} to {}",
+                a.policy_version
+            );
+            assert!(
+                a.epsilon <= epsilon,
+                "ε went back up: {epsilon} → {}",
+                a.epsilon
+            );
+            (version, epsilon) = (a.policy_version, a.epsilon);
+        }
+        if let Some(l) = learner(&statuses) {
+            if first.is_none() {
+                reported = restarted.elapsed();
+            }
+            if l.updates > *first.get_or_insert(l.updates) {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let updating = restarted.elapsed();
+    let first = first.expect("the restarted learner reported");
+    assert!(
+        first >= last_checkpoint,
+        "the restarted learner began at {first} updates; its last checkpoint was {last_checkpoint}"
+    );
+    assert!(
+        learner(&statuses).is_some_and(|l| l.updates > first),
+        "no new update within 90 s of the restart"
+    );
+    eprintln!(
+        "learner restart: first status {:.1} s after the restart at {first} updates (last checkpoint {last_checkpoint}), updating by {:.1} s",
+        reported.as_secs_f64(),
+        updating.as_secs_f64()
+    );
+    // The limiter let go, the run goes on, and versions keep following updates.
+    let steps = replay(&statuses).unwrap().env_steps;
+    wait_for(
+        "inserts and updates to go on after the restart",
+        Duration::from_secs(60),
+        &logs,
+        || {
+            replay(&statuses).is_some_and(|r| r.env_steps > steps + 200)
+                && learner(&statuses).is_some_and(|l| l.updates > first + 600)
+        },
+    );
+    let l = learner(&statuses).unwrap();
+    assert_eq!(l.weights_version, l.updates / 256, "{l:?}");
+    drop(procs);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_frozen_actor_or_learner_stalls_nobody_is_noticed_and_thaws_without_a_restart() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (dir, config, run) = setup("frozen-roles", &endpoint, "");
+    let logs = dir.join("logs");
+    let statuses = Statuses::default();
+    let router = Router::start(&endpoint, &run, statuses.clone());
+    let mut procs = Procs(Vec::new());
+    procs.spawn("replay", &config, &["replay"], &logs);
+    procs.spawn("learner", &config, &["learner"], &logs);
+    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+    wait_for(
+        "the learner to update",
+        Duration::from_secs(150),
+        &logs,
+        || learner(&statuses).is_some_and(|l| l.updates > 100),
+    );
+    let alive = format!("latentdrive/{run}/alive/**");
+    assert_eq!(router.tokens(&alive), 3);
+    for frozen in ["actor0", "learner"] {
+        let others: Vec<&str> = ["replay", "learner", "actor0"]
+            .into_iter()
+            .filter(|n| *n != frozen)
+            .collect();
+        let pids: Vec<u32> = others.iter().map(|n| procs.get(n).id()).collect();
+        let rss_before: Vec<u64> = pids.iter().map(|&p| rss_bytes(p)).collect();
+        let pid = procs.get(frozen).id();
+        let t0 = replay(&statuses).unwrap().t_ms;
+        signal(pid, "-STOP");
+        // Past the 2 s lease, its liveliness token goes: the others see it gone.
+        wait_for(
+            &format!("the frozen {frozen} to be noticed (its token gone)"),
+            Duration::from_secs(15),
+            &logs,
+            || router.tokens(&alive) == 2,
+        );
+        std::thread::sleep(Duration::from_secs(8));
+        let r = replay(&statuses).unwrap();
+        assert!(r.t_ms > t0 + 8_000, "the replay service stopped reporting");
+        if frozen == "actor0" {
+            // The learner goes on sampling what the table holds.
+            let l = learner(&statuses).unwrap();
+            assert!(l.t_ms > t0 + 8_000, "the learner stopped reporting");
+        } else {
+            // The actor goes on acting and the replay service on accepting.
+            let a = actor(&statuses, 0).unwrap();
+            assert!(a.t_ms > t0 + 8_000, "the actor stopped reporting");
+            assert!(
+                r.waiting_queries <= 64,
+                "{} queries pile up",
+                r.waiting_queries
+            );
+        }
+        for ((name, &p), b) in others.iter().zip(&pids).zip(&rss_before) {
+            let d = rss_bytes(p);
+            assert!(
+                d < b + (256 << 20),
+                "{name}: resident memory {b} → {d} bytes while {frozen} was frozen"
+            );
+        }
+        let (steps, updates) = (r.env_steps, learner(&statuses).unwrap().updates);
+        signal(pid, "-CONT");
+        wait_for(
+            &format!("the run to go on after {frozen} thaws"),
+            Duration::from_secs(60),
+            &logs,
+            || {
+                router.tokens(&alive) == 3
+                    && replay(&statuses).is_some_and(|r| r.env_steps > steps + 200)
+                    && learner(&statuses).is_some_and(|l| l.updates > updates + 100)
+            },
+        );
+    }
+    for name in ["replay", "learner", "actor0"] {
+        assert!(
+            procs.get(name).try_wait().unwrap().is_none(),
+            "{name} exited"
+        );
+    }
+    drop(procs);
+    let _ = std::fs::remove_dir_all(&dir);
+}

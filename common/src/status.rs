@@ -138,17 +138,30 @@ pub struct ActorRecord {
     pub max_policy_version: u64,
 }
 
-/// The replay service's snapshots since it started (each one holds sampling up while it is
-/// written).
+/// The replay service's snapshots since it started, and whether everything it accepted is on
+/// disk. A snapshot is written on a thread of its own: serving pauses only while the table is
+/// copied (`pause_ms`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct SnapshotStats {
     /// Snapshots written.
     pub taken: u64,
-    /// How long the last one took, and the longest, in milliseconds.
+    /// How long the last one took from start to on disk, and the longest, in milliseconds.
     pub last_ms: f64,
     pub max_ms: f64,
     /// Bytes of the last one.
     pub last_bytes: u64,
+    /// The longest the serving thread paused for one (copying the table), in milliseconds.
+    #[serde(default)]
+    pub pause_ms_max: f64,
+    /// Snapshots that could not be written (each is tried again), and the last reason.
+    #[serde(default)]
+    pub failed: u64,
+    #[serde(default)]
+    pub last_error: Option<String>,
+    /// Accepted batches that are on no disk (appending to the log failed; a snapshot brings
+    /// them back): 0 while a crash would lose nothing accepted.
+    #[serde(default)]
+    pub unlogged_batches: u64,
 }
 
 /// `status/replay/<id>`.
@@ -372,6 +385,10 @@ mod tests {
                 last_ms: 12.5,
                 max_ms: 40.0,
                 last_bytes: 4 << 20,
+                pause_ms_max: 3.5,
+                failed: 1,
+                last_error: Some("snapshot.bin.tmp: No space left on device".into()),
+                unlogged_batches: 2,
             },
             t_ms: 9,
         };

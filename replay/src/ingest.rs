@@ -6,7 +6,7 @@
 //! Sequence numbers carry an incarnation in their high 24 bits (the actor's start time), so a
 //! restarted actor is recognised and not mistaken for a duplicate.
 
-use crate::persist::{Durable, Meta, PersistError};
+use crate::persist::{Durable, Meta, PersistError, SnapshotJob, SnapshotWriter, WrittenSnapshot};
 use crate::table::{SampleError, Table};
 use latentdrive_common::config::ReplayConfig;
 use latentdrive_common::sequence;
@@ -15,6 +15,7 @@ use latentdrive_common::transition::{SampledTransition, Transition};
 use latentdrive_common::wire::{self, Limits, Message, WireStats};
 use std::collections::{BTreeMap, VecDeque};
 use std::path::Path;
+use std::time::{Duration, Instant};
 
 /// The table and everything around it. The checkpointer ([`Durable`], or none for a table in
 /// memory) is handed in: this module decides what is accepted, `persist` how it is written.
@@ -28,7 +29,24 @@ pub struct Ingest {
     /// Snapshots written since the service started.
     pub snapshots: SnapshotStats,
     limits: Limits,
+    snapshot: SnapshotState,
 }
+
+/// Where the background snapshots stand.
+#[derive(Default)]
+struct SnapshotState {
+    /// Started on first use.
+    writer: Option<SnapshotWriter>,
+    /// When the job being written was begun.
+    in_flight: Option<Instant>,
+    /// A job that failed, to be written again.
+    failed: Option<SnapshotJob>,
+    /// When the last one was begun or retried.
+    last_attempt: Option<Instant>,
+}
+
+/// How soon a failed snapshot, or one that would bring back durability, is tried again.
+const SNAPSHOT_RETRY: Duration = Duration::from_secs(1);
 
 /// What happened to a transition batch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -84,6 +102,7 @@ impl Ingest {
                 num_actions,
                 ..Limits::default()
             },
+            snapshot: SnapshotState::default(),
         }
     }
 
@@ -164,9 +183,19 @@ impl Ingest {
         seq: u64,
         transitions: Vec<Transition>,
     ) -> Result<(), PersistError> {
-        // Logged before it is applied: an accepted batch survives a crash.
+        // Logged before it is applied: an accepted batch survives a crash. If the log fails (a
+        // full disk) the batch is still accepted and served; the status counts it as unlogged
+        // until a snapshot holds it.
         if let Some(d) = &mut self.durable {
-            d.record_batch(actor, seq, &transitions)?;
+            match d.record_batch(actor, seq, &transitions) {
+                Ok(()) => {}
+                Err(PersistError::Suspended(_)) => {}
+                Err(e) => {
+                    tracing::error!(error = %e, "appending to the replay log failed: accepted batches are not durable until a snapshot is written");
+                    self.snapshots.last_error = Some(e.to_string());
+                }
+            }
+            self.snapshots.unlogged_batches = d.unlogged_batches();
         }
         self.table.insert_batch(&transitions);
         self.meta.record(actor, seq, transitions.len());
@@ -216,18 +245,139 @@ impl Ingest {
         }
     }
 
-    /// Writes a snapshot (when the table is durable).
-    pub fn snapshot(&mut self) -> Result<(), PersistError> {
-        if let Some(d) = &mut self.durable {
-            let start = std::time::Instant::now();
-            let bytes = d.snapshot(&self.table, &self.meta)?;
-            let ms = start.elapsed().as_secs_f64() * 1e3;
-            let s = &mut self.snapshots;
-            s.taken += 1;
-            s.last_ms = ms;
-            s.max_ms = s.max_ms.max(ms);
-            s.last_bytes = bytes;
+    /// Starts a snapshot in the background when one is due: `every` since the last, or sooner
+    /// (every [`SNAPSHOT_RETRY`]) when the last one failed or accepted batches are not on disk;
+    /// and takes in the one finished since. Serving waits only while the table is copied.
+    pub fn snapshot_tick(&mut self, every: Duration) {
+        let Some(durable) = &mut self.durable else {
+            return;
+        };
+        if let Some(finished) = self
+            .snapshot
+            .writer
+            .as_ref()
+            .and_then(|w| w.finished(Duration::ZERO))
+        {
+            Self::written(durable, &mut self.snapshot, &mut self.snapshots, finished);
         }
+        if self.snapshot.in_flight.is_some() {
+            return;
+        }
+        let troubled = self.snapshot.failed.is_some() || durable.unlogged_batches() > 0;
+        let wait = if troubled {
+            SNAPSHOT_RETRY.min(every)
+        } else {
+            every
+        };
+        let since = *self.snapshot.last_attempt.get_or_insert_with(Instant::now);
+        if since.elapsed() < wait {
+            return;
+        }
+        let start = Instant::now();
+        self.snapshot.last_attempt = Some(start);
+        let job = match self.snapshot.failed.take() {
+            Some(job) => job,
+            None => match durable.begin_snapshot(&self.table, &self.meta) {
+                Ok(job) => job,
+                Err(e) => {
+                    tracing::warn!(error = %e, "could not begin a snapshot; trying again");
+                    self.snapshots.failed += 1;
+                    self.snapshots.last_error = Some(e.to_string());
+                    return;
+                }
+            },
+        };
+        let pause_ms = start.elapsed().as_secs_f64() * 1e3;
+        self.snapshots.pause_ms_max = self.snapshots.pause_ms_max.max(pause_ms);
+        if self.snapshot.writer.is_none() {
+            match SnapshotWriter::spawn() {
+                Ok(w) => self.snapshot.writer = Some(w),
+                Err(e) => {
+                    tracing::warn!(error = %e, "no snapshot thread");
+                    self.snapshot.failed = Some(job);
+                    return;
+                }
+            }
+        }
+        if let Some(w) = &self.snapshot.writer {
+            self.snapshot.in_flight = Some(start);
+            w.submit(job);
+        }
+    }
+
+    /// Takes in a job the writer finished.
+    fn written(
+        durable: &mut Durable,
+        state: &mut SnapshotState,
+        stats: &mut SnapshotStats,
+        (job, result, _): WrittenSnapshot,
+    ) {
+        let ms = state
+            .in_flight
+            .take()
+            .map_or(0.0, |t| t.elapsed().as_secs_f64() * 1e3);
+        match result {
+            Ok(bytes) => {
+                durable.snapshot_written(&job);
+                stats.taken += 1;
+                stats.last_ms = ms;
+                stats.max_ms = stats.max_ms.max(ms);
+                stats.last_bytes = bytes;
+                stats.unlogged_batches = durable.unlogged_batches();
+                if stats.unlogged_batches == 0 && stats.last_error.take().is_some() {
+                    tracing::info!("snapshot written: every accepted batch is on disk again");
+                }
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "snapshot failed; trying again");
+                stats.failed += 1;
+                stats.last_error = Some(e.to_string());
+                state.failed = Some(job);
+            }
+        }
+    }
+
+    /// Writes a snapshot now and waits for it (when the table is durable): the one in the
+    /// background is waited for, a failed one written again, then one of the table as it is.
+    pub fn snapshot(&mut self) -> Result<(), PersistError> {
+        let Some(durable) = &mut self.durable else {
+            return Ok(());
+        };
+        if self.snapshot.in_flight.is_some() {
+            let finished = self
+                .snapshot
+                .writer
+                .as_ref()
+                .and_then(|w| w.finished(Duration::from_secs(600)));
+            match finished {
+                Some(f) => Self::written(durable, &mut self.snapshot, &mut self.snapshots, f),
+                None => return Err(PersistError::SnapshotPending),
+            }
+        }
+        if let Some(job) = self.snapshot.failed.take() {
+            if let Err(e) = job.write() {
+                self.snapshot.failed = Some(job);
+                return Err(e);
+            }
+            durable.snapshot_written(&job);
+        }
+        let start = Instant::now();
+        let job = durable.begin_snapshot(&self.table, &self.meta)?;
+        let bytes = match job.write() {
+            Ok(bytes) => bytes,
+            Err(e) => {
+                self.snapshot.failed = Some(job);
+                return Err(e);
+            }
+        };
+        durable.snapshot_written(&job);
+        let ms = start.elapsed().as_secs_f64() * 1e3;
+        let s = &mut self.snapshots;
+        s.taken += 1;
+        s.last_ms = ms;
+        s.max_ms = s.max_ms.max(ms);
+        s.last_bytes = bytes;
+        s.unlogged_batches = durable.unlogged_batches();
         Ok(())
     }
 }
@@ -364,6 +514,73 @@ mod tests {
             Accepted::Inserted(3)
         );
         assert_eq!(ing.actors[&7].gaps, 0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Ticks the snapshots until `done` holds (or 30 s pass).
+    fn tick_until(ing: &mut Ingest, every: Duration, done: impl Fn(&Ingest) -> bool) {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !done(ing) {
+            assert!(Instant::now() < deadline, "{:?}", ing.snapshots);
+            ing.snapshot_tick(every);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    #[test]
+    fn background_snapshots_lose_nothing_accepted_while_they_are_written() {
+        let dir = std::env::temp_dir().join(format!("ld-ingest-bg-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let send = |ing: &mut Ingest, s: u64| {
+            ing.on_transitions(&encode_transitions(7, s, &batch(7, 3, s as u32)))
+                .unwrap()
+        };
+        {
+            let mut ing = Ingest::open(&cfg(0.0), 3, Some(&dir)).unwrap();
+            for s in 0..5u64 {
+                send(&mut ing, s);
+            }
+            ing.snapshot_tick(Duration::ZERO);
+            for s in 5..8u64 {
+                assert_eq!(send(&mut ing, s), Accepted::Inserted(3));
+            }
+            tick_until(&mut ing, Duration::from_secs(3600), |i| {
+                i.snapshots.taken == 1
+            });
+            assert_eq!(ing.snapshots.unlogged_batches, 0);
+            assert_eq!(ing.snapshots.failed, 0);
+            send(&mut ing, 8);
+            // Dropped without a last snapshot.
+        }
+        let ing = Ingest::open(&cfg(0.0), 3, Some(&dir)).unwrap();
+        assert_eq!(ing.table.len(), 27);
+        assert_eq!(ing.actors[&7].last_sequence, 8);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_failing_log_is_reported_and_a_snapshot_makes_everything_durable_again() {
+        let dir = std::env::temp_dir().join(format!("ld-ingest-full-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        {
+            let mut ing = Ingest::open(&cfg(0.0), 3, Some(&dir)).unwrap();
+            ing.durable.as_mut().unwrap().break_log();
+            for s in 0..4u64 {
+                let accepted = ing
+                    .on_transitions(&encode_transitions(7, s, &batch(7, 3, s as u32)))
+                    .unwrap();
+                assert_eq!(accepted, Accepted::Inserted(3), "accepted and served");
+            }
+            assert_eq!(ing.snapshots.unlogged_batches, 4);
+            assert!(ing.snapshots.last_error.is_some());
+            assert_eq!(ing.sample(5).unwrap().len(), 5);
+            tick_until(&mut ing, Duration::from_secs(3600), |i| {
+                i.snapshots.unlogged_batches == 0
+            });
+            assert_eq!(ing.snapshots.last_error, None);
+        }
+        let ing = Ingest::open(&cfg(0.0), 3, Some(&dir)).unwrap();
+        assert_eq!(ing.table.len(), 12);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -2,6 +2,18 @@
 //! appended to a write-ahead log before it enters the table, and from time to time the whole
 //! table is written as a snapshot, after which the log starts over.
 //!
+//! A snapshot is taken in two halves so that serving never waits for the disk:
+//! [`Durable::begin_snapshot`] (on the serving thread) turns the log over to a new generation at
+//! once and copies the table into a [`SnapshotJob`]; the job is written, synced and renamed into
+//! place elsewhere ([`SnapshotWriter`], a thread of its own) while new batches go to the new log.
+//! Until it is on disk the previous log (`wal.prev.bin`) is kept, and recovery replays both.
+//! A job that fails (a full disk) is kept and tried again; nothing on disk changes meanwhile.
+//!
+//! If appending to the log fails, the service keeps accepting and serving (the table is in
+//! memory), stops appending (the log stays a whole prefix of what was accepted), counts the
+//! batches that are not on disk ([`Durable::unlogged_batches`]), and durability is back once a
+//! snapshot begun after the failure is written.
+//!
 //! This module is the table's checkpointer (as Reverb passes one to its server): the table
 //! knows nothing of files, and hands its configuration, counters and items over
 //! ([`Table::counters`], [`Table::ring`]) to be written, and is rebuilt from them
@@ -17,13 +29,18 @@
 //! - `wal.bin` (version [`WAL_VERSION`]): a header (magic, version, generation), then one record
 //!   per accepted batch: payload length (u32), CRC32 of the payload (u32), payload (actor u32,
 //!   sequence u64, count u32, the transition records).
+//! - `wal.prev.bin`: the log a snapshot being written replaces (same format); removed once that
+//!   snapshot is in place. `wal.next.bin` is the new log while it is being created.
 //!
 //! A file of another version (version 1 stored transitions in a record of its own, 535 bytes
 //! in another field order) is refused with an error naming its version, never read as garbage.
 //!
 //! Each snapshot bumps a generation number, stored in the snapshot and in the header of the log
 //! it starts. A log older than the snapshot holds batches the snapshot already has (the process
-//! died between writing the snapshot and emptying the log) and is not replayed.
+//! died after the snapshot was renamed into place, before the old log was removed) and is not
+//! replayed. A previous log of the snapshot's generation means the process died while a
+//! snapshot was being written: it is replayed, then the log after it, and recovery writes a
+//! snapshot of the whole before it goes on.
 //!
 //! The log records data, not sampling: after a restart every accepted transition is back, while
 //! priorities updated and samples counted since the last snapshot revert to its values, and
@@ -38,6 +55,7 @@ use std::collections::BTreeMap;
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Read, Write};
 use std::path::{Path, PathBuf};
+use std::sync::mpsc;
 
 /// Why state could not be saved or restored.
 #[derive(Debug, thiserror::Error)]
@@ -70,6 +88,12 @@ pub enum PersistError {
     /// A batch too large for one log record.
     #[error("a batch of {0} transitions does not fit in one log record")]
     BatchTooLarge(usize),
+    /// A snapshot was begun while the previous one is not yet on disk.
+    #[error("a snapshot is still being written")]
+    SnapshotPending,
+    /// Appending stopped after a failure; a snapshot brings it back.
+    #[error("the log is suspended since an append failed ({0} batches not on disk)")]
+    Suspended(u64),
 }
 
 /// What the service has accepted, kept next to the table in each snapshot and rebuilt from the
@@ -99,7 +123,48 @@ pub struct Durable {
     dir: PathBuf,
     wal: File,
     wal_len: u64,
+    /// The current log's generation.
     generation: u64,
+    /// From turning the log over until that snapshot is on disk: the previous log is needed.
+    rotated: bool,
+    /// Batches accepted but not appended (the log failed), since the directory was opened...
+    unlogged: u64,
+    /// ... and how many of them a snapshot on disk holds.
+    covered: u64,
+}
+
+/// The table, copied for a snapshot that is written away from the serving thread
+/// ([`Durable::begin_snapshot`]). It can be written again after a failure.
+#[derive(Debug)]
+pub struct SnapshotJob {
+    dir: PathBuf,
+    generation: u64,
+    parts: TableParts,
+    /// [`Durable`]'s count of unlogged batches when it was copied: all of them are in it.
+    covers_unlogged: u64,
+    /// The log it replaces, to be closed by the writer: closing a file can wait for its
+    /// write-back (ext4 flushes a log that was once truncated), and serving must not.
+    retired_log: Option<File>,
+}
+
+/// What a snapshot holds, copied out of the table (a plain copy: the encoding is the writer's).
+#[derive(Debug)]
+struct TableParts {
+    meta: Meta,
+    config: ReplayConfig,
+    counters: Counters,
+    ring: Vec<Item>,
+}
+
+impl TableParts {
+    fn of(table: &Table, meta: &Meta) -> TableParts {
+        TableParts {
+            meta: meta.clone(),
+            config: table.config().clone(),
+            counters: table.counters(),
+            ring: table.ring().to_vec(),
+        }
+    }
 }
 
 impl Durable {
@@ -123,36 +188,32 @@ impl Durable {
             }
             None => (Table::new(cfg)?, Meta::default(), 0),
         };
-        let wal_path = dir.join(WAL_FILE);
-        let mut wal = OpenOptions::new()
-            .read(true)
-            .append(true)
-            .create(true)
-            .open(&wal_path)
-            .map_err(io_error(&wal_path))?;
-        let mut log = Vec::new();
-        wal.read_to_end(&mut log).map_err(io_error(&wal_path))?;
-        let wal_len = match replay_wal(&log, generation, &mut table, &mut meta)
-            .map_err(in_file(&wal_path))?
-        {
-            Replay::Complete => log.len() as u64,
-            Replay::TornAt(end) => {
-                let dropped = log.len() - end;
-                tracing::warn!(path = %wal_path.display(), dropped, "cut off a torn last record");
-                wal.set_len(end as u64).map_err(io_error(&wal_path))?;
-                end as u64
+        remove_if_exists(&dir.join(WAL_NEXT_FILE))?;
+        // A snapshot was being written when the process died: its log comes first.
+        let prev_path = dir.join(WAL_PREV_FILE);
+        let mut expect = generation;
+        if let Some(log) = read_if_exists(&prev_path)? {
+            match replay_wal(&log, generation, &mut table, &mut meta)
+                .map_err(in_file(&prev_path))?
+            {
+                Replay::Restart => remove_if_exists(&prev_path)?,
+                Replay::Complete | Replay::TornAt(_) => expect = generation + 1,
             }
-            Replay::Restart => {
-                restart_wal(&mut wal, generation).map_err(io_error(&wal_path))?;
-                WAL_HEADER_LEN as u64
-            }
-        };
-        let durable = Durable {
+        }
+        let (wal, wal_len) = open_wal(&dir.join(WAL_FILE), expect, &mut table, &mut meta)?;
+        let mut durable = Durable {
             dir: dir.to_path_buf(),
             wal,
             wal_len,
-            generation,
+            generation: expect,
+            rotated: false,
+            unlogged: 0,
+            covered: 0,
         };
+        if expect > generation {
+            tracing::info!(dir = %dir.display(), "recovered an unfinished snapshot's two logs");
+            durable.snapshot_in_place(&table, &meta)?;
+        }
         Ok((durable, table, meta))
     }
 
@@ -165,6 +226,10 @@ impl Durable {
         sequence: u64,
         batch: &[Transition],
     ) -> Result<(), PersistError> {
+        if self.unlogged_batches() > 0 {
+            self.unlogged += 1;
+            return Err(PersistError::Suspended(self.unlogged_batches()));
+        }
         let payload_len = u32::try_from(RECORD_FIXED_LEN + batch.len() * TRANSITION_BYTES)
             .map_err(|_| PersistError::BatchTooLarge(batch.len()))?;
         let mut payload = Vec::with_capacity(payload_len as usize);
@@ -182,35 +247,228 @@ impl Durable {
         if let Err(error) = self.wal.write_all(&record).and_then(|()| self.wal.flush()) {
             // Best effort: a half-written record followed by whole ones would read as corrupt.
             let _ = self.wal.set_len(self.wal_len);
+            self.unlogged += 1;
             return Err(PersistError::Io { path, error });
         }
         self.wal_len += record.len() as u64;
         Ok(())
     }
 
-    /// Writes a snapshot of `table` and `meta` atomically (temporary file, fsync, rename), then
-    /// starts the log over; returns the snapshot's size in bytes. `table` must hold every
-    /// batch recorded so far. After an error the log may not be fit to append to: reopen the
-    /// directory.
+    /// Writes a snapshot of `table` and `meta` here and now: [`Durable::begin_snapshot`], then
+    /// [`SnapshotJob::write`]; returns its size in bytes. `table` must hold every batch
+    /// accepted so far. After a failure the job is lost and the next snapshot must be taken with
+    /// [`Durable::snapshot_in_place`] (as recovery does).
     pub fn snapshot(&mut self, table: &Table, meta: &Meta) -> Result<u64, PersistError> {
+        let job = self.begin_snapshot(table, meta)?;
+        let bytes = job.write()?;
+        self.snapshot_written(&job);
+        Ok(bytes)
+    }
+
+    /// The serving thread's half of a snapshot: turns the log over to the next generation (the
+    /// current one becomes `wal.prev.bin`) and copies `table` and `meta` (which must hold every
+    /// batch accepted so far) into a job to be written elsewhere. Refused while the previous
+    /// job is not written ([`PersistError::SnapshotPending`]); on any other error nothing has
+    /// changed and it can be tried again.
+    pub fn begin_snapshot(
+        &mut self,
+        table: &Table,
+        meta: &Meta,
+    ) -> Result<SnapshotJob, PersistError> {
+        if self.rotated {
+            return Err(PersistError::SnapshotPending);
+        }
         let generation = self.generation + 1;
-        let tmp_path = self.dir.join(SNAPSHOT_TMP_FILE);
-        let mut tmp = File::create(&tmp_path).map_err(io_error(&tmp_path))?;
-        let bytes = encode_snapshot(generation, meta, table);
-        tmp.write_all(&bytes).map_err(io_error(&tmp_path))?;
-        tmp.sync_all().map_err(io_error(&tmp_path))?;
-        let snapshot_path = self.dir.join(SNAPSHOT_FILE);
-        fs::rename(&tmp_path, &snapshot_path).map_err(io_error(&snapshot_path))?;
+        let (next_path, wal_path) = (self.dir.join(WAL_NEXT_FILE), self.dir.join(WAL_FILE));
+        let next = create_wal(&next_path, generation).inspect_err(|_| {
+            let _ = fs::remove_file(&next_path);
+        })?;
+        let prev_path = self.dir.join(WAL_PREV_FILE);
+        fs::rename(&wal_path, &prev_path).map_err(io_error(&prev_path))?;
+        if let Err(error) = fs::rename(&next_path, &wal_path) {
+            let _ = fs::rename(&prev_path, &wal_path);
+            return Err(PersistError::Io {
+                path: wal_path,
+                error,
+            });
+        }
+        let retired_log = std::mem::replace(&mut self.wal, next);
+        self.wal_len = WAL_HEADER_LEN as u64;
         self.generation = generation;
+        self.rotated = true;
+        Ok(SnapshotJob {
+            dir: self.dir.clone(),
+            generation,
+            parts: TableParts::of(table, meta),
+            covers_unlogged: self.unlogged,
+            retired_log: Some(retired_log),
+        })
+    }
+
+    /// Records that `job` (from this directory's last [`Durable::begin_snapshot`]) is on disk:
+    /// the previous log is gone, and the batches it holds are durable.
+    pub fn snapshot_written(&mut self, job: &SnapshotJob) {
+        if job.generation == self.generation {
+            self.rotated = false;
+            self.covered = self.covered.max(job.covers_unlogged);
+        }
+    }
+
+    /// Writes a snapshot of `table` and `meta` on this thread without turning the log over:
+    /// the snapshot gets the next generation and the log (and any previous one) is started
+    /// over after it is in place. For recovery, and after a snapshot was lost.
+    pub fn snapshot_in_place(&mut self, table: &Table, meta: &Meta) -> Result<u64, PersistError> {
+        let generation = self.generation + 1;
+        let job = SnapshotJob {
+            dir: self.dir.clone(),
+            generation,
+            parts: TableParts::of(table, meta),
+            covers_unlogged: self.unlogged,
+            retired_log: None,
+        };
+        let bytes = job.write()?;
         let wal_path = self.dir.join(WAL_FILE);
         restart_wal(&mut self.wal, generation).map_err(io_error(&wal_path))?;
         self.wal_len = WAL_HEADER_LEN as u64;
-        Ok(bytes.len() as u64)
+        self.generation = generation;
+        self.rotated = false;
+        self.covered = job.covers_unlogged;
+        Ok(bytes)
+    }
+
+    /// Accepted batches that are in no log and no snapshot (appending failed): 0 while every
+    /// accepted batch would survive a crash.
+    pub fn unlogged_batches(&self) -> u64 {
+        self.unlogged - self.covered
+    }
+
+    /// Whether a snapshot is begun and not yet written.
+    pub fn snapshot_pending(&self) -> bool {
+        self.rotated
+    }
+
+    /// Makes every append to the current log fail, as a full disk would (the log is reopened
+    /// read-only). For tests of what follows.
+    #[cfg(test)]
+    pub(crate) fn break_log(&mut self) {
+        self.wal = File::open(self.dir.join(WAL_FILE)).expect("the log is there");
     }
 
     /// Size of the log in bytes (to decide when a snapshot is due).
     pub fn wal_bytes(&self) -> u64 {
         self.wal_len
+    }
+}
+
+impl SnapshotJob {
+    /// Writes the snapshot atomically (temporary file, fsync, rename) and removes the log it
+    /// replaces; returns its size in bytes. On failure the temporary file is removed, the
+    /// snapshot in place is untouched, and the job can be written again.
+    pub fn write(&self) -> Result<u64, PersistError> {
+        let tmp_path = self.dir.join(SNAPSHOT_TMP_FILE);
+        let body = encode_snapshot_body(self.generation, &self.parts);
+        let mut head = Vec::with_capacity(SEAL_LEN);
+        head.extend_from_slice(SNAPSHOT_MAGIC);
+        head.extend_from_slice(&SNAPSHOT_VERSION.to_le_bytes());
+        head.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
+        let written = File::create(&tmp_path).and_then(|mut tmp| {
+            tmp.write_all(&head)?;
+            tmp.write_all(&body)?;
+            tmp.sync_all()
+        });
+        if let Err(error) = written {
+            // A full disk: give the space back at once.
+            let _ = fs::remove_file(&tmp_path);
+            return Err(PersistError::Io {
+                path: tmp_path,
+                error,
+            });
+        }
+        let snapshot_path = self.dir.join(SNAPSHOT_FILE);
+        fs::rename(&tmp_path, &snapshot_path).map_err(io_error(&snapshot_path))?;
+        // Stale now (older than the snapshot); recovery would skip it if this fails.
+        if let Err(error) = remove_if_exists(&self.dir.join(WAL_PREV_FILE)) {
+            tracing::warn!(%error, "could not remove the previous log");
+        }
+        Ok((SEAL_LEN + body.len()) as u64)
+    }
+}
+
+/// What a [`SnapshotWriter`] hands back: the job, how writing it went, and how long it took.
+pub type WrittenSnapshot = (SnapshotJob, Result<u64, PersistError>, std::time::Duration);
+
+/// A thread that writes snapshot jobs one after another, so that the serving thread never
+/// waits for the disk. Dropping it waits for the job in hand.
+pub struct SnapshotWriter {
+    jobs: Option<mpsc::Sender<SnapshotJob>>,
+    done: mpsc::Receiver<WrittenSnapshot>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl SnapshotWriter {
+    pub fn spawn() -> io::Result<SnapshotWriter> {
+        let (jobs, inbox) = mpsc::channel::<SnapshotJob>();
+        let (outbox, done) = mpsc::channel();
+        let thread = std::thread::Builder::new()
+            .name("snapshot-writer".into())
+            .spawn(move || {
+                yield_to_serving();
+                for mut job in inbox {
+                    let start = std::time::Instant::now();
+                    drop(job.retired_log.take());
+                    let result = job.write();
+                    if outbox.send((job, result, start.elapsed())).is_err() {
+                        break;
+                    }
+                }
+            })?;
+        Ok(SnapshotWriter {
+            jobs: Some(jobs),
+            done,
+            thread: Some(thread),
+        })
+    }
+
+    /// Hands a job over; it comes back from [`SnapshotWriter::finished`] once written.
+    pub fn submit(&self, job: SnapshotJob) {
+        if let Some(jobs) = &self.jobs {
+            // The thread only ends when this sender is dropped.
+            let _ = jobs.send(job);
+        }
+    }
+
+    /// A job written (or failed) since the last call, waiting up to `wait` for one.
+    pub fn finished(&self, wait: std::time::Duration) -> Option<WrittenSnapshot> {
+        if wait.is_zero() {
+            self.done.try_recv().ok()
+        } else {
+            self.done.recv_timeout(wait).ok()
+        }
+    }
+}
+
+/// Lowers the calling thread's priority (nice +10) so that the serving thread, which shares the
+/// cores, runs first: a snapshot may take longer, sampling should not notice it.
+fn yield_to_serving() {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: plain system calls on the calling thread, with no pointers.
+        let result = unsafe {
+            let tid = libc::gettid();
+            libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 10)
+        };
+        if result != 0 {
+            tracing::debug!("the snapshot writer keeps its priority");
+        }
+    }
+}
+
+impl Drop for SnapshotWriter {
+    fn drop(&mut self) {
+        self.jobs = None;
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
     }
 }
 
@@ -222,6 +480,10 @@ const SNAPSHOT_MAGIC: &[u8; 8] = b"LDRSNAP\0";
 pub const SNAPSHOT_VERSION: u32 = 2;
 /// The write-ahead log in the service's directory.
 pub const WAL_FILE: &str = "wal.bin";
+/// The log before the last turnover, until the snapshot that replaces it is in place.
+pub const WAL_PREV_FILE: &str = "wal.prev.bin";
+/// The next log while it is created.
+const WAL_NEXT_FILE: &str = "wal.next.bin";
 const WAL_MAGIC: &[u8; 8] = b"LDRWAL\0\0";
 /// Version of the log format (2: the wire's transition record).
 pub const WAL_VERSION: u32 = 2;
@@ -233,17 +495,28 @@ const RECORD_HEADER_LEN: usize = 4 + 4;
 const RECORD_FIXED_LEN: usize = 4 + 8 + 4;
 
 /// Snapshot file: sealed generation, meta, configuration, counters and items (module docs).
+#[cfg(test)]
 fn encode_snapshot(generation: u64, meta: &Meta, table: &Table) -> Vec<u8> {
-    let meta = serde_json::to_vec(meta).expect("integers and a map with integer keys serialize");
-    let cfg = serde_json::to_vec(table.config()).expect("a configuration of numbers serializes");
-    let ring = table.ring();
+    seal(
+        SNAPSHOT_MAGIC,
+        SNAPSHOT_VERSION,
+        &encode_snapshot_body(generation, &TableParts::of(table, meta)),
+    )
+}
+
+/// The body of a snapshot file (before [`seal`]).
+fn encode_snapshot_body(generation: u64, parts: &TableParts) -> Vec<u8> {
+    let meta =
+        serde_json::to_vec(&parts.meta).expect("integers and a map with integer keys serialize");
+    let cfg = serde_json::to_vec(&parts.config).expect("a configuration of numbers serializes");
+    let ring = &parts.ring;
     let mut body = Vec::with_capacity(128 + meta.len() + cfg.len() + ring.len() * ITEM_BYTES);
     body.extend_from_slice(&generation.to_le_bytes());
     for json in [&meta, &cfg] {
         body.extend_from_slice(&(json.len() as u32).to_le_bytes());
         body.extend_from_slice(json);
     }
-    let c = table.counters();
+    let c = &parts.counters;
     for n in [
         c.seed,
         c.next_key,
@@ -264,7 +537,7 @@ fn encode_snapshot(generation: u64, meta: &Meta, table: &Table) -> Vec<u8> {
         body.extend_from_slice(&item.priority.to_le_bytes());
         wire::put_transition(&mut body, &item.transition);
     }
-    seal(SNAPSHOT_MAGIC, SNAPSHOT_VERSION, &body)
+    body
 }
 
 /// Bytes of one item in a snapshot: key, priority, transition record.
@@ -422,6 +695,62 @@ fn restart_wal(wal: &mut File, generation: u64) -> io::Result<()> {
     wal.flush()
 }
 
+/// A new log of `generation` at `path` (replacing any file there), open for appending.
+fn create_wal(path: &Path, generation: u64) -> Result<File, PersistError> {
+    let mut wal = OpenOptions::new()
+        .read(true)
+        .append(true)
+        .create(true)
+        .truncate(false)
+        .open(path)
+        .map_err(io_error(path))?;
+    restart_wal(&mut wal, generation).map_err(io_error(path))?;
+    Ok(wal)
+}
+
+/// Opens the log at `path` (creating it if missing), replays what it holds after a snapshot of
+/// `generation` into `table` and `meta`, and leaves it ready to append to: a torn last record
+/// cut off, a stale or empty log started over. Returns it with its length.
+fn open_wal(
+    path: &Path,
+    generation: u64,
+    table: &mut Table,
+    meta: &mut Meta,
+) -> Result<(File, u64), PersistError> {
+    let mut wal = OpenOptions::new()
+        .read(true)
+        .append(true)
+        .create(true)
+        .open(path)
+        .map_err(io_error(path))?;
+    let mut log = Vec::new();
+    wal.read_to_end(&mut log).map_err(io_error(path))?;
+    let len = match replay_wal(&log, generation, table, meta).map_err(in_file(path))? {
+        Replay::Complete => log.len() as u64,
+        Replay::TornAt(end) => {
+            let dropped = log.len() - end;
+            tracing::warn!(path = %path.display(), dropped, "cut off a torn last record");
+            wal.set_len(end as u64).map_err(io_error(path))?;
+            end as u64
+        }
+        Replay::Restart => {
+            restart_wal(&mut wal, generation).map_err(io_error(path))?;
+            WAL_HEADER_LEN as u64
+        }
+    };
+    Ok((wal, len))
+}
+
+fn remove_if_exists(path: &Path) -> Result<(), PersistError> {
+    match fs::remove_file(path) {
+        Err(e) if e.kind() != io::ErrorKind::NotFound => Err(PersistError::Io {
+            path: path.to_path_buf(),
+            error: e,
+        }),
+        _ => Ok(()),
+    }
+}
+
 fn read_if_exists(path: &Path) -> Result<Option<Vec<u8>>, PersistError> {
     match fs::read(path) {
         Ok(bytes) => Ok(Some(bytes)),
@@ -447,7 +776,9 @@ fn in_file(path: &Path) -> impl FnOnce(PersistError) -> PersistError + '_ {
     }
 }
 
-/// `magic (8 bytes), version u32, CRC32 of the body u32, body`.
+/// `magic (8 bytes), version u32, CRC32 of the body u32, body` ([`SnapshotJob::write`] writes
+/// the same in two parts).
+#[cfg(test)]
 fn seal(magic: &[u8; 8], version: u32, body: &[u8]) -> Vec<u8> {
     let mut out = Vec::with_capacity(SEAL_LEN + body.len());
     out.extend_from_slice(magic);
@@ -847,6 +1178,164 @@ mod tests {
         assert!(
             message.contains("wal.bin") && message.contains("newer"),
             "{message}"
+        );
+    }
+
+    #[test]
+    fn batches_accepted_while_a_snapshot_is_written_survive_a_crash_at_any_point() {
+        for crash_after_write in [false, true] {
+            let dir = TempDir::new(&format!("background-{crash_after_write}"));
+            let (mut durable, mut table, mut meta) =
+                Durable::open(&dir.0, seeded(cfg(100), 4)).unwrap();
+            for sequence in 0..3 {
+                accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
+            }
+            let job = durable.begin_snapshot(&table, &meta).unwrap();
+            assert!(dir.0.join(WAL_PREV_FILE).exists());
+            assert!(matches!(
+                durable.begin_snapshot(&table, &meta),
+                Err(PersistError::SnapshotPending)
+            ));
+            // Serving goes on while the job is written: these go to the new log.
+            for sequence in 3..5 {
+                accept(&mut durable, &mut table, &mut meta, 1, sequence, 4);
+            }
+            if crash_after_write {
+                let bytes = job.write().unwrap();
+                assert_eq!(
+                    fs::metadata(dir.0.join(SNAPSHOT_FILE)).unwrap().len(),
+                    bytes
+                );
+                assert!(!dir.0.join(WAL_PREV_FILE).exists());
+            }
+            drop((job, durable));
+            let (mut durable, mut recovered, mut recovered_meta) =
+                Durable::open(&dir.0, seeded(cfg(100), 4)).unwrap();
+            assert_eq!(
+                contents(&recovered),
+                contents(&table),
+                "{crash_after_write}"
+            );
+            assert_eq!(recovered_meta, meta);
+            // Recovery consolidated the two logs into a snapshot: nothing twice on the next start.
+            assert!(!dir.0.join(WAL_PREV_FILE).exists());
+            accept(&mut durable, &mut recovered, &mut recovered_meta, 2, 0, 4);
+            drop(durable);
+            let (_, again, _) = Durable::open(&dir.0, seeded(cfg(100), 4)).unwrap();
+            assert_eq!(contents(&again), contents(&recovered));
+            assert_eq!(again.len(), 24);
+        }
+    }
+
+    #[test]
+    fn a_snapshot_that_cannot_be_written_leaves_the_disk_as_it_was_and_is_written_again() {
+        let dir = TempDir::new("failed-snapshot");
+        let (mut durable, mut table, mut meta) =
+            Durable::open(&dir.0, seeded(cfg(100), 5)).unwrap();
+        for sequence in 0..2 {
+            accept(&mut durable, &mut table, &mut meta, 1, sequence, 3);
+        }
+        durable.snapshot(&table, &meta).unwrap();
+        let first = fs::read(dir.0.join(SNAPSHOT_FILE)).unwrap();
+        accept(&mut durable, &mut table, &mut meta, 1, 2, 3);
+        let job = durable.begin_snapshot(&table, &meta).unwrap();
+        // Something in the way of the temporary file: the write fails.
+        fs::create_dir(dir.0.join(SNAPSHOT_TMP_FILE)).unwrap();
+        assert!(matches!(job.write(), Err(PersistError::Io { .. })));
+        assert_eq!(fs::read(dir.0.join(SNAPSHOT_FILE)).unwrap(), first);
+        accept(&mut durable, &mut table, &mut meta, 1, 3, 3);
+        {
+            // A crash now loses nothing: old snapshot, previous log, new log.
+            let copy = TempDir::new("failed-snapshot-copy");
+            fs::create_dir_all(&copy.0).unwrap();
+            for f in [SNAPSHOT_FILE, WAL_FILE, WAL_PREV_FILE] {
+                fs::copy(dir.0.join(f), copy.0.join(f)).unwrap();
+            }
+            let (_, recovered, _) = Durable::open(&copy.0, seeded(cfg(100), 5)).unwrap();
+            assert_eq!(contents(&recovered), contents(&table));
+        }
+        fs::remove_dir(dir.0.join(SNAPSHOT_TMP_FILE)).unwrap();
+        job.write().unwrap();
+        durable.snapshot_written(&job);
+        assert!(!durable.snapshot_pending());
+        assert!(!dir.0.join(WAL_PREV_FILE).exists());
+        drop(durable);
+        let (_, recovered, recovered_meta) = Durable::open(&dir.0, seeded(cfg(100), 5)).unwrap();
+        assert_eq!(contents(&recovered), contents(&table));
+        assert_eq!(recovered_meta, meta);
+    }
+
+    #[test]
+    fn after_a_failed_append_the_log_stays_a_prefix_until_a_snapshot_holds_the_rest() {
+        let dir = TempDir::new("suspended");
+        let (mut durable, mut table, mut meta) =
+            Durable::open(&dir.0, seeded(cfg(100), 6)).unwrap();
+        let take = |durable: &mut Durable, table: &mut Table, meta: &mut Meta, seq: u64| {
+            let transitions = batch(1, seq, 2);
+            let logged = durable.record_batch(1, seq, &transitions);
+            table.insert_batch(&transitions);
+            meta.record(1, seq, 2);
+            logged
+        };
+        for seq in 0..2 {
+            take(&mut durable, &mut table, &mut meta, seq).unwrap();
+        }
+        let (prefix, prefix_meta) = (contents(&table), meta.clone());
+        durable.break_log();
+        assert!(matches!(
+            take(&mut durable, &mut table, &mut meta, 2),
+            Err(PersistError::Io { .. })
+        ));
+        assert!(matches!(
+            take(&mut durable, &mut table, &mut meta, 3),
+            Err(PersistError::Suspended(2))
+        ));
+        assert_eq!(durable.unlogged_batches(), 2);
+        {
+            // A crash now gives back the whole prefix before the failure, and says so by its
+            // sequence numbers: nothing half-written, nothing out of order.
+            let copy = TempDir::new("suspended-copy");
+            fs::create_dir_all(&copy.0).unwrap();
+            fs::copy(dir.0.join(WAL_FILE), copy.0.join(WAL_FILE)).unwrap();
+            let (_, recovered, recovered_meta) =
+                Durable::open(&copy.0, seeded(cfg(100), 6)).unwrap();
+            assert_eq!(contents(&recovered), prefix);
+            assert_eq!(recovered_meta, prefix_meta);
+        }
+        // A snapshot begun now holds both; one more batch comes while it is written.
+        let job = durable.begin_snapshot(&table, &meta).unwrap();
+        assert!(take(&mut durable, &mut table, &mut meta, 4).is_err());
+        job.write().unwrap();
+        durable.snapshot_written(&job);
+        assert_eq!(durable.unlogged_batches(), 1, "the one after the copy");
+        durable.snapshot(&table, &meta).unwrap();
+        assert_eq!(durable.unlogged_batches(), 0);
+        take(&mut durable, &mut table, &mut meta, 5).unwrap();
+        drop(durable);
+        let (_, recovered, recovered_meta) = Durable::open(&dir.0, seeded(cfg(100), 6)).unwrap();
+        assert_eq!(contents(&recovered), contents(&table));
+        assert_eq!(recovered_meta, meta);
+        assert_eq!(recovered.len(), 12);
+    }
+
+    #[test]
+    fn the_writer_thread_writes_what_it_is_given() {
+        let dir = TempDir::new("writer");
+        let (mut durable, mut table, mut meta) =
+            Durable::open(&dir.0, seeded(cfg(100), 7)).unwrap();
+        accept(&mut durable, &mut table, &mut meta, 1, 0, 5);
+        let writer = SnapshotWriter::spawn().unwrap();
+        let job = durable.begin_snapshot(&table, &meta).unwrap();
+        writer.submit(job);
+        let (job, result, _) = writer
+            .finished(std::time::Duration::from_secs(30))
+            .expect("written within 30 s");
+        let bytes = result.unwrap();
+        durable.snapshot_written(&job);
+        assert!(!durable.snapshot_pending());
+        assert_eq!(
+            fs::metadata(dir.0.join(SNAPSHOT_FILE)).unwrap().len(),
+            bytes
         );
     }
 

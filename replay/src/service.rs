@@ -40,7 +40,7 @@ fn zerr(e: impl std::fmt::Display) -> ReplayError {
 /// learner asks again).
 const QUERY_PATIENCE: Duration = Duration::from_secs(5);
 const FLOW_PERIOD: Duration = Duration::from_millis(100);
-/// A loop iteration or snapshot this long is logged as a stall (queries wait meanwhile).
+/// A loop iteration this long is logged as a stall (queries wait meanwhile).
 const SLOW: Duration = Duration::from_secs(2);
 
 enum Event {
@@ -117,7 +117,8 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
     let (mut served, mut dropped) = (0u64, 0u64);
     let mut sequence = 0u64;
     let mut last_flow = Instant::now() - FLOW_PERIOD;
-    let mut last_snapshot = Instant::now();
+    let snapshot_every =
+        Duration::try_from_secs_f64(cfg.replay.snapshot_every_s).unwrap_or(Duration::MAX);
     let mut rate = (
         Instant::now(),
         ingest.table.stats().inserts,
@@ -236,20 +237,8 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
                     .wait();
             }
         }
-        if last_snapshot.elapsed().as_secs_f64() >= cfg.replay.snapshot_every_s {
-            last_snapshot = Instant::now();
-            ingest.snapshot()?;
-            let took = last_snapshot.elapsed();
-            if took >= SLOW {
-                // (fsync on a busy disk: nothing is served meanwhile, so say so.)
-                tracing::warn!(
-                    seconds = took.as_secs_f64(),
-                    size = ingest.table.len(),
-                    "slow snapshot"
-                );
-                iteration = Instant::now();
-            }
-        }
+        // Written on a thread of its own: this pauses only to copy the table.
+        ingest.snapshot_tick(snapshot_every);
         if rate.0.elapsed() >= Duration::from_secs(1) {
             let s = ingest.table.stats();
             let dt = rate.0.elapsed().as_secs_f64();
