@@ -43,6 +43,8 @@ struct SnapshotState {
     failed: Option<SnapshotJob>,
     /// When the last one was begun or retried.
     last_attempt: Option<Instant>,
+    /// The last written job's copy of the table, for the next copy.
+    spare: Vec<crate::table::Item>,
 }
 
 /// How soon a failed snapshot, or one that would bring back durability, is tried again.
@@ -277,7 +279,11 @@ impl Ingest {
         self.snapshot.last_attempt = Some(start);
         let job = match self.snapshot.failed.take() {
             Some(job) => job,
-            None => match durable.begin_snapshot(&self.table, &self.meta) {
+            None => match durable.begin_snapshot_into(
+                &self.table,
+                &self.meta,
+                std::mem::take(&mut self.snapshot.spare),
+            ) {
                 Ok(job) => job,
                 Err(e) => {
                     tracing::warn!(error = %e, "could not begin a snapshot; trying again");
@@ -327,6 +333,7 @@ impl Ingest {
                 if stats.unlogged_batches == 0 && stats.last_error.take().is_some() {
                     tracing::info!("snapshot written: every accepted batch is on disk again");
                 }
+                state.spare = job.into_spare();
             }
             Err(e) => {
                 tracing::warn!(error = %e, "snapshot failed; trying again");

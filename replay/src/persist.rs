@@ -142,8 +142,8 @@ pub struct SnapshotJob {
     parts: TableParts,
     /// [`Durable`]'s count of unlogged batches when it was copied: all of them are in it.
     covers_unlogged: u64,
-    /// The log it replaces, to be closed by the writer: closing a file can wait for its
-    /// write-back (ext4 flushes a log that was once truncated), and serving must not.
+    /// The log it replaces, closed by the writer once it is removed: closing a file can wait
+    /// for its write-back, and serving must not.
     retired_log: Option<File>,
 }
 
@@ -158,11 +158,19 @@ struct TableParts {
 
 impl TableParts {
     fn of(table: &Table, meta: &Meta) -> TableParts {
+        TableParts::into(table, meta, Vec::new())
+    }
+
+    /// The parts, the items copied into `spare` (a buffer of an earlier copy, whose pages are
+    /// already mapped: copying into fresh memory costs a page fault every 4 kB).
+    fn into(table: &Table, meta: &Meta, mut spare: Vec<Item>) -> TableParts {
+        spare.clear();
+        spare.extend_from_slice(table.ring());
         TableParts {
             meta: meta.clone(),
             config: table.config().clone(),
             counters: table.counters(),
-            ring: table.ring().to_vec(),
+            ring: spare,
         }
     }
 }
@@ -275,6 +283,17 @@ impl Durable {
         table: &Table,
         meta: &Meta,
     ) -> Result<SnapshotJob, PersistError> {
+        self.begin_snapshot_into(table, meta, Vec::new())
+    }
+
+    /// [`Durable::begin_snapshot`], the table copied into `spare` (from
+    /// [`SnapshotJob::into_spare`] of an earlier job), which makes the copy quicker.
+    pub fn begin_snapshot_into(
+        &mut self,
+        table: &Table,
+        meta: &Meta,
+        spare: Vec<Item>,
+    ) -> Result<SnapshotJob, PersistError> {
         if self.rotated {
             return Err(PersistError::SnapshotPending);
         }
@@ -299,7 +318,7 @@ impl Durable {
         Ok(SnapshotJob {
             dir: self.dir.clone(),
             generation,
-            parts: TableParts::of(table, meta),
+            parts: TableParts::into(table, meta, spare),
             covers_unlogged: self.unlogged,
             retired_log: Some(retired_log),
         })
@@ -327,8 +346,7 @@ impl Durable {
             retired_log: None,
         };
         let bytes = job.write()?;
-        let wal_path = self.dir.join(WAL_FILE);
-        restart_wal(&mut self.wal, generation).map_err(io_error(&wal_path))?;
+        self.wal = create_wal(&self.dir.join(WAL_FILE), generation)?;
         self.wal_len = WAL_HEADER_LEN as u64;
         self.generation = generation;
         self.rotated = false;
@@ -392,6 +410,11 @@ impl SnapshotJob {
         }
         Ok((SEAL_LEN + body.len()) as u64)
     }
+
+    /// The job's copy of the items, to copy the next snapshot into.
+    pub fn into_spare(self) -> Vec<Item> {
+        self.parts.ring
+    }
 }
 
 /// What a [`SnapshotWriter`] hands back: the job, how writing it went, and how long it took.
@@ -415,8 +438,9 @@ impl SnapshotWriter {
                 yield_to_serving();
                 for mut job in inbox {
                     let start = std::time::Instant::now();
-                    drop(job.retired_log.take());
                     let result = job.write();
+                    // Closed once the snapshot is in place and the old log removed.
+                    drop(job.retired_log.take());
                     if outbox.send((job, result, start.elapsed())).is_err() {
                         break;
                     }
@@ -684,9 +708,8 @@ fn replay_wal(
     Ok(Replay::Complete)
 }
 
-/// Empties the log and writes the header of `generation`.
-fn restart_wal(wal: &mut File, generation: u64) -> io::Result<()> {
-    wal.set_len(0)?;
+/// Writes the header of a log of `generation` to a new, empty log file.
+fn write_header(wal: &mut File, generation: u64) -> io::Result<()> {
     let mut header = Vec::with_capacity(WAL_HEADER_LEN);
     header.extend_from_slice(WAL_MAGIC);
     header.extend_from_slice(&WAL_VERSION.to_le_bytes());
@@ -695,16 +718,18 @@ fn restart_wal(wal: &mut File, generation: u64) -> io::Result<()> {
     wal.flush()
 }
 
-/// A new log of `generation` at `path` (replacing any file there), open for appending.
+/// A new log of `generation` at `path` (any file there is removed first), open for appending.
+/// A log is never emptied in place: ext4 flushes a file truncated to zero when it is closed,
+/// which can take seconds for a log of gigabytes that is about to be deleted anyway.
 fn create_wal(path: &Path, generation: u64) -> Result<File, PersistError> {
+    remove_if_exists(path)?;
     let mut wal = OpenOptions::new()
         .read(true)
         .append(true)
-        .create(true)
-        .truncate(false)
+        .create_new(true)
         .open(path)
         .map_err(io_error(path))?;
-    restart_wal(&mut wal, generation).map_err(io_error(path))?;
+    write_header(&mut wal, generation).map_err(io_error(path))?;
     Ok(wal)
 }
 
@@ -734,8 +759,8 @@ fn open_wal(
             end as u64
         }
         Replay::Restart => {
-            restart_wal(&mut wal, generation).map_err(io_error(path))?;
-            WAL_HEADER_LEN as u64
+            drop(wal);
+            return Ok((create_wal(path, generation)?, WAL_HEADER_LEN as u64));
         }
     };
     Ok((wal, len))
