@@ -136,6 +136,24 @@ pub struct ActorRecord {
     pub restarts: u64,
     /// Newest weights version that chose an action in this actor's transitions.
     pub max_policy_version: u64,
+    /// Which sequence counters the gaps were: inclusive ranges `[first, last]` within an
+    /// incarnation, the newest [`MISSING_RANGES_KEPT`].
+    #[serde(default)]
+    pub missing: Vec<[u64; 2]>,
+}
+
+/// Missing-sequence ranges an [`ActorRecord`] keeps.
+pub const MISSING_RANGES_KEPT: usize = 32;
+
+impl ActorRecord {
+    /// Counts the counters `first..=last` as missing.
+    pub fn note_missing(&mut self, first: u64, last: u64) {
+        self.gaps += last - first + 1;
+        if self.missing.len() == MISSING_RANGES_KEPT {
+            self.missing.remove(0);
+        }
+        self.missing.push([first, last]);
+    }
 }
 
 /// The replay service's snapshots since it started, and whether everything it accepted is on

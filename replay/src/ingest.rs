@@ -156,8 +156,8 @@ impl Ingest {
             } else if counter <= last_counter {
                 rec.duplicates += 1;
                 return Ok(Accepted::Duplicate);
-            } else {
-                rec.gaps += counter - last_counter - 1;
+            } else if counter > last_counter + 1 {
+                rec.note_missing(last_counter + 1, counter - 1);
             }
         }
         rec.incarnation = incarnation;
@@ -448,6 +448,7 @@ mod tests {
         );
         let r = &ing.actors[&1];
         assert_eq!((r.gaps, r.duplicates, r.restarts, r.batches), (2, 1, 1, 4));
+        assert_eq!(r.missing, vec![[2, 3]], "the counters that never came");
         assert_eq!(ing.table.len(), 16);
         assert_eq!(ing.accepted_transitions(), 16);
         // Garbage and a batch claiming another actor's transitions are rejected, not inserted.
