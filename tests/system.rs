@@ -679,3 +679,185 @@ fn a_frozen_actor_or_learner_stalls_nobody_is_noticed_and_thaws_without_a_restar
     drop(procs);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A transition of actor `actor` that decodes (zeros, action 0, one-step).
+fn plain_transition(actor: u32) -> latentdrive_common::transition::Transition {
+    let mut t = latentdrive_common::transition::Transition::zeroed();
+    t.actor = actor;
+    t.bootstrap_steps = 1;
+    t
+}
+
+#[test]
+fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
+    use latentdrive_common::wire::{self, Message, PriorityUpdate, SampleRequest};
+    use zenoh::Wait;
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (dir, config, run) = setup("hostile", &endpoint, "");
+    let logs = dir.join("logs");
+    let statuses = Statuses::default();
+    let router = Router::start(&endpoint, &run, statuses.clone());
+    let mut procs = Procs(Vec::new());
+    procs.spawn("replay", &config, &["replay"], &logs);
+    procs.spawn("learner", &config, &["learner"], &logs);
+    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+    wait_for(
+        "the learner to update and the actor to have weights",
+        Duration::from_secs(150),
+        &logs,
+        || {
+            learner(&statuses).is_some_and(|l| l.updates > 300)
+                && actor(&statuses, 0).is_some_and(|a| a.policy_version >= 1)
+        },
+    );
+    let key = |k: &str| format!("latentdrive/{run}/{k}");
+    let put = |k: &str, bytes: Vec<u8>| router.session.put(key(k), bytes).wait().unwrap();
+    let before = replay(&statuses).unwrap();
+    let weights_rejected = actor(&statuses, 0).unwrap().rejected_weights;
+    let valid = wire::encode_transitions(0, 1, &[plain_transition(0)]);
+    let mut wrong_version = valid.clone();
+    wrong_version[4..6].copy_from_slice(&99u16.to_le_bytes());
+    // A header whose payload is only a count, of 100 000 transitions.
+    let mut too_many = valid[..wire::HEADER_BYTES].to_vec();
+    too_many[wire::HEADER_BYTES - 4..].copy_from_slice(&4u32.to_le_bytes());
+    too_many.extend_from_slice(&100_000u32.to_le_bytes());
+    let mut non_finite = plain_transition(0);
+    non_finite.reward = f32::NAN;
+    let mut oversized = valid.clone();
+    oversized.resize(65 << 20, 0);
+    // A batch the replay service already has (the actor's last one, sent again).
+    let replayed =
+        wire::encode_transitions(0, before.actors[&0].last_sequence, &[plain_transition(0)]);
+    let rounds = 5;
+    for _ in 0..rounds {
+        put("transitions/0", b"garbage".to_vec());
+        put("transitions/0", valid[..valid.len() / 2].to_vec());
+        put("transitions/0", wrong_version.clone());
+        put("transitions/0", too_many.clone());
+        put(
+            "transitions/0",
+            wire::encode_transitions(0, 2, std::slice::from_ref(&non_finite)),
+        );
+        // Another actor's transitions on actor 0's key.
+        put(
+            "transitions/0",
+            wire::encode_transitions(0, 3, &[plain_transition(7)]),
+        );
+        put("transitions/0", replayed.clone());
+        put("priorities", b"\xff\xfe".to_vec());
+        put(
+            "priorities",
+            wire::encode(
+                0,
+                0,
+                &Message::SampleRequest(SampleRequest {
+                    request_id: 1,
+                    batch_size: 9,
+                }),
+            ),
+        );
+        put("weights", b"not weights".to_vec());
+        put(
+            "weights",
+            wire::encode(
+                0,
+                0,
+                &Message::Priorities(PriorityUpdate {
+                    updates: vec![(1, 0.5)],
+                }),
+            ),
+        );
+        put("replay/flow", b"{not json".to_vec());
+        let _ = router
+            .session
+            .get(key("replay/sample"))
+            .payload(b"??".to_vec())
+            .timeout(Duration::from_millis(200))
+            .wait()
+            .map(|r| {
+                while r
+                    .recv_timeout(Duration::from_millis(300))
+                    .ok()
+                    .flatten()
+                    .is_some()
+                {}
+            });
+    }
+    // (Block: zenoh drops a large message rather than queue it, by default.)
+    router
+        .session
+        .put(key("transitions/0"), oversized)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .unwrap();
+    let want: &[(&str, u64)] = &[
+        ("too_short", rounds),
+        ("length_mismatch", rounds),
+        ("unsupported_version", rounds),
+        ("too_many_items", rounds),
+        ("non_finite", rounds),
+        ("actor_mismatch", rounds),
+        ("wrong_kind", rounds),
+        ("too_large", 1),
+    ];
+    let counted = |r: &latentdrive_common::status::ReplayStatus, reason: &str| {
+        r.rejected
+            .rejected_by_reason
+            .get(reason)
+            .copied()
+            .unwrap_or(0)
+            - before
+                .rejected
+                .rejected_by_reason
+                .get(reason)
+                .copied()
+                .unwrap_or(0)
+    };
+    let all_counted = || {
+        replay(&statuses).is_some_and(|r| {
+            want.iter().all(|(reason, n)| counted(&r, reason) >= *n)
+                && r.actors[&0].duplicates >= before.actors[&0].duplicates + rounds
+        }) && actor(&statuses, 0)
+            .is_some_and(|a| a.rejected_weights >= weights_rejected + 2 * rounds)
+    };
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while !all_counted() && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let (r, a) = (replay(&statuses).unwrap(), actor(&statuses, 0).unwrap());
+    assert!(
+        all_counted(),
+        "counted {:?} (all: {:?}); duplicates {} → {}; rejected weights {weights_rejected} → {}",
+        want.iter()
+            .map(|(k, _)| (k, counted(&r, k)))
+            .collect::<Vec<_>>(),
+        r.rejected.rejected_by_reason,
+        before.actors[&0].duplicates,
+        r.actors[&0].duplicates,
+        a.rejected_weights
+    );
+    let r = replay(&statuses).unwrap();
+    eprintln!("rejected by reason: {:?}", r.rejected.rejected_by_reason);
+    // Nothing hostile entered the table: the actor's record shows no foreign actor, no gap.
+    assert!(!r.actors.contains_key(&7), "{:?}", r.actors.keys());
+    assert_eq!(r.actors[&0].gaps, before.actors[&0].gaps);
+    // Learning goes on, and nobody died.
+    let (updates, steps) = (learner(&statuses).unwrap().updates, r.env_steps);
+    wait_for(
+        "updates and inserts to go on after the hostile messages",
+        Duration::from_secs(60),
+        &logs,
+        || {
+            learner(&statuses).is_some_and(|l| l.updates > updates + 200)
+                && replay(&statuses).is_some_and(|r| r.env_steps > steps + 200)
+        },
+    );
+    for name in ["replay", "learner", "actor0"] {
+        assert!(
+            procs.get(name).try_wait().unwrap().is_none(),
+            "{name} exited"
+        );
+    }
+    drop(procs);
+    let _ = std::fs::remove_dir_all(&dir);
+}
