@@ -8,8 +8,10 @@
 //! ```
 //!
 //! It asserts that the actors behind the second router contribute transitions the learner
-//! trains on, that weights reach them, that the monitor in A sees them, and that cutting B off
-//! is noticed within a few seconds (the tuned liveliness lease).
+//! trains on, that weights reach them, that the monitor in A sees them, that cutting B off
+//! is noticed within a few seconds (the tuned liveliness lease), and that through a 30 s cut
+//! the actors in B act on their last weights, hold their batches in a bounded outbox, reconnect
+//! by themselves and deliver them, with what was lost listed by sequence number.
 //!
 //! Needs root (network namespaces). Without it the test says so and passes only when
 //! LATENTDRIVE_REQUIRE_NETNS is unset; CI sets it, so CI cannot skip it.
@@ -100,10 +102,11 @@ impl Machines {
         Some(m)
     }
 
-    /// Cuts B off the network (its end of the wire goes down).
-    fn cut_b(&self) {
+    /// Cuts B off the network (its end of the wire goes down), or reconnects it.
+    fn set_b(&self, up: bool) {
         let dev = format!("lvb{}", std::process::id());
-        assert!(ip(&["-n", &self.b, "link", "set", &dev, "down"]));
+        let state = if up { "up" } else { "down" };
+        assert!(ip(&["-n", &self.b, "link", "set", &dev, state]));
     }
 }
 
@@ -272,7 +275,7 @@ fn actors_behind_a_second_router_feed_the_learner() {
 
     // Cut machine B off: its actors' liveliness tokens vanish within a few seconds (lease 2 s
     // in this test's configuration, 3 s by default), not zenoh's default 10 s.
-    m.cut_b();
+    m.set_b(false);
     let cut_at = Instant::now();
     let mut noticed = None;
     while cut_at.elapsed() < Duration::from_secs(15) {
@@ -291,6 +294,116 @@ fn actors_behind_a_second_router_feed_the_learner() {
         noticed < Duration::from_secs(8),
         "noticed only after {noticed:?}"
     );
+
+    // A 30 s cut: the actors in B go on acting on their last weights and hold their batches in
+    // a bounded outbox (4096 batches; past that the oldest are dropped and counted).
+    let actor_in_b = |i: &str| {
+        let out = Command::new("ip")
+            .args(["netns", "exec", &m.b, env!("CARGO_BIN_EXE_latentdrive")])
+            .args([
+                "--config",
+                &cfg,
+                "status",
+                "--connect",
+                local,
+                "--role",
+                "actor",
+                "--id",
+                i,
+                "--timeout",
+                "5",
+            ])
+            .output()
+            .unwrap();
+        match RoleStatus::parse(String::from_utf8_lossy(&out.stdout).trim().as_bytes()) {
+            Ok(RoleStatus::Actor(a)) => Some(a),
+            _ => None,
+        }
+    };
+    let answers_at = Instant::now();
+    let mut during = Vec::new();
+    for i in ["0", "1"] {
+        let deadline = Instant::now() + Duration::from_secs(25);
+        loop {
+            if let Some(a) = actor_in_b(i) {
+                during.push(a);
+                break;
+            }
+            assert!(Instant::now() < deadline, "actor {i} in B does not answer");
+            std::thread::sleep(Duration::from_millis(500));
+        }
+    }
+    // (Queries inside B go unanswered for several seconds after the cut, while its router
+    // still routes them to A: retried.)
+    eprintln!(
+        "actors in B answer again {:.1} s after the cut",
+        answers_at.elapsed().as_secs_f64()
+    );
+    std::thread::sleep(Duration::from_secs(30).saturating_sub(cut_at.elapsed()));
+    for (i, before) in ["0", "1"].iter().zip(&during) {
+        let a = actor_in_b(i).expect("actor in B reports");
+        assert!(
+            a.env_steps > before.env_steps && !a.replay_alive,
+            "actor {i} stopped acting, or saw a replay service, while cut off: {a:?}"
+        );
+        assert!(
+            a.outbox_batches > 0 && a.outbox_batches <= 4096,
+            "actor {i}: {} batches held",
+            a.outbox_batches
+        );
+        assert_eq!(
+            a.policy_version, before.policy_version,
+            "actor {i}: weights while cut off"
+        );
+    }
+    m.set_b(true);
+    let back_at = Instant::now();
+    wait_for(
+        "the actors to reconnect by themselves and deliver what they held",
+        Duration::from_secs(90),
+        &logs,
+        || {
+            monitor("1.5").is_some_and(|s| s.actors_alive.len() == 2)
+                && ["0", "1"]
+                    .iter()
+                    .all(|i| actor_in_b(i).is_some_and(|a| a.replay_alive && a.outbox_batches == 0))
+        },
+    );
+    eprintln!(
+        "after a 30 s cut: reconnected and the outboxes delivered {:.1} s after the link came back",
+        back_at.elapsed().as_secs_f64()
+    );
+    // What was lost is exactly accounted: every sequence number the replay service did not
+    // get is in its record of the actor, as ranges.
+    let Some(RoleStatus::Replay(r)) = status_in(&m.a, "replay", "0") else {
+        panic!("no replay status after the cut");
+    };
+    for i in 0..2u32 {
+        let rec = &r.actors[&i];
+        let counter = latentdrive_common::sequence::counter(rec.last_sequence);
+        let in_ranges: u64 = rec.missing.iter().map(|[a, b]| b - a + 1).sum();
+        assert_eq!(rec.restarts, 0, "actor {i}");
+        assert_eq!(
+            rec.batches + rec.gaps,
+            counter + 1,
+            "actor {i}: received and missing do not add up to its sequence numbers: {rec:?}"
+        );
+        assert_eq!(in_ranges, rec.gaps, "actor {i}: {rec:?}");
+        let a = actor_in_b(&i.to_string()).expect("actor in B reports");
+        eprintln!(
+            "actor {i}: {} batches sent, {} received, {} lost ({:?}), {} dropped from its outbox",
+            a.batches_sent, rec.batches, rec.gaps, rec.missing, a.dropped_batches
+        );
+        // Only what was on its way when the link went: the rest waited in the outbox. (Before
+        // the actor also required a fresh pace signal, 60 % of a 30 s cut's batches were lost:
+        // zenoh kept the replay's token alive on B's side of a cut router link.)
+        assert!(
+            rec.gaps * 4 < a.batches_sent,
+            "actor {i}: {} of {} batches lost",
+            rec.gaps,
+            a.batches_sent
+        );
+    }
 
     drop(procs);
     drop(m);

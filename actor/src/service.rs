@@ -21,8 +21,9 @@ use latentdrive_common::wire::{self, Limits, Message};
 use latentdrive_perception::LatentEncoder;
 use latentdrive_policy::QPolicy;
 use latentdrive_sim::Gpu;
+use std::collections::BTreeSet;
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -49,8 +50,8 @@ fn zerr(e: impl std::fmt::Display) -> ActorError {
 
 /// Without a weights broadcast for this long, the actor queries the latest.
 const WEIGHTS_REFRESH: Duration = Duration::from_secs(5);
-/// A flow signal older than this is ignored (the replay service may be gone).
-const FLOW_STALE: Duration = Duration::from_secs(2);
+/// A flow signal older than this is ignored, and the replay service counts as unreachable.
+const FLOW_STALE: Duration = Duration::from_secs(1);
 /// How long the loop sleeps while the replay service holds inserts back.
 const PAUSE: Duration = Duration::from_millis(2);
 
@@ -409,7 +410,9 @@ fn keep_weights(slot: &Mutex<WeightsSlot>, bytes: &[u8], limits: &Limits) {
 /// The replay service's pace signal (`replay/flow`) and whether one is alive (liveliness).
 struct Pace {
     flow: Arc<Mutex<Option<(Flow, Instant)>>>,
-    alive: Arc<AtomicUsize>,
+    /// The replay services' liveliness tokens seen (a set: a token can be announced twice,
+    /// by the history query and live, and a count would then never fall back to zero).
+    alive: Arc<Mutex<BTreeSet<String>>>,
     /// The global count at the last flow signal, and this actor's own count then.
     base: Mutex<(u64, u64)>,
     _flow: zenoh::pubsub::Subscriber<()>,
@@ -434,21 +437,21 @@ impl Pace {
             )
             .wait()
             .map_err(zerr)?;
-        let alive = Arc::new(AtomicUsize::new(0));
-        let count = alive.clone();
+        let alive = Arc::new(Mutex::new(BTreeSet::new()));
+        let tokens = alive.clone();
         let alive_sub = session
             .liveliness()
             .declare_subscriber(keys.alive_all(Some(Role::Replay)))
             .history(true)
-            .callback(move |sample| match sample.kind() {
-                zenoh::sample::SampleKind::Put => {
-                    count.fetch_add(1, Ordering::SeqCst);
-                }
-                zenoh::sample::SampleKind::Delete => {
-                    let _ = count.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
-                        Some(n.saturating_sub(1))
-                    });
-                }
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str().to_string();
+                let Ok(mut tokens) = tokens.lock() else {
+                    return;
+                };
+                match sample.kind() {
+                    zenoh::sample::SampleKind::Put => tokens.insert(key),
+                    zenoh::sample::SampleKind::Delete => tokens.remove(&key),
+                };
             })
             .wait()
             .map_err(zerr)?;
@@ -461,8 +464,19 @@ impl Pace {
         })
     }
 
+    /// Whether a replay service is reachable: its liveliness token is there and its pace
+    /// signal (every 100 ms) was heard within [`FLOW_STALE`]. The token alone is not enough:
+    /// when the link between two routers is cut, zenoh (1.10) did not withdraw the far side's
+    /// tokens from this side's clients, and batches went on being published into the void
+    /// (`tests/two_routers.rs`).
     fn replay_alive(&self) -> bool {
-        self.alive.load(Ordering::SeqCst) > 0
+        let token = self.alive.lock().is_ok_and(|t| !t.is_empty());
+        let heard = self
+            .flow
+            .lock()
+            .ok()
+            .and_then(|f| f.as_ref().map(|(_, at)| at.elapsed() < FLOW_STALE));
+        token && heard == Some(true)
     }
 
     /// The global environment-step count (the last flow signal's plus this actor's steps
