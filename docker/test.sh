@@ -7,7 +7,9 @@
 #   - REST answers with JSON, and a server-sent-events subscription streams status,
 #   - `latentdrive monitor` (monitor user) shows 4 actors alive,
 #   - a client without credentials is refused,
-# then stops one actor container and asserts the monitor shows 3 and the rest go on.
+# then stops one actor container and asserts the monitor shows 3 and the rest go on, and last
+# runs docker/chaos.sh for 30 s (every role recovers from kills, pauses and disconnects, and
+# learning goes on).
 # Every wait is a retry within a stated bound, never one try: on a loaded 2-core CI machine the
 # whole stack was once seen to stall for over 30 s (sample replies arriving > 10 s late).
 # The stack is torn down on every exit, pass or fail. Needs docker, docker compose, curl, python3.
@@ -132,4 +134,9 @@ inserts="$(status_json | python3 -c 'import json,sys; print(next(r["value"]["tab
 wait_for 30 "3 actor liveliness tokens after one stopped" check 'len(alive) == 3'
 wait_for 60 "the other actors going on (replay inserts past $inserts)" check "replay['table']['inserts'] > $inserts + 50"
 wait_for 90 "monitor showing 3 actors alive" monitor_shows 3
+
+echo "== chaos: random kills, pauses and network disconnects for 30 s"
+docker/chaos.sh --seconds 30 --fault-seconds 5 --seed 1 --project "$COMPOSE_PROJECT_NAME" \
+  --rest "$rest" >"$logs/chaos.txt" 2>&1 || { cat "$logs/chaos.txt" >&2; fail "chaos"; }
+sed -n '/== chaos report/,$p' "$logs/chaos.txt"
 echo "compose test passed (logs in $logs)"
