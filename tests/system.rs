@@ -241,6 +241,53 @@ fn killed_replay_service_and_router_come_back_without_losing_accepted_data() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// One run on loopback: its folder, configuration and logs, a zenoh router in this process
+/// collecting its statuses, and its roles as child processes that die with the test. (Bind
+/// `router` when taking it apart: a field left to `..` is dropped at once.)
+struct Loop {
+    dir: std::path::PathBuf,
+    config: std::path::PathBuf,
+    logs: std::path::PathBuf,
+    run: String,
+    statuses: Statuses,
+    router: Router,
+    procs: Procs,
+}
+
+/// The replay service, the learner and actor 0, by their process names.
+const ROLES: &[&str] = &["replay", "learner", "actor0"];
+
+/// Sets up run `name` (its configuration's text changed by `edit`), starts the router and
+/// then `roles` (of [`ROLES`]).
+fn start_loop(name: &str, edit: impl FnOnce(String) -> String, roles: &[&str]) -> Loop {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (dir, config, run) = setup(name, &endpoint, "");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, edit(text)).unwrap();
+    let logs = dir.join("logs");
+    let statuses = Statuses::default();
+    let router = Router::start(&endpoint, &run, statuses.clone());
+    let mut procs = Procs(Vec::new());
+    for &role in roles {
+        let args: &[&str] = match role {
+            "replay" => &["replay"],
+            "learner" => &["learner"],
+            "actor0" => &["actor", "--id", "0"],
+            other => panic!("no role {other}"),
+        };
+        procs.spawn(role, &config, args, &logs);
+    }
+    Loop {
+        dir,
+        config,
+        logs,
+        run,
+        statuses,
+        router,
+        procs,
+    }
+}
+
 /// Resident memory of process `pid`, bytes (Linux).
 fn rss_bytes(pid: u32) -> u64 {
     let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
@@ -260,15 +307,14 @@ fn signal(pid: u32, sig: &str) {
 
 #[test]
 fn a_frozen_replay_service_stalls_nobody_and_the_run_resumes_after_it_thaws() {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let (dir, config, run) = setup("frozen", &endpoint, "");
-    let logs = dir.join("logs");
-    let statuses = Statuses::default();
-    let _router = Router::start(&endpoint, &run, statuses.clone());
-    let mut procs = Procs(Vec::new());
-    procs.spawn("replay", &config, &["replay"], &logs);
-    procs.spawn("learner", &config, &["learner"], &logs);
-    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+    let Loop {
+        dir,
+        logs,
+        statuses,
+        router: _router,
+        mut procs,
+        ..
+    } = start_loop("frozen", |c| c, ROLES);
     wait_for(
         "the learner to update",
         Duration::from_secs(150),
@@ -374,12 +420,15 @@ fn recover_copy(
 
 #[test]
 fn a_full_disk_under_the_replay_service_is_reported_serving_goes_on_and_durability_returns() {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let (dir, config, run) = setup("diskfull", &endpoint, "");
-    let logs = dir.join("logs");
-    let statuses = Statuses::default();
-    let _router = Router::start(&endpoint, &run, statuses.clone());
-    let mut procs = Procs(Vec::new());
+    let Loop {
+        dir,
+        config,
+        logs,
+        statuses,
+        router: _router,
+        mut procs,
+        ..
+    } = start_loop("diskfull", |c| c, &["learner", "actor0"]);
     // The replay service in a mount namespace of its own, its folder an 8 MB tmpfs.
     let table_dir = dir.join("replay");
     std::fs::create_dir_all(&table_dir).unwrap();
@@ -398,8 +447,6 @@ fn a_full_disk_under_the_replay_service_is_reported_serving_goes_on_and_durabili
         .arg(env!("CARGO_BIN_EXE_latentdrive"))
         .arg(&config);
     procs.spawn_command("replay", cmd, &logs);
-    procs.spawn("learner", &config, &["learner"], &logs);
-    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
     wait_for(
         "500 accepted transitions and a snapshot",
         Duration::from_secs(150),
@@ -496,25 +543,24 @@ fn a_full_disk_under_the_replay_service_is_reported_serving_goes_on_and_durabili
 
 #[test]
 fn a_learner_killed_mid_run_resumes_from_its_checkpoint_and_no_actor_goes_back() {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let (dir, config, run) = setup("learner-kill", &endpoint, "");
     // A rate limiter that holds the actors back within 100 inserts of the learner's last
     // sample (32 samples per insert), and checkpoints every 400 updates.
-    let text = std::fs::read_to_string(&config)
-        .unwrap()
-        .replace(
+    let edit = |c: String| {
+        c.replace(
             "samples_per_insert = 0.0",
             "samples_per_insert = 32.0\nrate_tolerance = 100.0",
         )
-        .replace("checkpoint_every = 1000", "checkpoint_every = 400");
-    std::fs::write(&config, text).unwrap();
-    let logs = dir.join("logs");
-    let statuses = Statuses::default();
-    let _router = Router::start(&endpoint, &run, statuses.clone());
-    let mut procs = Procs(Vec::new());
-    procs.spawn("replay", &config, &["replay"], &logs);
-    procs.spawn("learner", &config, &["learner"], &logs);
-    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+        .replace("checkpoint_every = 1000", "checkpoint_every = 400")
+    };
+    let Loop {
+        dir,
+        config,
+        logs,
+        statuses,
+        router: _router,
+        mut procs,
+        ..
+    } = start_loop("learner-kill", edit, ROLES);
     wait_for(
         "the learner to pass 1 000 updates",
         Duration::from_secs(150),
@@ -599,15 +645,15 @@ fn a_learner_killed_mid_run_resumes_from_its_checkpoint_and_no_actor_goes_back()
 
 #[test]
 fn a_frozen_actor_or_learner_stalls_nobody_is_noticed_and_thaws_without_a_restart() {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let (dir, config, run) = setup("frozen-roles", &endpoint, "");
-    let logs = dir.join("logs");
-    let statuses = Statuses::default();
-    let router = Router::start(&endpoint, &run, statuses.clone());
-    let mut procs = Procs(Vec::new());
-    procs.spawn("replay", &config, &["replay"], &logs);
-    procs.spawn("learner", &config, &["learner"], &logs);
-    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+    let Loop {
+        dir,
+        logs,
+        run,
+        statuses,
+        router,
+        mut procs,
+        ..
+    } = start_loop("frozen-roles", |c| c, ROLES);
     wait_for(
         "the learner to update",
         Duration::from_secs(150),
@@ -692,15 +738,15 @@ fn plain_transition(actor: u32) -> latentdrive_common::transition::Transition {
 fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
     use latentdrive_common::wire::{self, Message, PriorityUpdate, SampleRequest};
     use zenoh::Wait;
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let (dir, config, run) = setup("hostile", &endpoint, "");
-    let logs = dir.join("logs");
-    let statuses = Statuses::default();
-    let router = Router::start(&endpoint, &run, statuses.clone());
-    let mut procs = Procs(Vec::new());
-    procs.spawn("replay", &config, &["replay"], &logs);
-    procs.spawn("learner", &config, &["learner"], &logs);
-    procs.spawn("actor0", &config, &["actor", "--id", "0"], &logs);
+    let Loop {
+        dir,
+        logs,
+        run,
+        statuses,
+        router,
+        mut procs,
+        ..
+    } = start_loop("hostile", |c| c, ROLES);
     wait_for(
         "the learner to update and the actor to have weights",
         Duration::from_secs(150),

@@ -203,7 +203,7 @@ fn actors_behind_a_second_router_feed_the_learner() {
         );
     }
 
-    let status_in = |ns: &str, role_name: &str, id: &str| -> Option<RoleStatus> {
+    let status_within = |ns: &str, role_name: &str, id: &str, secs: &str| -> Option<RoleStatus> {
         let (ok, out) = run_in(
             ns,
             &[
@@ -217,12 +217,13 @@ fn actors_behind_a_second_router_feed_the_learner() {
                 "--id",
                 id,
                 "--timeout",
-                "2",
+                secs,
             ],
         );
         // An answer that does not read as the role's status is a broken contract.
         ok.then(|| RoleStatus::parse(out.trim().as_bytes()).expect("a status of the role's type"))
     };
+    let status_in = |ns: &str, role_name: &str, id: &str| status_within(ns, role_name, id, "2");
     // The replay service in A holds transitions from both actors in B, and the learner trains.
     wait_for(
         "transitions from both actors behind router B, and learner updates",
@@ -297,28 +298,9 @@ fn actors_behind_a_second_router_feed_the_learner() {
 
     // A 30 s cut: the actors in B go on acting on their last weights and hold their batches in
     // a bounded outbox (4096 batches; past that the oldest are dropped and counted).
-    let actor_in_b = |i: &str| {
-        let out = Command::new("ip")
-            .args(["netns", "exec", &m.b, env!("CARGO_BIN_EXE_latentdrive")])
-            .args([
-                "--config",
-                &cfg,
-                "status",
-                "--connect",
-                local,
-                "--role",
-                "actor",
-                "--id",
-                i,
-                "--timeout",
-                "5",
-            ])
-            .output()
-            .unwrap();
-        match RoleStatus::parse(String::from_utf8_lossy(&out.stdout).trim().as_bytes()) {
-            Ok(RoleStatus::Actor(a)) => Some(a),
-            _ => None,
-        }
+    let actor_in_b = |i: &str| match status_within(&m.b, "actor", i, "5") {
+        Some(RoleStatus::Actor(a)) => Some(a),
+        _ => None,
     };
     let answers_at = Instant::now();
     let mut during = Vec::new();
