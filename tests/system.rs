@@ -863,8 +863,9 @@ fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
         replay(&statuses).is_some_and(|r| {
             want.iter().all(|(reason, n)| counted(&r, reason) >= *n)
                 && r.actors[&0].duplicates >= before.actors[&0].duplicates + rounds
-        }) && actor(&statuses, 0)
-            .is_some_and(|a| a.rejected_weights >= weights_rejected + 2 * rounds)
+        }) && actor(&statuses, 0).is_some_and(|a| {
+            a.rejected_weights >= weights_rejected + 2 * rounds && a.rejected_flow >= rounds
+        })
     };
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
     while !all_counted() && std::time::Instant::now() < deadline {
@@ -873,14 +874,15 @@ fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
     let (r, a) = (replay(&statuses).unwrap(), actor(&statuses, 0).unwrap());
     assert!(
         all_counted(),
-        "counted {:?} (all: {:?}); duplicates {} → {}; rejected weights {weights_rejected} → {}",
+        "counted {:?} (all: {:?}); duplicates {} → {}; rejected weights {weights_rejected} → {}, flow {}",
         want.iter()
             .map(|(k, _)| (k, counted(&r, k)))
             .collect::<Vec<_>>(),
         r.rejected.rejected_by_reason,
         before.actors[&0].duplicates,
         r.actors[&0].duplicates,
-        a.rejected_weights
+        a.rejected_weights,
+        a.rejected_flow
     );
     let r = replay(&statuses).unwrap();
     eprintln!("rejected by reason: {:?}", r.rejected.rejected_by_reason);

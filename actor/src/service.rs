@@ -23,7 +23,7 @@ use latentdrive_policy::QPolicy;
 use latentdrive_sim::Gpu;
 use std::collections::BTreeSet;
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -125,6 +125,7 @@ pub fn run(
             world.restart(&ended, &mut agent, &mut clock, &mut status.time)?;
         }
         status.replay_alive = links.pace.replay_alive();
+        status.rejected_flow = links.pace.rejected.load(Ordering::Relaxed);
         status.batches_sent += links.send(&mut outbox);
         update_status(&mut status, &agent, &outbox, version, &mut rate);
         links.publish_status(&mut status, false);
@@ -415,6 +416,8 @@ struct Pace {
     alive: Arc<Mutex<BTreeSet<String>>>,
     /// The global count at the last flow signal, and this actor's own count then.
     base: Mutex<(u64, u64)>,
+    /// Flow messages that did not parse.
+    rejected: Arc<AtomicU64>,
     _flow: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::pubsub::Subscriber<()>,
 }
@@ -423,6 +426,8 @@ impl Pace {
     fn follow(session: &zenoh::Session, keys: &Keys) -> Result<Pace, ActorError> {
         let flow: Arc<Mutex<Option<(Flow, Instant)>>> = Arc::new(Mutex::new(None));
         let into = flow.clone();
+        let rejected = Arc::new(AtomicU64::new(0));
+        let count_rejected = rejected.clone();
         let flow_sub = session
             .declare_subscriber(keys.replay_flow())
             .callback(
@@ -432,7 +437,10 @@ impl Pace {
                             *l = Some((f, Instant::now()));
                         }
                     }
-                    Err(e) => tracing::warn!(error = %e, "rejected a flow message"),
+                    Err(e) => {
+                        count_rejected.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(error = %e, "rejected a flow message");
+                    }
                 },
             )
             .wait()
@@ -459,6 +467,7 @@ impl Pace {
             flow,
             alive,
             base: Mutex::new((0, 0)),
+            rejected,
             _flow: flow_sub,
             _alive: alive_sub,
         })

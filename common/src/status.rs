@@ -30,6 +30,9 @@ pub struct ActorStatus {
     pub policy_version: u64,
     pub weights_received: u64,
     pub rejected_weights: u64,
+    /// Pace signals (`replay/flow`) that did not parse.
+    #[serde(default)]
+    pub rejected_flow: u64,
     pub transitions_sent: u64,
     pub batches_sent: u64,
     /// Batches waiting for a replay service.
@@ -80,6 +83,7 @@ impl ActorStatus {
             policy_version: 0,
             weights_received: 0,
             rejected_weights: 0,
+            rejected_flow: 0,
             transitions_sent: 0,
             batches_sent: 0,
             outbox_batches: 0,
