@@ -14,8 +14,9 @@
 #   --rest URL         the router's REST endpoint (default http://127.0.0.1:$LATENTDRIVE_REST_PORT,
 #                      port 8000 by default, as docker/compose.yaml publishes it)
 #
-# Exits 1 if a role did not report again within 120 s of being restored, or if the learner's
-# updates or the replay's accepted transitions did not advance over the run. Needs docker,
+# Exits 1 if a role did not report again within 120 s of being restored, if the learner made
+# no update within 30 s after the last fault, or if the replay's accepted transitions did not
+# advance over the run. Needs docker,
 # curl and python3; the stack must be up (docker compose -f docker/compose.yaml up -d).
 set -euo pipefail
 
@@ -128,8 +129,19 @@ print(int(n >= want))' $(( restored * 1000 )) "${#ids[@]}" 2>/dev/null || true)"
   fi
 done
 
+# Learning goes on: the learner's updates advance after the last fault (a killed learner
+# resumes from its last checkpoint, so its count may be below the one before the run).
 sleep 5
-updates1="$(field status/learner/0 'v["updates"]')"
+updates1="$(field status/learner/0 'v["updates"]' 2>/dev/null || true)"
+learning=0
+for _ in $(seq 1 30); do
+  sleep 1
+  now="$(field status/learner/0 'v["updates"]' 2>/dev/null || true)"
+  if [ -n "$now" ] && [ -n "$updates1" ] && [ "$now" -gt "$updates1" ]; then
+    learning=1; updates1="$now"; break
+  fi
+  [ -n "$updates1" ] || updates1="$now"
+done
 steps1="$(field status/replay/0 'v["env_steps"]')"
 echo
 echo "== chaos report (seed $seed)"
@@ -144,8 +156,11 @@ for r in json.load(sys.stdin):
                   f"{rec['"'"'duplicates'"'"']} duplicates, {rec['"'"'restarts'"'"']} restarts")
 '
 echo "  learner: ${updates0} → ${updates1:-?} updates; replay: ${steps0} → ${steps1:-?} transitions accepted"
-if [ -z "$updates1" ] || [ "$updates1" -le "$updates0" ]; then
-  echo "  learning did not go on"; failed=1
+if [ -n "$updates1" ] && [ "$updates1" -lt "$updates0" ]; then
+  echo "  (the learner was killed and resumed from its last checkpoint: updates since it were made again)"
+fi
+if [ "$learning" -ne 1 ]; then
+  echo "  learning did not go on (no update within 30 s after the faults)"; failed=1
 fi
 if [ -z "$steps1" ] || [ "$steps1" -le "$steps0" ]; then
   echo "  no transition was accepted"; failed=1

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Runs every test on a fresh machine: installs what is missing, then the whole workspace's
-# tests in the release profile (one profile for building, testing and running), then the
-# docker compose system test (docker/test.sh: builds the images, brings the stack up with 4
-# actors, checks it, tears it down).
+# tests in the release profile (one profile for building, testing and running), then a short
+# fuzz run of every decoder (scripts/fuzz.sh), then the docker compose system test
+# (docker/test.sh: builds the images, brings the stack up with 4 actors, checks it, tears it
+# down).
 #
 # Without a Docker engine the compose test is skipped with a message, unless
 # LATENTDRIVE_REQUIRE_DOCKER=1 (CI sets it, so CI cannot skip it); LATENTDRIVE_SKIP_DOCKER=1
@@ -17,6 +18,15 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
   export XDG_RUNTIME_DIR
 fi
 cargo test --release --locked --workspace --all-targets "$@"
+
+# Every decoder under AFL++ for 10 s (installs cargo-afl the first time, a few minutes);
+# LATENTDRIVE_SKIP_FUZZ=1 skips it on purpose.
+if [ "${LATENTDRIVE_SKIP_FUZZ:-0}" = 1 ]; then
+  echo "test: fuzz run skipped (LATENTDRIVE_SKIP_FUZZ=1)"
+else
+  echo "== fuzz run (scripts/fuzz.sh --seconds 10)"
+  scripts/fuzz.sh --seconds 10
+fi
 
 if [ "${LATENTDRIVE_SKIP_DOCKER:-0}" = 1 ]; then
   echo "test: compose test skipped (LATENTDRIVE_SKIP_DOCKER=1)"

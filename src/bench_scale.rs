@@ -53,7 +53,7 @@ pub struct ScaleReport {
 }
 
 /// Seconds of CPU time (user + system) and resident bytes of a process, from /proc.
-fn usage(pid: u32) -> Option<(f64, f64)> {
+pub(crate) fn usage(pid: u32) -> Option<(f64, f64)> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
     // The fields after the command name (which may hold spaces) start after the last ')'.
     let rest = stat.rsplit_once(')')?.1;
@@ -65,25 +65,34 @@ fn usage(pid: u32) -> Option<(f64, f64)> {
 }
 
 /// The child processes, killed when dropped.
-struct Roles(Vec<Child>);
+pub(crate) struct Roles(pub Vec<Child>);
 
-impl Drop for Roles {
-    fn drop(&mut self) {
+impl Roles {
+    /// Stops every child: TERM, half a second, then KILL.
+    pub fn stop(&mut self) {
         for c in &mut self.0 {
             let _ = Command::new("kill")
                 .arg("-TERM")
                 .arg(c.id().to_string())
                 .status();
         }
-        std::thread::sleep(Duration::from_millis(500));
-        for c in &mut self.0 {
+        if !self.0.is_empty() {
+            std::thread::sleep(Duration::from_millis(500));
+        }
+        for mut c in self.0.drain(..) {
             let _ = c.kill();
             let _ = c.wait();
         }
     }
 }
 
-fn spawn(config: &Path, role: &str, log: PathBuf) -> Result<Child> {
+impl Drop for Roles {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+pub(crate) fn spawn(config: &Path, role: &str, log: PathBuf) -> Result<Child> {
     let exe = std::env::current_exe()?;
     let out = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
     Command::new(exe)
@@ -98,7 +107,7 @@ fn spawn(config: &Path, role: &str, log: PathBuf) -> Result<Child> {
 }
 
 /// One synthetic actor: its session, publisher and sequence numbers.
-struct Synthetic {
+pub(crate) struct Synthetic {
     _session: zenoh::Session,
     publisher: zenoh::pubsub::Publisher<'static>,
     id: u32,
@@ -107,7 +116,7 @@ struct Synthetic {
 }
 
 impl Synthetic {
-    fn new(cfg: &Config, keys: &Keys, id: u32, weights: &Fanout) -> Result<Synthetic> {
+    pub fn new(cfg: &Config, keys: &Keys, id: u32, weights: &Fanout) -> Result<Synthetic> {
         let session = net::open(&cfg.net)?;
         let publisher = session
             .declare_publisher(keys.transitions(id))
@@ -137,7 +146,7 @@ impl Synthetic {
 
 /// Arrival times of each weights version at every synthetic actor.
 #[derive(Clone, Default)]
-struct Fanout(Arc<Mutex<BTreeMap<u64, Vec<Instant>>>>);
+pub(crate) struct Fanout(Arc<Mutex<BTreeMap<u64, Vec<Instant>>>>);
 
 impl Fanout {
     fn listen(&self, session: &zenoh::Session, keys: &Keys) -> Result<()> {
@@ -175,15 +184,20 @@ impl Fanout {
 }
 
 /// The run's configuration: the given one on a private router, the replay table snapshotting
-/// rarely (the bench is about throughput).
-fn scale_config(base: &Config, args: &ScaleBenchArgs, endpoint: &str) -> Result<Config> {
+/// rarely (the benches are about throughput and memory).
+fn bench_config(
+    base: &Config,
+    name: &str,
+    samples_per_insert: Option<f64>,
+    endpoint: &str,
+) -> Result<Config> {
     let mut cfg = base.clone();
-    cfg.run.name = format!("bench-scale-{}", std::process::id());
+    cfg.run.name = format!("bench-{name}-{}", std::process::id());
     cfg.run.dir = std::env::temp_dir()
         .join(&cfg.run.name)
         .display()
         .to_string();
-    if let Some(spi) = args.samples_per_insert {
+    if let Some(spi) = samples_per_insert {
         cfg.replay.samples_per_insert = spi;
     }
     cfg.replay.snapshot_every_s = 3600.0;
@@ -194,36 +208,83 @@ fn scale_config(base: &Config, args: &ScaleBenchArgs, endpoint: &str) -> Result<
     Ok(cfg)
 }
 
+/// A private router (in this process), the replay service and the learner (child processes)
+/// and N synthetic actor sessions. Dropping it stops the children and removes the run folder.
+pub(crate) struct Stack {
+    pub cfg: Config,
+    pub roles: Roles,
+    pub watch: Watch,
+    pub fanout: Fanout,
+    pub actors: Vec<Synthetic>,
+    dir: PathBuf,
+    _router: zenoh::Session,
+}
+
+impl Stack {
+    pub fn start(
+        base: &Config,
+        name: &str,
+        samples_per_insert: Option<f64>,
+        actors: usize,
+    ) -> Result<Stack> {
+        anyhow::ensure!((1..=1024).contains(&actors), "--actors must be 1 to 1024");
+        let endpoint = format!("tcp/127.0.0.1:{}", net::free_loopback_port()?);
+        let cfg = bench_config(base, name, samples_per_insert, &endpoint)?;
+        let mut router = cfg.net.clone();
+        (router.mode, router.listen, router.connect) = (NetMode::Router, vec![endpoint], vec![]);
+        let session = net::open(&router)?;
+        let dir = PathBuf::from(&cfg.run.dir);
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir)?;
+        let config_path = dir.join("config.toml");
+        std::fs::write(&config_path, cfg.to_toml())?;
+        let roles = Roles(vec![
+            spawn(&config_path, "replay", dir.join("replay.log"))?,
+            spawn(&config_path, "learner", dir.join("learner.log"))?,
+        ]);
+        let keys = Keys::new(&cfg.run.name).context("run name")?;
+        let watch = Watch::start(&session, &keys)?;
+        let fanout = Fanout::default();
+        let actors = (0..actors)
+            .map(|i| Synthetic::new(&cfg, &keys, i as u32, &fanout))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Stack {
+            cfg,
+            roles,
+            watch,
+            fanout,
+            actors,
+            dir,
+            _router: session,
+        })
+    }
+
+    /// Waits (up to 60 s) for the first statuses of the replay service and the learner.
+    pub fn wait_for_statuses(&self) -> Result<()> {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while self.watch.now().is_none() {
+            anyhow::ensure!(
+                Instant::now() < deadline,
+                "no status from the replay service and the learner within 60 s"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Stack {
+    fn drop(&mut self) {
+        self.roles.stop();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
 /// Runs the bench.
 pub fn run(base: &Config, args: ScaleBenchArgs) -> Result<()> {
-    anyhow::ensure!(
-        (1..=1024).contains(&args.actors),
-        "--actors must be 1 to 1024"
-    );
-    let endpoint = format!("tcp/127.0.0.1:{}", net::free_loopback_port()?);
-    let cfg = scale_config(base, &args, &endpoint)?;
-    let mut router = cfg.net.clone();
-    (router.mode, router.listen, router.connect) = (NetMode::Router, vec![endpoint], vec![]);
-    let session = net::open(&router)?;
-    let dir = PathBuf::from(&cfg.run.dir);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir)?;
-    let config_path = dir.join("config.toml");
-    std::fs::write(&config_path, cfg.to_toml())?;
-    let roles = Roles(vec![
-        spawn(&config_path, "replay", dir.join("replay.log"))?,
-        spawn(&config_path, "learner", dir.join("learner.log"))?,
-    ]);
-    let keys = Keys::new(&cfg.run.name).context("run name")?;
-    let watch = Watch::start(&session, &keys)?;
-    let fanout = Fanout::default();
-    let actors = (0..args.actors)
-        .map(|i| Synthetic::new(&cfg, &keys, i as u32, &fanout))
-        .collect::<Result<Vec<_>>>()?;
-    let report = drive(&cfg, &args, actors, &watch, &fanout, &roles);
-    drop(roles);
-    let _ = std::fs::remove_dir_all(&dir);
-    let report = report?;
+    let mut stack = Stack::start(base, "scale", args.samples_per_insert, args.actors)?;
+    let report = drive(&mut stack, &args)?;
+    drop(stack);
     if args.json {
         crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
@@ -233,7 +294,7 @@ pub fn run(base: &Config, args: ScaleBenchArgs) -> Result<()> {
 }
 
 /// The statuses of the replay service and the learner, and the flow signal.
-struct Watch {
+pub(crate) struct Watch {
     replay: Arc<Mutex<Option<ReplayStatus>>>,
     learner: Arc<Mutex<Option<LearnerStatus>>>,
     blocked: Arc<AtomicBool>,
@@ -241,7 +302,7 @@ struct Watch {
 }
 
 impl Watch {
-    fn start(session: &zenoh::Session, keys: &Keys) -> Result<Watch> {
+    pub fn start(session: &zenoh::Session, keys: &Keys) -> Result<Watch> {
         let replay: Arc<Mutex<Option<ReplayStatus>>> = Arc::default();
         let learner: Arc<Mutex<Option<LearnerStatus>>> = Arc::default();
         let blocked = Arc::new(AtomicBool::new(false));
@@ -274,61 +335,87 @@ impl Watch {
         })
     }
 
-    fn now(&self) -> Option<(ReplayStatus, LearnerStatus)> {
+    pub fn now(&self) -> Option<(ReplayStatus, LearnerStatus)> {
         let r = self.replay.lock().ok()?.clone()?;
         let l = self.learner.lock().ok()?.clone()?;
         Some((r, l))
     }
 }
 
-/// Publishes at the offered rate for the warm-up and the measurement, and reports.
-fn drive(
-    cfg: &Config,
-    args: &ScaleBenchArgs,
-    mut actors: Vec<Synthetic>,
-    watch: &Watch,
-    fanout: &Fanout,
-    roles: &Roles,
-) -> Result<ScaleReport> {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while watch.now().is_none() {
-        anyhow::ensure!(
-            Instant::now() < deadline,
-            "no status from the replay service and the learner within 60 s"
-        );
-        std::thread::sleep(Duration::from_millis(100));
+/// Publishes the actors' batches in turn at an offered rate, and waits while the replay
+/// service asks them to.
+pub(crate) struct Pacer {
+    /// Batches per second, all actors together.
+    per_sec: f64,
+    start: Instant,
+    sent: u64,
+    next_actor: usize,
+    /// Time spent waiting for the replay service.
+    pub paused: Duration,
+}
+
+impl Pacer {
+    /// `rate` transitions per second from each of `actors`.
+    pub fn new(cfg: &Config, rate: f64, actors: usize) -> Pacer {
+        Pacer {
+            per_sec: rate * actors as f64 / cfg.actor.publish_batch as f64,
+            start: Instant::now(),
+            sent: 0,
+            next_actor: 0,
+            paused: Duration::ZERO,
+        }
     }
-    let batch = cfg.actor.publish_batch as f64;
-    let per_sec = args.rate * args.actors as f64 / batch;
+
+    pub fn elapsed(&self) -> Duration {
+        self.start.elapsed()
+    }
+
+    /// Publishes the next batch if it is due, else sleeps a little (at most 5 ms).
+    pub fn tick(&mut self, actors: &mut [Synthetic], watch: &Watch) -> Result<()> {
+        if watch.blocked.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(2));
+            self.paused += Duration::from_millis(2);
+            return Ok(());
+        }
+        // Offered pace: batch `sent` is due at `sent / per_sec` seconds, not counting pauses.
+        let due = Duration::from_secs_f64(self.sent as f64 / self.per_sec);
+        if let Some(wait) = due.checked_sub(self.start.elapsed() - self.paused) {
+            std::thread::sleep(wait.min(Duration::from_millis(5)));
+            return Ok(());
+        }
+        let n = actors.len();
+        actors[self.next_actor % n].publish()?;
+        self.next_actor += 1;
+        self.sent += 1;
+        Ok(())
+    }
+}
+
+/// Publishes at the offered rate for the warm-up and the measurement, and reports.
+fn drive(stack: &mut Stack, args: &ScaleBenchArgs) -> Result<ScaleReport> {
+    stack.wait_for_statuses()?;
+    let Stack {
+        cfg,
+        roles,
+        watch,
+        fanout,
+        actors,
+        ..
+    } = stack;
     let (warmup, measure) = (
         Duration::from_secs_f64(args.warmup),
         Duration::from_secs_f64(args.seconds),
     );
-    let start = Instant::now();
-    let (mut sent, mut paused) = (0u64, Duration::ZERO);
+    let mut pacer = Pacer::new(cfg, args.rate, args.actors);
     let mut at_start = None;
-    let mut k = 0usize;
-    while start.elapsed() < warmup + measure {
-        if at_start.is_none() && start.elapsed() >= warmup {
+    while pacer.elapsed() < warmup + measure {
+        if at_start.is_none() && pacer.elapsed() >= warmup {
             let usage: Vec<_> = roles.0.iter().map(|c| usage(c.id())).collect();
-            at_start = Some((Instant::now(), watch.now(), usage, paused));
+            at_start = Some((Instant::now(), watch.now(), usage, pacer.paused));
         }
-        if watch.blocked.load(Ordering::Relaxed) {
-            std::thread::sleep(Duration::from_millis(2));
-            paused += Duration::from_millis(2);
-            continue;
-        }
-        // Offered pace: message `sent` is due at `sent / per_sec` seconds.
-        let due = Duration::from_secs_f64(sent as f64 / per_sec);
-        if let Some(wait) = due.checked_sub(start.elapsed() - paused) {
-            std::thread::sleep(wait.min(Duration::from_millis(5)));
-            continue;
-        }
-        let n = actors.len();
-        actors[k % n].publish()?;
-        k += 1;
-        sent += 1;
+        pacer.tick(actors, watch)?;
     }
+    let paused = pacer.paused;
     let (t0, s0, u0, p0) = at_start.context("the measurement never started")?;
     let (r0, l0) = s0.context("no status at the start")?;
     let (r1, l1) = watch.now().context("no status at the end")?;

@@ -262,6 +262,36 @@ pub enum BenchCommand {
     /// replay service and one learner over a router: what they accept, drop and cost, and
     /// which role saturates first.
     Scale(ScaleBenchArgs),
+    /// A long run of N light actor sessions against one replay service and one learner: each
+    /// role's memory sampled every second and its growth fitted after the warm-up, ingest and
+    /// sample rates in 10 s windows, the largest queues. `--check` fails on growth past 5 %
+    /// (or 8 MB) or a window under half the median rate.
+    Soak(SoakBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct SoakBenchArgs {
+    /// Actor sessions (each its own zenoh session and sequence numbers).
+    #[arg(long, default_value_t = 64)]
+    pub actors: usize,
+    /// Transitions each actor offers per second.
+    #[arg(long, default_value_t = 100.0)]
+    pub rate: f64,
+    /// Seconds before the measurement (the table fills, learning starts).
+    #[arg(long, default_value_t = 60.0)]
+    pub warmup: f64,
+    /// Seconds measured.
+    #[arg(long, default_value_t = 600.0)]
+    pub seconds: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    /// Exit with an error when the verdict fails.
+    #[arg(long)]
+    pub check: bool,
+    /// Also write every second's sample to this CSV file.
+    #[arg(long)]
+    pub csv: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]

@@ -56,6 +56,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Weights(args)) => crate::bench::weights(config, args),
         Command::Bench(BenchCommand::Loop(args)) => crate::bench_loop::run(&config, args),
         Command::Bench(BenchCommand::Scale(args)) => crate::bench_scale::run(&config, args),
+        Command::Bench(BenchCommand::Soak(args)) => crate::bench_soak::run(&config, args),
         Command::Experiment(args) => experiment(config, args),
         Command::Monitor(args) => monitor(config, args),
         Command::Router(args) => router(config, args),

@@ -10,6 +10,7 @@
 pub mod bench;
 pub mod bench_loop;
 pub mod bench_scale;
+pub mod bench_soak;
 pub mod cli;
 pub mod colocated;
 pub mod commands;

@@ -56,18 +56,25 @@ fn role_crates_meet_only_in_shared_crates() {
     let links = |c: &str| closure(&graph, c).into_iter().collect::<Vec<_>>();
     // What `cargo tree -p latentdrive-<crate>` shows of LatentDrive's own crates.
     assert_eq!(links("common"), Vec::<String>::new());
+    assert_eq!(links("dataset"), ["common"]);
     assert_eq!(links("sim"), ["common"]);
-    assert_eq!(links("perception"), ["common", "sim"]);
+    assert_eq!(links("perception"), ["common", "dataset", "sim"]);
     assert_eq!(links("policy"), ["common"]);
     assert_eq!(links("replay"), ["common"]);
     assert_eq!(links("learner"), ["common", "policy"]);
-    assert_eq!(links("actor"), ["common", "perception", "policy", "sim"]);
+    assert_eq!(
+        links("actor"),
+        ["common", "dataset", "perception", "policy", "sim"]
+    );
+    // The fuzzer reaches the decoders without the simulator, the network or burn.
+    assert_eq!(links("fuzz"), ["common", "dataset", "replay"]);
     // The binary wires them all.
     assert_eq!(
         links("latentdrive"),
         [
             "actor",
             "common",
+            "dataset",
             "learner",
             "perception",
             "policy",

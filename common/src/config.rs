@@ -933,7 +933,6 @@ impl Config {
         Ok(())
     }
 
-    /// The configuration as TOML, for start-up logs and checkpoints.
     /// The configuration as TOML, as printed at start-up and saved with checkpoints: the zenoh
     /// password is left out (blank), never printed or written to disk.
     pub fn to_toml(&self) -> String {

@@ -1,7 +1,15 @@
-//! PNG output for images the tools write (camera frames, label images, grids).
+//! The camera image's size (shared by the simulator that renders it and the data set that
+//! stores it), and PNG output for images the tools write (camera frames, label images, grids).
 
 use std::io::BufWriter;
 use std::path::Path;
+
+/// Image side, pixels (the paper's 128×128).
+pub const IMAGE_SIZE: u32 = 128;
+/// Bytes of one RGB image (3 channels).
+pub const RGB_BYTES: usize = (IMAGE_SIZE * IMAGE_SIZE * 3) as usize;
+/// Bytes of one label image.
+pub const LABEL_BYTES: usize = (IMAGE_SIZE * IMAGE_SIZE) as usize;
 
 /// Image output failures.
 #[derive(Debug, thiserror::Error)]

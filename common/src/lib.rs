@@ -8,6 +8,8 @@ pub mod image;
 pub mod keys;
 pub mod layout;
 pub mod messages;
+/// Opening zenoh sessions (feature `net`, on by default; the fuzzer builds without it).
+#[cfg(feature = "net")]
 pub mod net;
 pub mod rng;
 pub mod sequence;

@@ -458,6 +458,15 @@ impl WireStats {
             .or_insert(0) += 1;
     }
 
+    /// Counts `n` messages dropped, or refused, under `reason` (e.g. `queue_full`).
+    pub fn reject_many(&mut self, reason: &str, n: u64) {
+        self.rejected += n;
+        *self
+            .rejected_by_reason
+            .entry(reason.to_owned())
+            .or_insert(0) += n;
+    }
+
     /// Counts a decoding result: accepted if `Ok`, rejected by reason if `Err`.
     pub fn record<T>(&mut self, result: &Result<T, WireError>) {
         match result {

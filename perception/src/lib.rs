@@ -11,7 +11,9 @@
 
 pub mod bench;
 pub mod collect;
-pub mod dataset;
+/// The data set format lives in a crate of its own (`latentdrive-dataset`), so that tools that
+/// read it (the fuzzer, say) need not build the network.
+pub use latentdrive_dataset as dataset;
 pub mod encoder;
 pub mod eval;
 pub mod fast;

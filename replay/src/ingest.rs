@@ -25,6 +25,8 @@ pub struct Ingest {
     meta: Meta,
     pub actors: BTreeMap<u32, ActorRecord>,
     pending: VecDeque<(u32, u64, Vec<Transition>)>,
+    /// Transitions in `pending`.
+    held: usize,
     pub wire: WireStats,
     /// Snapshots written since the service started.
     pub snapshots: SnapshotStats,
@@ -49,6 +51,15 @@ struct SnapshotState {
 
 /// How soon a failed snapshot, or one that would bring back durability, is tried again.
 const SNAPSHOT_RETRY: Duration = Duration::from_secs(1);
+
+/// Most transitions held back while the rate limiter blocks inserts (about 36 MB). Actors that
+/// heed the flow signal hold far fewer (each sends for at most one flow period after a block);
+/// a batch past the bound is refused (`held_full`), and shows as missing at its actor.
+pub const MAX_HELD_TRANSITIONS: usize = 1 << 16;
+
+/// Most actors the table keeps a record of; transitions from more are refused
+/// (`too_many_actors`), so that a sender inventing ids cannot grow the records without end.
+pub const MAX_ACTORS: usize = 4096;
 
 /// What happened to a transition batch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -98,6 +109,7 @@ impl Ingest {
             meta,
             actors,
             pending: VecDeque::new(),
+            held: 0,
             wire: WireStats::default(),
             snapshots: SnapshotStats::default(),
             limits: Limits {
@@ -145,6 +157,17 @@ impl Ingest {
             self.wire.reject_as("actor_mismatch");
             return Ok(Accepted::Rejected);
         }
+        let n = batch.transitions.len();
+        let insert_now = self.pending.is_empty() && self.table.can_insert(n);
+        if !insert_now && self.held + n > MAX_HELD_TRANSITIONS {
+            // Not recorded as received: the actor's next batch shows this one as missing.
+            self.wire.reject_as("held_full");
+            return Ok(Accepted::Rejected);
+        }
+        if self.actors.len() >= MAX_ACTORS && !self.actors.contains_key(&actor) {
+            self.wire.reject_as("too_many_actors");
+            return Ok(Accepted::Rejected);
+        }
         self.wire.accept();
         let seq = header.sequence;
         let rec = self.actors.entry(actor).or_default();
@@ -169,11 +192,11 @@ impl Ingest {
             .iter()
             .map(|t| t.policy_version)
             .fold(rec.max_policy_version, u64::max);
-        let n = batch.transitions.len();
-        if self.pending.is_empty() && self.table.can_insert(n) {
+        if insert_now {
             self.insert(actor, seq, batch.transitions)?;
             Ok(Accepted::Inserted(n))
         } else {
+            self.held += n;
             self.pending.push_back((actor, seq, batch.transitions));
             Ok(Accepted::Held(n))
         }
@@ -212,6 +235,7 @@ impl Ingest {
                 break;
             }
             if let Some((actor, seq, t)) = self.pending.pop_front() {
+                self.held -= t.len();
                 self.insert(actor, seq, t)?;
                 n += 1;
             }
@@ -487,6 +511,50 @@ mod tests {
         assert_eq!(ing.drain_pending().unwrap(), 4);
         assert_eq!(ing.table.len(), 50);
         assert_eq!(ing.pending_batches(), 0);
+    }
+
+    #[test]
+    fn held_back_batches_and_actor_records_are_bounded() {
+        // An actor that ignores the flow signal while inserts are blocked.
+        let mut ing = Ingest::open(&cfg(1.0), 3, None).unwrap();
+        let per_batch = 4096;
+        let mut seq = 0u64;
+        let mut held = 0usize;
+        let mut refused = 0u64;
+        for _ in 0..(MAX_HELD_TRANSITIONS / per_batch + 8) {
+            match ing
+                .on_transitions(&encode_transitions(1, seq, &batch(1, per_batch, 0)))
+                .unwrap()
+            {
+                Accepted::Held(n) => held += n,
+                Accepted::Rejected => refused += 1,
+                Accepted::Inserted(_) => {}
+                Accepted::Duplicate => panic!("not a duplicate"),
+            }
+            seq += 1;
+        }
+        assert!(held <= MAX_HELD_TRANSITIONS, "{held} held");
+        assert!(held > MAX_HELD_TRANSITIONS - per_batch, "{held} held");
+        assert!(refused >= 7, "{refused} refused");
+        assert_eq!(ing.wire.rejected_by_reason["held_full"], refused);
+        // Refused batches are not recorded as received: the actor's next accepted batch shows
+        // them as missing.
+        assert_eq!(ing.actors[&1].batches + refused, seq);
+
+        // Records for at most MAX_ACTORS actors.
+        let mut ing = Ingest::open(&cfg(0.0), 3, None).unwrap();
+        for actor in 0..(MAX_ACTORS as u32 + 10) {
+            ing.on_transitions(&encode_transitions(actor, 0, &batch(actor, 1, 0)))
+                .unwrap();
+        }
+        assert_eq!(ing.actors.len(), MAX_ACTORS);
+        assert_eq!(ing.wire.rejected_by_reason["too_many_actors"], 10);
+        // A known actor still gets through.
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(5, 1, &batch(5, 1, 1)))
+                .unwrap(),
+            Accepted::Inserted(1)
+        );
     }
 
     #[test]

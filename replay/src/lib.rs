@@ -5,6 +5,8 @@
 pub mod ingest;
 pub mod persist;
 pub mod rate_limiter;
+/// The zenoh service (feature `service`, on by default; the fuzzer builds without it).
+#[cfg(feature = "service")]
 pub mod service;
 pub mod sum_tree;
 pub mod table;

@@ -567,7 +567,9 @@ fn encode_snapshot_body(generation: u64, parts: &TableParts) -> Vec<u8> {
 /// Bytes of one item in a snapshot: key, priority, transition record.
 const ITEM_BYTES: usize = 8 + 8 + TRANSITION_BYTES;
 
-fn decode_snapshot(bytes: &[u8]) -> Result<(u64, Meta, Table), PersistError> {
+/// Decodes the bytes of a `snapshot.bin`: its generation, meta and table. Any damage is an
+/// error, never a panic (the fuzzer's `snapshot` target holds it to that).
+pub fn decode_snapshot(bytes: &[u8]) -> Result<(u64, Meta, Table), PersistError> {
     let mut r = Reader::new(open_sealed(
         bytes,
         SNAPSHOT_MAGIC,
@@ -618,7 +620,8 @@ fn decode_snapshot(bytes: &[u8]) -> Result<(u64, Meta, Table), PersistError> {
 }
 
 /// How replaying a log ended.
-enum Replay {
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Replay {
     /// Every record was replayed.
     Complete,
     /// The records before this offset were replayed; the rest is a torn last record.
@@ -628,8 +631,10 @@ enum Replay {
     Restart,
 }
 
-/// Replays the records of `log` that follow a snapshot of `generation` into `table` and `meta`.
-fn replay_wal(
+/// Replays the records of `log` (the bytes of a `wal.bin`) that follow a snapshot of
+/// `generation` into `table` and `meta`. Any damage is an error or a torn tail, never a panic
+/// (the fuzzer's `log` target holds it to that).
+pub fn replay_wal(
     log: &[u8],
     generation: u64,
     table: &mut Table,
@@ -684,7 +689,7 @@ fn replay_wal(
             return Ok(Replay::TornAt(start));
         }
         let payload = r.take(len, "record")?;
-        if crc32fast::hash(payload) != crc {
+        if checksum_fails(payload, crc) {
             return Err(PersistError::Corrupt(format!(
                 "record at byte {start}: checksum mismatch"
             )));
@@ -836,13 +841,19 @@ fn open_sealed<'a>(
     }
     let crc = r.u32("checksum")?;
     let body = r.take(r.remaining(), "body")?;
-    if crc32fast::hash(body) != crc {
+    if checksum_fails(body, crc) {
         return Err(PersistError::Corrupt(format!("{what}: checksum mismatch")));
     }
     Ok(body)
 }
 
 const SEAL_LEN: usize = 8 + 4 + 4;
+
+/// Whether `bytes` do not match their stored CRC32. A fuzzing build (`cfg(fuzzing)`, set by
+/// `cargo afl`) accepts any checksum, so that the fuzzer reaches the decoding behind it.
+fn checksum_fails(bytes: &[u8], crc: u32) -> bool {
+    !cfg!(fuzzing) && crc32fast::hash(bytes) != crc
+}
 
 /// Reads little-endian values from a byte slice; running out is an error.
 struct Reader<'a> {

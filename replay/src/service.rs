@@ -15,7 +15,7 @@ use latentdrive_common::wire::{self, Limits, Message, SampleBatch};
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -40,6 +40,9 @@ fn zerr(e: impl std::fmt::Display) -> ReplayError {
 /// learner asks again).
 const QUERY_PATIENCE: Duration = Duration::from_secs(5);
 const FLOW_PERIOD: Duration = Duration::from_millis(100);
+/// Most messages waiting for the serving loop (batches, priority updates, sample queries);
+/// at the default batch of 64 transitions, about 140 MB.
+pub const EVENT_QUEUE: usize = 4096;
 /// A loop iteration this long is logged as a stall (queries wait meanwhile).
 const SLOW: Duration = Duration::from_secs(2);
 
@@ -77,28 +80,45 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
     let mut ingest = Ingest::open(&cfg.replay, num_actions, Some(&dir))?;
     tracing::info!(size = ingest.table.len(), accepted = ingest.accepted_transitions(), dir = %dir.display(), "replay table ready");
     let session = net::open(&cfg.net)?;
-    let (tx, rx) = mpsc::channel::<Event>();
-    let t1 = tx.clone();
+    // Bounded: while the serving loop is behind, what does not fit is dropped and counted
+    // (`queue_full`); a dropped batch shows as missing at its actor, a dropped query is asked
+    // again by the learner.
+    let (tx, rx) = mpsc::sync_channel::<Event>(EVENT_QUEUE);
+    let overflow = Arc::new(AtomicU64::new(0));
+    let enqueue = move |tx: &mpsc::SyncSender<Event>, overflow: &AtomicU64, event| {
+        if tx.try_send(event).is_err() {
+            overflow.fetch_add(1, Ordering::Relaxed);
+        }
+    };
+    let (t1, o1) = (tx.clone(), overflow.clone());
     let _transitions = session
         .declare_subscriber(keys.transitions_all())
         .callback(move |s| {
-            let _ = t1.send(Event::Transitions(s.payload().to_bytes().into_owned()));
+            enqueue(
+                &t1,
+                &o1,
+                Event::Transitions(s.payload().to_bytes().into_owned()),
+            );
         })
         .wait()
         .map_err(zerr)?;
-    let t2 = tx.clone();
+    let (t2, o2) = (tx.clone(), overflow.clone());
     let _priorities = session
         .declare_subscriber(keys.priorities())
         .callback(move |s| {
-            let _ = t2.send(Event::Priorities(s.payload().to_bytes().into_owned()));
+            enqueue(
+                &t2,
+                &o2,
+                Event::Priorities(s.payload().to_bytes().into_owned()),
+            );
         })
         .wait()
         .map_err(zerr)?;
-    let t3 = tx;
+    let (t3, o3) = (tx, overflow.clone());
     let _sampler = session
         .declare_queryable(keys.replay_sample())
         .callback(move |q| {
-            let _ = t3.send(Event::Sample(q));
+            enqueue(&t3, &o3, Event::Sample(q));
         })
         .wait()
         .map_err(zerr)?;
@@ -190,6 +210,14 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
             }
         }
         ingest.drain_pending()?;
+        let overflowed = overflow.swap(0, Ordering::Relaxed);
+        if overflowed > 0 {
+            tracing::warn!(
+                dropped = overflowed,
+                "the serving loop fell behind: messages dropped"
+            );
+            ingest.wire.reject_many("queue_full", overflowed);
+        }
 
         // Serve waiting queries, oldest first, as the rate limiter allows.
         while let Some((since, request_id, n, _)) = waiting.front() {

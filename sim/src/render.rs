@@ -9,12 +9,7 @@ use bytemuck::{Pod, Zeroable};
 use nalgebra::{Matrix4, Point3, Vector3, Vector4};
 use std::sync::Arc;
 
-/// Image side, pixels (the paper's 128×128).
-pub const IMAGE_SIZE: u32 = 128;
-/// Bytes of one RGB image (3 channels).
-pub const RGB_BYTES: usize = (IMAGE_SIZE * IMAGE_SIZE * 3) as usize;
-/// Bytes of one label image.
-pub const LABEL_BYTES: usize = (IMAGE_SIZE * IMAGE_SIZE) as usize;
+pub use latentdrive_common::image::{IMAGE_SIZE, LABEL_BYTES, RGB_BYTES};
 
 const NEAR: f32 = 0.1;
 const FAR: f32 = 160.0;

@@ -1,0 +1,329 @@
+//! `latentdrive bench soak --actors 64 --seconds 600`: a long run of N light actor sessions (as
+//! `bench scale`: synthetic transitions, each its own zenoh session and sequence numbers, heeding
+//! the replay service's flow signal) against one replay service and one learner (child
+//! processes). Every second it samples both roles' resident memory (from /proc) and statuses;
+//! at the end it fits each role's memory growth after the warm-up (MB per minute), checks the
+//! ingest and sample rates in 10-second windows against their median, and reports the largest
+//! queue each role held. `--check` makes a failed verdict the exit status.
+
+use crate::bench_scale::{Pacer, Stack, usage};
+use crate::cli::SoakBenchArgs;
+use anyhow::{Context, Result};
+use latentdrive_common::config::Config;
+use serde::Serialize;
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+/// One second of the soak.
+#[derive(Clone, Debug, Serialize)]
+pub struct SoakSample {
+    pub t_s: f64,
+    pub replay_rss_mb: f64,
+    pub learner_rss_mb: f64,
+    /// Transitions accepted by the replay service since the start.
+    pub accepted: u64,
+    /// Transitions sampled by the learner since the start (items of every batch).
+    pub sampled: u64,
+    pub updates: u64,
+    /// Batches the replay service holds back for the rate limiter, and queries waiting.
+    pub pending_batches: usize,
+    pub waiting_queries: usize,
+    pub gaps: u64,
+    pub rejected: u64,
+}
+
+/// What the soak prints.
+#[derive(Clone, Debug, Serialize)]
+pub struct SoakReport {
+    pub actors: usize,
+    pub offered_per_actor: f64,
+    pub warmup_s: f64,
+    pub measured_s: f64,
+    pub replay_rss_mb_start: f64,
+    pub replay_rss_mb_end: f64,
+    /// Least-squares slope of resident memory over the measured seconds.
+    pub replay_rss_mb_per_min: f64,
+    pub learner_rss_mb_start: f64,
+    pub learner_rss_mb_end: f64,
+    pub learner_rss_mb_per_min: f64,
+    pub ingest_per_sec_median: f64,
+    /// The slowest 10-second window's rate over the median window's.
+    pub ingest_slowest_window: f64,
+    pub samples_per_sec_median: f64,
+    pub samples_slowest_window: f64,
+    pub updates_per_sec: f64,
+    pub max_pending_batches: usize,
+    pub max_waiting_queries: usize,
+    /// Messages missing at the replay service (by sequence number), and refused, over the run.
+    pub gaps: u64,
+    pub rejected: u64,
+    /// What failed the verdict (empty: passed).
+    pub failures: Vec<String>,
+}
+
+/// Memory may grow by at most this share of its size at the start of the measurement, or
+/// this many MB if more, over the measured time (the slope times the time).
+const GROWTH_SHARE: f64 = 0.05;
+const GROWTH_MB: f64 = 8.0;
+/// Every 10-second window's rate is at least this share of the median window's.
+const STEADY_SHARE: f64 = 0.5;
+const WINDOW_S: usize = 10;
+
+/// Runs the soak.
+pub fn run(base: &Config, args: SoakBenchArgs) -> Result<()> {
+    anyhow::ensure!(
+        args.seconds >= 2.0 * WINDOW_S as f64,
+        "--seconds must be at least {}",
+        2 * WINDOW_S
+    );
+    let mut stack = Stack::start(base, "soak", None, args.actors)?;
+    stack.wait_for_statuses()?;
+    let samples = drive(&mut stack, &args)?;
+    drop(stack);
+    if let Some(path) = &args.csv {
+        write_csv(path, &samples).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let report = report(&args, &samples)?;
+    if args.json {
+        crate::outln!("{}", serde_json::to_string(&report)?)?;
+    } else {
+        crate::outln!("{}", serde_json::to_string_pretty(&report)?)?;
+    }
+    if args.check && !report.failures.is_empty() {
+        anyhow::bail!("soak failed: {}", report.failures.join("; "));
+    }
+    Ok(())
+}
+
+/// Publishes at the offered rate and samples once a second until the end.
+fn drive(stack: &mut Stack, args: &SoakBenchArgs) -> Result<Vec<SoakSample>> {
+    let total = Duration::from_secs_f64(args.warmup + args.seconds);
+    let progress = crate::progress::Progress::new(total.as_secs(), "soak seconds");
+    let mut pacer = Pacer::new(&stack.cfg, args.rate, args.actors);
+    let start = Instant::now();
+    let mut next = Duration::ZERO;
+    let mut samples = Vec::new();
+    while pacer.elapsed() < total {
+        if start.elapsed() >= next {
+            next += Duration::from_secs(1);
+            samples.push(sample(stack, start)?);
+            progress.set(start.elapsed().as_secs());
+        }
+        pacer.tick(&mut stack.actors, &stack.watch)?;
+    }
+    progress.finish();
+    Ok(samples)
+}
+
+fn sample(stack: &Stack, start: Instant) -> Result<SoakSample> {
+    let rss = |i: usize| {
+        stack
+            .roles
+            .0
+            .get(i)
+            .and_then(|c| usage(c.id()))
+            .map(|u| u.1 / 1e6)
+    };
+    let (replay_rss_mb, learner_rss_mb) = match (rss(0), rss(1)) {
+        (Some(r), Some(l)) => (r, l),
+        _ => anyhow::bail!("the replay service or the learner exited (see their logs)"),
+    };
+    let (r, l) = stack.watch.now().context("no status")?;
+    Ok(SoakSample {
+        t_s: start.elapsed().as_secs_f64(),
+        replay_rss_mb,
+        learner_rss_mb,
+        accepted: r.env_steps,
+        sampled: r.table.samples,
+        updates: l.updates,
+        pending_batches: r.pending_batches,
+        waiting_queries: r.waiting_queries,
+        gaps: r.gaps(),
+        rejected: r.rejected.rejected,
+    })
+}
+
+/// Least-squares slope of `y` over `x`.
+pub fn slope(points: &[(f64, f64)]) -> f64 {
+    let n = points.len() as f64;
+    if n < 2.0 {
+        return 0.0;
+    }
+    let (mx, my) = (
+        points.iter().map(|p| p.0).sum::<f64>() / n,
+        points.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let sxy: f64 = points.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    let sxx: f64 = points.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    if sxx == 0.0 { 0.0 } else { sxy / sxx }
+}
+
+/// Per-second rates of a counter in whole windows of `WINDOW_S` samples: (median, slowest
+/// over median).
+fn windows(samples: &[SoakSample], counter: fn(&SoakSample) -> u64) -> (f64, f64) {
+    let mut rates: Vec<f64> = samples
+        .windows(WINDOW_S + 1)
+        .step_by(WINDOW_S)
+        .map(|w| {
+            let (a, b) = (&w[0], &w[WINDOW_S]);
+            (counter(b) - counter(a)) as f64 / (b.t_s - a.t_s)
+        })
+        .collect();
+    rates.sort_by(f64::total_cmp);
+    let median = rates.get(rates.len() / 2).copied().unwrap_or(0.0);
+    let slowest = rates.first().copied().unwrap_or(0.0);
+    (median, if median > 0.0 { slowest / median } else { 0.0 })
+}
+
+fn report(args: &SoakBenchArgs, all: &[SoakSample]) -> Result<SoakReport> {
+    let measured: Vec<&SoakSample> = all.iter().filter(|s| s.t_s >= args.warmup).collect();
+    let (first, last) = match (measured.first(), measured.last()) {
+        (Some(a), Some(b)) if measured.len() > WINDOW_S => (*a, *b),
+        _ => anyhow::bail!("too few samples after the warm-up"),
+    };
+    let per_min = |f: fn(&SoakSample) -> f64| {
+        slope(&measured.iter().map(|s| (s.t_s, f(s))).collect::<Vec<_>>()) * 60.0
+    };
+    let replay_slope = per_min(|s| s.replay_rss_mb);
+    let learner_slope = per_min(|s| s.learner_rss_mb);
+    let owned: Vec<SoakSample> = measured.iter().map(|s| (*s).clone()).collect();
+    let (ingest, ingest_slowest) = windows(&owned, |s| s.accepted);
+    let (sampled, sampled_slowest) = windows(&owned, |s| s.sampled);
+    let minutes = (last.t_s - first.t_s) / 60.0;
+    let mut failures = Vec::new();
+    for (role, slope, start) in [
+        ("replay", replay_slope, first.replay_rss_mb),
+        ("learner", learner_slope, first.learner_rss_mb),
+    ] {
+        let allowed = (GROWTH_SHARE * start).max(GROWTH_MB);
+        if slope * minutes > allowed {
+            failures.push(format!(
+                "{role} memory grew {:.1} MB over {:.1} min (allowed {allowed:.1})",
+                slope * minutes,
+                minutes
+            ));
+        }
+    }
+    for (what, share) in [("ingest", ingest_slowest), ("sampling", sampled_slowest)] {
+        if share < STEADY_SHARE {
+            failures.push(format!(
+                "{what}: the slowest 10 s ran at {:.0} % of the median",
+                share * 100.0
+            ));
+        }
+    }
+    Ok(SoakReport {
+        actors: args.actors,
+        offered_per_actor: args.rate,
+        warmup_s: args.warmup,
+        measured_s: last.t_s - first.t_s,
+        replay_rss_mb_start: first.replay_rss_mb,
+        replay_rss_mb_end: last.replay_rss_mb,
+        replay_rss_mb_per_min: replay_slope,
+        learner_rss_mb_start: first.learner_rss_mb,
+        learner_rss_mb_end: last.learner_rss_mb,
+        learner_rss_mb_per_min: learner_slope,
+        ingest_per_sec_median: ingest,
+        ingest_slowest_window: ingest_slowest,
+        samples_per_sec_median: sampled,
+        samples_slowest_window: sampled_slowest,
+        updates_per_sec: (last.updates - first.updates) as f64 / (last.t_s - first.t_s),
+        max_pending_batches: all.iter().map(|s| s.pending_batches).max().unwrap_or(0),
+        max_waiting_queries: all.iter().map(|s| s.waiting_queries).max().unwrap_or(0),
+        gaps: last.gaps,
+        rejected: last.rejected,
+        failures,
+    })
+}
+
+fn write_csv(path: &std::path::Path, samples: &[SoakSample]) -> Result<()> {
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(
+        out,
+        "t_s,replay_rss_mb,learner_rss_mb,accepted,sampled,updates,pending_batches,waiting_queries,gaps,rejected"
+    )?;
+    for s in samples {
+        writeln!(
+            out,
+            "{:.2},{:.2},{:.2},{},{},{},{},{},{},{}",
+            s.t_s,
+            s.replay_rss_mb,
+            s.learner_rss_mb,
+            s.accepted,
+            s.sampled,
+            s.updates,
+            s.pending_batches,
+            s.waiting_queries,
+            s.gaps,
+            s.rejected
+        )?;
+    }
+    out.flush()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_slope_of_a_line_is_its_slope() {
+        let line: Vec<(f64, f64)> = (0..50).map(|i| (i as f64, 3.0 + 0.25 * i as f64)).collect();
+        assert!((slope(&line) - 0.25).abs() < 1e-12);
+        let flat: Vec<(f64, f64)> = (0..50).map(|i| (i as f64, 7.0)).collect();
+        assert_eq!(slope(&flat), 0.0);
+        assert_eq!(slope(&[(1.0, 2.0)]), 0.0);
+    }
+
+    fn at(t: usize, accepted: u64) -> SoakSample {
+        SoakSample {
+            t_s: t as f64,
+            replay_rss_mb: 100.0,
+            learner_rss_mb: 200.0,
+            accepted,
+            sampled: accepted * 10,
+            updates: t as u64,
+            pending_batches: 0,
+            waiting_queries: 0,
+            gaps: 0,
+            rejected: 0,
+        }
+    }
+
+    #[test]
+    fn a_stalled_window_is_found() {
+        // 1000/s, but nothing between 20 s and 30 s.
+        let samples: Vec<SoakSample> = (0..=40)
+            .map(|t| at(t, 1000 * (t.min(20) + t.saturating_sub(30)) as u64))
+            .collect();
+        let (median, slowest) = windows(&samples, |s| s.accepted);
+        assert_eq!(median, 1000.0);
+        assert_eq!(slowest, 0.0);
+        let args = SoakBenchArgs {
+            actors: 1,
+            rate: 100.0,
+            warmup: 0.0,
+            seconds: 40.0,
+            json: true,
+            check: true,
+            csv: None,
+        };
+        let r = report(&args, &samples).unwrap();
+        assert_eq!(r.failures.len(), 2, "{:?}", r.failures);
+        // Memory growth past the allowance is a failure too.
+        let growing: Vec<SoakSample> = (0..=40)
+            .map(|t| SoakSample {
+                replay_rss_mb: 100.0 + t as f64,
+                ..at(t, 1000 * t as u64)
+            })
+            .collect();
+        let r = report(&args, &growing).unwrap();
+        assert_eq!(r.failures.len(), 1, "{:?}", r.failures);
+        assert!(
+            r.failures[0].starts_with("replay memory grew 40.0 MB"),
+            "{:?}",
+            r.failures
+        );
+        assert!((r.replay_rss_mb_per_min - 60.0).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,64 @@
+//! The soak, short: 64 light actor sessions against one replay service and one learner for
+//! 40 s after a 20 s warm-up (`latentdrive bench soak`; the 10-minute run is the same command
+//! with its defaults, recorded in BENCHMARKS.md). Memory of both roles stays within the
+//! verdict's allowance, ingest and sampling never stall for 10 s, the queues stay small, and
+//! nothing is lost or refused.
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+#[test]
+fn sixty_four_actors_hold_memory_and_rates_steady() {
+    let dir = std::env::temp_dir().join(format!("ld-soak-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let (out, err, csv) = (
+        dir.join("report.json"),
+        dir.join("stderr.log"),
+        dir.join("soak.csv"),
+    );
+    let mut child = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
+        .args(["bench", "soak", "--actors", "64", "--warmup", "20"])
+        .args(["--seconds", "40", "--json", "--check", "--csv"])
+        .arg(&csv)
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(&out).unwrap())
+        .stderr(std::fs::File::create(&err).unwrap())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(240);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!(
+                "the soak did not end within 240 s:\n{}",
+                std::fs::read_to_string(&err).unwrap_or_default()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let stderr = std::fs::read_to_string(&err).unwrap_or_default();
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert!(status.success(), "{status}: {text}\n{stderr}");
+    let r: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
+    let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} missing: {r}"));
+    assert_eq!(r["failures"], serde_json::json!([]), "{r}");
+    assert_eq!(f("actors"), 64.0);
+    assert!(f("measured_s") >= 35.0, "{r}");
+    // Learning and ingest went on all along.
+    assert!(f("updates_per_sec") > 1.0, "{r}");
+    assert!(f("ingest_per_sec_median") > 100.0, "{r}");
+    assert!(f("ingest_slowest_window") >= 0.5, "{r}");
+    // The actors heed the flow signal: what the replay service holds back stays small.
+    assert!(f("max_pending_batches") <= 256.0, "{r}");
+    assert!(f("max_waiting_queries") <= 8.0, "{r}");
+    assert_eq!((f("gaps"), f("rejected")), (0.0, 0.0), "{r}");
+    // A sample every second, both roles alive.
+    let rows = std::fs::read_to_string(&csv).unwrap();
+    assert!(rows.lines().count() >= 55, "{} rows", rows.lines().count());
+    let _ = std::fs::remove_dir_all(&dir);
+}
