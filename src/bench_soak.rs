@@ -37,6 +37,8 @@ pub struct SoakSample {
 pub struct SoakReport {
     pub actors: usize,
     pub offered_per_actor: f64,
+    /// The rate limiter's ratio the run held.
+    pub samples_per_insert: f64,
     pub warmup_s: f64,
     pub measured_s: f64,
     pub replay_rss_mb_start: f64,
@@ -76,14 +78,16 @@ pub fn run(base: &Config, args: SoakBenchArgs) -> Result<()> {
         "--seconds must be at least {}",
         2 * WINDOW_S
     );
-    let mut stack = Stack::start(base, "soak", None, args.actors)?;
+    let mut csv = match &args.csv {
+        Some(path) => Some(Csv::create(path)?),
+        None => None,
+    };
+    let mut stack = Stack::start(base, "soak", args.samples_per_insert, args.actors)?;
     stack.wait_for_statuses()?;
-    let samples = drive(&mut stack, &args)?;
+    let samples = drive(&mut stack, &args, csv.as_mut())?;
+    let samples_per_insert = stack.cfg.replay.samples_per_insert;
     drop(stack);
-    if let Some(path) = &args.csv {
-        write_csv(path, &samples).with_context(|| format!("writing {}", path.display()))?;
-    }
-    let report = report(&args, &samples)?;
+    let report = report(&args, &samples, samples_per_insert)?;
     if args.json {
         crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
@@ -96,7 +100,11 @@ pub fn run(base: &Config, args: SoakBenchArgs) -> Result<()> {
 }
 
 /// Publishes at the offered rate and samples once a second until the end.
-fn drive(stack: &mut Stack, args: &SoakBenchArgs) -> Result<Vec<SoakSample>> {
+fn drive(
+    stack: &mut Stack,
+    args: &SoakBenchArgs,
+    mut csv: Option<&mut Csv>,
+) -> Result<Vec<SoakSample>> {
     let total = Duration::from_secs_f64(args.warmup + args.seconds);
     let progress = crate::progress::Progress::new(total.as_secs(), "soak seconds");
     let mut pacer = Pacer::new(&stack.cfg, args.rate, args.actors);
@@ -106,7 +114,11 @@ fn drive(stack: &mut Stack, args: &SoakBenchArgs) -> Result<Vec<SoakSample>> {
     while pacer.elapsed() < total {
         if start.elapsed() >= next {
             next += Duration::from_secs(1);
-            samples.push(sample(stack, start)?);
+            let s = sample(stack, start)?;
+            if let Some(csv) = csv.as_deref_mut() {
+                csv.row(&s)?;
+            }
+            samples.push(s);
             progress.set(start.elapsed().as_secs());
         }
         pacer.tick(&mut stack.actors, &stack.watch)?;
@@ -175,7 +187,7 @@ fn windows(samples: &[SoakSample], counter: fn(&SoakSample) -> u64) -> (f64, f64
     (median, if median > 0.0 { slowest / median } else { 0.0 })
 }
 
-fn report(args: &SoakBenchArgs, all: &[SoakSample]) -> Result<SoakReport> {
+fn report(args: &SoakBenchArgs, all: &[SoakSample], samples_per_insert: f64) -> Result<SoakReport> {
     let measured: Vec<&SoakSample> = all.iter().filter(|s| s.t_s >= args.warmup).collect();
     let (first, last) = match (measured.first(), measured.last()) {
         (Some(a), Some(b)) if measured.len() > WINDOW_S => (*a, *b),
@@ -215,6 +227,7 @@ fn report(args: &SoakBenchArgs, all: &[SoakSample]) -> Result<SoakReport> {
     Ok(SoakReport {
         actors: args.actors,
         offered_per_actor: args.rate,
+        samples_per_insert,
         warmup_s: args.warmup,
         measured_s: last.t_s - first.t_s,
         replay_rss_mb_start: first.replay_rss_mb,
@@ -236,15 +249,31 @@ fn report(args: &SoakBenchArgs, all: &[SoakSample]) -> Result<SoakReport> {
     })
 }
 
-fn write_csv(path: &std::path::Path, samples: &[SoakSample]) -> Result<()> {
-    let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
-    writeln!(
-        out,
-        "t_s,replay_rss_mb,learner_rss_mb,accepted,sampled,updates,pending_batches,waiting_queries,gaps,rejected"
-    )?;
-    for s in samples {
+/// Every second's sample, written (and flushed) as it is taken, so a soak cut short keeps
+/// what it measured.
+struct Csv {
+    path: std::path::PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl Csv {
+    const HEADER: &str = "t_s,replay_rss_mb,learner_rss_mb,accepted,sampled,updates,pending_batches,waiting_queries,gaps,rejected";
+
+    fn create(path: &std::path::Path) -> Result<Csv> {
+        let file =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut csv = Csv {
+            path: path.to_path_buf(),
+            out: std::io::BufWriter::new(file),
+        };
+        writeln!(csv.out, "{}", Csv::HEADER)
+            .with_context(|| format!("writing {}", path.display()))?;
+        Ok(csv)
+    }
+
+    fn row(&mut self, s: &SoakSample) -> Result<()> {
         writeln!(
-            out,
+            self.out,
             "{:.2},{:.2},{:.2},{},{},{},{},{},{},{}",
             s.t_s,
             s.replay_rss_mb,
@@ -256,10 +285,10 @@ fn write_csv(path: &std::path::Path, samples: &[SoakSample]) -> Result<()> {
             s.waiting_queries,
             s.gaps,
             s.rejected
-        )?;
+        )
+        .and_then(|()| self.out.flush())
+        .with_context(|| format!("writing {}", self.path.display()))
     }
-    out.flush()?;
-    Ok(())
 }
 
 #[cfg(test)]
@@ -302,13 +331,14 @@ mod tests {
         let args = SoakBenchArgs {
             actors: 1,
             rate: 100.0,
+            samples_per_insert: None,
             warmup: 0.0,
             seconds: 40.0,
             json: true,
             check: true,
             csv: None,
         };
-        let r = report(&args, &samples).unwrap();
+        let r = report(&args, &samples, 512.0).unwrap();
         assert_eq!(r.failures.len(), 2, "{:?}", r.failures);
         // Memory growth past the allowance is a failure too.
         let growing: Vec<SoakSample> = (0..=40)
@@ -317,7 +347,7 @@ mod tests {
                 ..at(t, 1000 * t as u64)
             })
             .collect();
-        let r = report(&args, &growing).unwrap();
+        let r = report(&args, &growing, 512.0).unwrap();
         assert_eq!(r.failures.len(), 1, "{:?}", r.failures);
         assert!(
             r.failures[0].starts_with("replay memory grew 40.0 MB"),

@@ -277,6 +277,10 @@ pub struct SoakBenchArgs {
     /// Transitions each actor offers per second.
     #[arg(long, default_value_t = 100.0)]
     pub rate: f64,
+    /// The rate limiter's samples per insert [default: the configuration's, 512, which holds
+    /// ingest to the learner's pace; a small value lets the actors' offer through].
+    #[arg(long)]
+    pub samples_per_insert: Option<f64>,
     /// Seconds before the measurement (the table fills, learning starts).
     #[arg(long, default_value_t = 60.0)]
     pub warmup: f64,
