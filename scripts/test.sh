@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs every test on a fresh machine: installs what is missing, then the whole workspace's
-# tests in the release profile (one profile for building, testing and running), then a short
-# fuzz run of every decoder (scripts/fuzz.sh), then the docker compose system test
+# tests in the release profile (one profile for building, testing and running), the Python
+# package's tests (scripts/test-python.sh), a short fuzz run of every decoder (scripts/fuzz.sh), then the docker compose system test
 # (docker/test.sh: builds the images, brings the stack up with 4 actors, checks it, tears it
 # down).
 #
@@ -18,6 +18,10 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
   export XDG_RUNTIME_DIR
 fi
 cargo test --release --locked --workspace --all-targets "$@"
+
+# The Python package (python/): built with maturin into a virtual environment, then pytest.
+echo "== python package (scripts/test-python.sh)"
+scripts/test-python.sh
 
 # Every decoder under AFL++ for 10 s (installs cargo-afl the first time, a few minutes);
 # LATENTDRIVE_SKIP_FUZZ=1 skips it on purpose.

@@ -68,6 +68,8 @@ fn role_crates_meet_only_in_shared_crates() {
     );
     // The fuzzer reaches the decoders without the simulator, the network or burn.
     assert_eq!(links("fuzz"), ["common", "dataset", "replay"]);
+    // The Python package's native module: the simulator and the encoder, no role.
+    assert_eq!(links("python"), ["common", "dataset", "perception", "sim"]);
     // The binary wires them all.
     assert_eq!(
         links("latentdrive"),
