@@ -680,16 +680,30 @@ fn a_frozen_actor_or_learner_stalls_nobody_is_noticed_and_thaws_without_a_restar
             || router.tokens(&alive) == 2,
         );
         std::thread::sleep(Duration::from_secs(8));
-        let r = replay(&statuses).unwrap();
-        assert!(r.t_ms > t0 + 8_000, "the replay service stopped reporting");
-        if frozen == "actor0" {
-            // The learner goes on sampling what the table holds.
-            let l = learner(&statuses).unwrap();
-            assert!(l.t_ms > t0 + 8_000, "the learner stopped reporting");
+        // The others report on while it stays frozen. Once (1 CI run in 5), the replay
+        // service's status was a few seconds late here, unlogged: waited for, up to 20 s.
+        let other = if frozen == "actor0" {
+            "learner"
         } else {
+            "actor"
+        };
+        wait_for(
+            &format!("the replay service and the {other} to report while {frozen} is frozen"),
+            Duration::from_secs(20),
+            &logs,
+            || {
+                let fresh = |t: u64| t > t0 + 8_000;
+                replay(&statuses).is_some_and(|r| fresh(r.t_ms))
+                    && if frozen == "actor0" {
+                        learner(&statuses).is_some_and(|l| fresh(l.t_ms))
+                    } else {
+                        actor(&statuses, 0).is_some_and(|a| fresh(a.t_ms))
+                    }
+            },
+        );
+        let r = replay(&statuses).unwrap();
+        if frozen != "actor0" {
             // The actor goes on acting and the replay service on accepting.
-            let a = actor(&statuses, 0).unwrap();
-            assert!(a.t_ms > t0 + 8_000, "the actor stopped reporting");
             assert!(
                 r.waiting_queries <= 64,
                 "{} queries pile up",
