@@ -188,9 +188,11 @@ fn windows(samples: &[SoakSample], counter: fn(&SoakSample) -> u64) -> (f64, f64
 }
 
 fn report(args: &SoakBenchArgs, all: &[SoakSample], samples_per_insert: f64) -> Result<SoakReport> {
-    let measured: Vec<&SoakSample> = all.iter().filter(|s| s.t_s >= args.warmup).collect();
+    // Samples are in time order: the measurement is the tail after the warm-up.
+    let start = all.partition_point(|s| s.t_s < args.warmup);
+    let measured = &all[start..];
     let (first, last) = match (measured.first(), measured.last()) {
-        (Some(a), Some(b)) if measured.len() > WINDOW_S => (*a, *b),
+        (Some(a), Some(b)) if measured.len() > WINDOW_S => (a, b),
         _ => anyhow::bail!("too few samples after the warm-up"),
     };
     let per_min = |f: fn(&SoakSample) -> f64| {
@@ -198,9 +200,8 @@ fn report(args: &SoakBenchArgs, all: &[SoakSample], samples_per_insert: f64) -> 
     };
     let replay_slope = per_min(|s| s.replay_rss_mb);
     let learner_slope = per_min(|s| s.learner_rss_mb);
-    let owned: Vec<SoakSample> = measured.iter().map(|s| (*s).clone()).collect();
-    let (ingest, ingest_slowest) = windows(&owned, |s| s.accepted);
-    let (sampled, sampled_slowest) = windows(&owned, |s| s.sampled);
+    let (ingest, ingest_slowest) = windows(measured, |s| s.accepted);
+    let (sampled, sampled_slowest) = windows(measured, |s| s.sampled);
     let minutes = (last.t_s - first.t_s) / 60.0;
     let mut failures = Vec::new();
     for (role, slope, start) in [

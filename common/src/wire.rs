@@ -441,21 +441,13 @@ impl WireStats {
 
     /// Counts one rejected message under its reason.
     pub fn reject(&mut self, err: &WireError) {
-        self.rejected += 1;
-        *self
-            .rejected_by_reason
-            .entry(err.reason().to_owned())
-            .or_insert(0) += 1;
+        self.reject_many(err.reason(), 1);
     }
 
     /// Counts one message that decoded but cannot be used, under `reason` (e.g.
     /// `actor_mismatch`, `stale_request`).
     pub fn reject_as(&mut self, reason: &str) {
-        self.rejected += 1;
-        *self
-            .rejected_by_reason
-            .entry(reason.to_owned())
-            .or_insert(0) += 1;
+        self.reject_many(reason, 1);
     }
 
     /// Counts `n` messages dropped, or refused, under `reason` (e.g. `queue_full`).

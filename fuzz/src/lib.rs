@@ -332,7 +332,6 @@ fn message_seeds() -> Vec<(String, Vec<u8>)> {
         policy_lag: 1.5,
         weights_version: 1,
     };
-    let json = |v: &dyn erased::Json| v.bytes();
     let mut out = vec![
         ("seed-flow.json".to_string(), json(&flow)),
         ("seed-episode.json".to_string(), json(&summary)),
@@ -350,16 +349,8 @@ fn message_seeds() -> Vec<(String, Vec<u8>)> {
     out
 }
 
-/// `serde_json::to_vec` behind a trait object, so that seeds of several types share a table.
-mod erased {
-    pub trait Json {
-        fn bytes(&self) -> Vec<u8>;
-    }
-    impl<T: serde::Serialize> Json for T {
-        fn bytes(&self) -> Vec<u8> {
-            serde_json::to_vec(self).expect("a seed serializes")
-        }
-    }
+fn json<T: serde::Serialize>(value: &T) -> Vec<u8> {
+    serde_json::to_vec(value).expect("a seed serializes")
 }
 
 fn csv_of<T: serde::Serialize>(rows: &[T]) -> Vec<u8> {
