@@ -502,16 +502,20 @@ impl ReadError {
 }
 
 /// MCAP records read with mcap's sans-io reader under a record length limit, and the few
-/// this reader uses (channels, messages, metadata) parsed here with every length checked
-/// against the record. mcap's own record parsers trust the lengths in a file: fuzzing found a
-/// damaged file making them reserve 4 GB for a string, and a damaged chunk making them panic
-/// reserving 2⁶³ bytes.
+/// this reader uses (chunks, channels, messages, metadata) parsed here with every length
+/// checked against its record. mcap's own record parsers trust the lengths in a file: fuzzing
+/// found a damaged file making them reserve 4 GB for a string, a damaged chunk making them
+/// panic reserving 2⁶³ bytes, and a record running past the end of its uncompressed chunk
+/// making them subtract past zero (a panic with overflow checks, a misread without).
 mod records {
     use super::ReadError;
     use std::collections::BTreeMap;
+    use std::io::Read;
 
-    /// The longest record read (a camera frame is 49 kB; a chunk's records are read one by one).
+    /// The longest record read, and the largest chunk opened (a camera frame is 49 kB).
     pub const MAX_RECORD: usize = 64 << 20;
+    /// MCAP's chunk opcode.
+    const CHUNK: u8 = 0x06;
 
     /// Calls `f(opcode, body)` for every record of the file, those inside chunks included.
     pub fn read(
@@ -519,11 +523,9 @@ mod records {
         mut f: impl FnMut(u8, &[u8]) -> Result<(), ReadError>,
     ) -> Result<(), ReadError> {
         use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
-        // Chunk checksums are checked, except in a fuzzing build (`cargo afl` sets
-        // `cfg(fuzzing)`), so that mutations reach the records behind them.
         let options = LinearReaderOptions::default()
             .with_record_length_limit(MAX_RECORD)
-            .with_validate_chunk_crcs(!cfg!(fuzzing));
+            .with_emit_chunks(true);
         let mut reader = LinearReader::new_with_options(options);
         let mut at = 0;
         while let Some(event) = reader.next_event() {
@@ -534,8 +536,71 @@ mod records {
                     reader.notify_read(n);
                     at += n;
                 }
+                LinearReadEvent::Record {
+                    opcode: CHUNK,
+                    data,
+                } => chunk_records(&open_chunk(data)?, &mut f)?,
                 LinearReadEvent::Record { opcode, data } => f(opcode, data)?,
             }
+        }
+        Ok(())
+    }
+
+    /// A chunk record's records, decompressed (none, zstd or lz4) into at most its declared
+    /// size (at most [`MAX_RECORD`]) and checked against its CRC (except in a fuzzing build:
+    /// `cargo afl` sets `cfg(fuzzing)`, so that mutations reach the records behind it).
+    fn open_chunk(data: &[u8]) -> Result<Vec<u8>, ReadError> {
+        let mut c = Fields { buf: data, at: 0 };
+        c.take(16, "chunk start and end times")?;
+        let size = c.u64("chunk size")?;
+        let crc = c.u32("chunk CRC")?;
+        let compression = c.string("chunk compression")?;
+        let len = c.u64("chunk records length")?;
+        let packed = c.take(usize::try_from(len).unwrap_or(usize::MAX), "chunk records")?;
+        let size = usize::try_from(size)
+            .ok()
+            .filter(|&s| s <= MAX_RECORD)
+            .ok_or_else(|| ReadError::Record(format!("a chunk of {size} bytes")))?;
+        let bad = |what: String| ReadError::Record(format!("chunk: {what}"));
+        let out = match compression.as_str() {
+            "" => packed.to_vec(),
+            "zstd" => zstd::bulk::decompress(packed, size).map_err(|e| bad(format!("zstd: {e}")))?,
+            "lz4" => {
+                let mut out = Vec::new();
+                lz4::Decoder::new(packed)
+                    .and_then(|d| d.take(size as u64 + 1).read_to_end(&mut out))
+                    .map_err(|e| bad(format!("lz4: {e}")))?;
+                out
+            }
+            other => return Err(bad(format!("unknown compression `{other}`"))),
+        };
+        if out.len() != size {
+            return Err(bad(format!("{} bytes, declared {size}", out.len())));
+        }
+        if crc != 0 && !cfg!(fuzzing) && crc32fast::hash(&out) != crc {
+            return Err(bad("CRC mismatch".into()));
+        }
+        Ok(out)
+    }
+
+    /// Calls `f` for each record in a chunk's records; none may run past the chunk's end, and
+    /// none may be a chunk.
+    fn chunk_records(
+        records: &[u8],
+        f: &mut impl FnMut(u8, &[u8]) -> Result<(), ReadError>,
+    ) -> Result<(), ReadError> {
+        let mut r = Fields {
+            buf: records,
+            at: 0,
+        };
+        while r.at < records.len() {
+            let opcode = r.take(1, "record opcode")?[0];
+            let len = r.u64("record length")?;
+            let body = r.take(usize::try_from(len).unwrap_or(usize::MAX), "a chunk's record")?;
+            if opcode == CHUNK {
+                return Err(ReadError::Record("a chunk inside a chunk".into()));
+            }
+            f(opcode, body)?;
         }
         Ok(())
     }
@@ -564,6 +629,11 @@ mod records {
         fn u32(&mut self, what: &str) -> Result<u32, ReadError> {
             let b = self.take(4, what)?;
             Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        }
+
+        fn u64(&mut self, what: &str) -> Result<u64, ReadError> {
+            let b: [u8; 8] = self.take(8, what)?.try_into().unwrap_or_default();
+            Ok(u64::from_le_bytes(b))
         }
 
         fn string(&mut self, what: &str) -> Result<String, ReadError> {
@@ -720,6 +790,51 @@ mod tests {
                 .contains(&missing.display().to_string())
         );
         std::fs::remove_file(&path).unwrap();
+    }
+
+    /// An MCAP file of a header and one chunk of `records` (with a right CRC), then a footer.
+    fn file_with_chunk(compression: &str, records: &[u8]) -> Vec<u8> {
+        fn record(out: &mut Vec<u8>, opcode: u8, body: &[u8]) {
+            out.push(opcode);
+            out.extend_from_slice(&(body.len() as u64).to_le_bytes());
+            out.extend_from_slice(body);
+        }
+        let string = |s: &str| [&(s.len() as u32).to_le_bytes()[..], s.as_bytes()].concat();
+        let mut out = b"\x89MCAP0\r\n".to_vec();
+        record(&mut out, 0x01, &[string("ros2"), string("test")].concat());
+        let mut chunk = vec![0u8; 16];
+        chunk.extend_from_slice(&(records.len() as u64).to_le_bytes());
+        chunk.extend_from_slice(&crc32fast::hash(records).to_le_bytes());
+        chunk.extend_from_slice(&string(compression));
+        chunk.extend_from_slice(&(records.len() as u64).to_le_bytes());
+        chunk.extend_from_slice(records);
+        record(&mut out, 0x06, &chunk);
+        record(&mut out, 0x02, &[0u8; 20]);
+        out.extend_from_slice(b"\x89MCAP0\r\n");
+        out
+    }
+
+    #[test]
+    fn damaged_chunks_are_errors_not_panics() {
+        // A channel record inside the chunk whose length runs 100 bytes past the chunk's end,
+        // with the chunk's CRC right: mcap 0.26's own chunk reader subtracts past zero here.
+        let mut overrun = vec![0x04];
+        overrun.extend_from_slice(&200u64.to_le_bytes());
+        overrun.extend_from_slice(&[0u8; 100]);
+        let nested = [&[0x06u8][..], &0u64.to_le_bytes()].concat();
+        for (what, file) in [
+            ("overrun", file_with_chunk("", &overrun)),
+            ("nested", file_with_chunk("", &nested)),
+            ("compression", file_with_chunk("brotli", &overrun)),
+            ("zstd", file_with_chunk("zstd", &overrun)),
+        ] {
+            let err = parse_dataset(&file, Path::new("x.mcap")).unwrap_err().to_string();
+            assert!(err.contains("x.mcap") && err.contains("chunk"), "{what}: {err}");
+        }
+        // The same file with a well-formed chunk reads on (to no frames: an error of its own).
+        let fine = file_with_chunk("", &[]);
+        let err = parse_dataset(&fine, Path::new("x.mcap")).unwrap_err().to_string();
+        assert!(!err.contains("chunk"), "{err}");
     }
 
     #[test]
