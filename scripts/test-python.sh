@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The Python package's tests: a virtual environment (~/.cache/latentdrive/venv) with maturin,
-# Gymnasium, NumPy and pytest from PyPI, the package built from python/ into it (maturin, the
-# workspace's target folder, so nothing is built twice), then pytest on python/tests.
+# Gymnasium, NumPy, pytest and PyTorch from PyPI (PyPI's torch comes with CUDA's libraries:
+# about 3 GB to fetch and 1.5 min to install, once), the package built from python/ into it
+# (maturin, the workspace's target folder, so nothing is built twice), then pytest on
+# python/tests. The policy tests compare with the `latentdrive` binary, built here if missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/latentdrive/target}"
@@ -11,7 +13,22 @@ if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
 export PATH="$venv/bin:$PATH"
-"$venv/bin/python" -m pip install -q "maturin>=1.7,<2" "gymnasium>=1.0" "numpy>=1.24" "pytest>=7"
+"$venv/bin/python" -m pip install -q "maturin>=1.7,<2" "gymnasium>=1.0" "numpy>=1.24" "pytest>=7" "torch>=2"
+# `cargo test --workspace` (scripts/test.sh) leaves it there; a build of the binary alone would
+# resolve other features and rebuild shared crates, so it runs only when the binary is missing.
+export LATENTDRIVE_BIN="$CARGO_TARGET_DIR/release/latentdrive"
+[ -x "$LATENTDRIVE_BIN" ] || cargo build --release --locked --bin latentdrive
+# maturin builds the package alone; its dependencies must carry the features the workspace
+# build gave them, or the whole tree compiles a second time (python/Cargo.toml says how).
+tree() { cargo tree --locked -e normal,build -f '{p} [{f}]' --prefix none "$@" | sort -u; }
+differ="$(comm -23 <(tree -p latentdrive-python --features extension-module) \
+  <(tree --workspace -e dev) | grep -v -e '(\*)$' -e '^latentdrive-python ' -e '^pyo3' || true)"
+if [ -n "$differ" ]; then
+  echo "python: these dependencies get other features in the package's build than in the" >&2
+  echo "workspace's, so maturin would compile them again; unify them in python/Cargo.toml:" >&2
+  echo "$differ" >&2
+  exit 1
+fi
 echo "== python: building the package (maturin)"
 "$venv/bin/python" -m pip install -q --no-build-isolation ./python
 echo "== python: pytest"

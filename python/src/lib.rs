@@ -2,10 +2,14 @@
 //! `Sim`, around the Rust [`VecEnv`] (N environments, one render submission for all) and,
 //! when asked, the latent encoder. The Gymnasium semantics (spaces, `terminated` and
 //! `truncated`, auto-reset in the vector env) live in the package's Python code; this module
-//! hands over bytes and numbers, and turns every Rust error into a Python exception.
+//! hands over bytes and numbers, and turns every Rust error into a Python exception. Beside it,
+//! `q_values`: a policy folder's Q-values by the Rust policy, the reference for the package's
+//! PyTorch loader (`latentdrive.policy`).
 
 use latentdrive_common::config::Config;
+use latentdrive_common::transition::LATENT_DIM;
 use latentdrive_perception::LatentEncoder;
+use latentdrive_policy::folder;
 use latentdrive_sim::{Gpu, Scenario, StepInfo, VecEnv};
 use pyo3::exceptions::{PyIndexError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -158,6 +162,28 @@ impl Sim {
     }
 }
 
+/// The Q-values the Rust policy of the folder `policy` gives `latents` (little-endian float32
+/// bytes, `batch × 64`): `batch × actions` floats, row-major, as little-endian float32 bytes.
+/// The reference that the package's PyTorch loader is tested against.
+#[pyfunction]
+fn q_values<'py>(py: Python<'py>, policy: &str, latents: &[u8]) -> PyResult<Bound<'py, PyBytes>> {
+    let saved = folder::load(Path::new(policy), &Config::default()).map_err(value_error)?;
+    let row = 4 * LATENT_DIM;
+    if latents.is_empty() || latents.len() % row != 0 {
+        return Err(value_error(format!(
+            "latents must be a whole number of rows of {LATENT_DIM} float32, not {} bytes",
+            latents.len()
+        )));
+    }
+    let x: Vec<f32> = latents
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let q = saved.policy.q_values(&x, latents.len() / row);
+    let bytes: Vec<u8> = q.iter().flat_map(|v| v.to_le_bytes()).collect();
+    Ok(PyBytes::new(py, &bytes))
+}
+
 /// The track families and weather presets, by their configuration names.
 #[pyfunction]
 fn tracks() -> Vec<&'static str> {
@@ -182,5 +208,6 @@ fn _latentdrive(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("REPOSITORY", concat!(env!("CARGO_MANIFEST_DIR"), "/.."))?;
     m.add_function(wrap_pyfunction!(tracks, m)?)?;
     m.add_function(wrap_pyfunction!(weathers, m)?)?;
+    m.add_function(wrap_pyfunction!(q_values, m)?)?;
     Ok(())
 }

@@ -1,0 +1,94 @@
+"""The shipped policies in PyTorch: the loaded network gives the Rust policy's Q-values, and
+greedy evaluation in the Gymnasium environment reproduces ``latentdrive eval`` episode for
+episode."""
+
+import json
+import os
+import subprocess
+import tempfile
+
+import numpy as np
+import pytest
+
+import latentdrive
+from latentdrive import _latentdrive
+from latentdrive.policy import EVAL_SEED, evaluate, load_policy, read_safetensors
+
+MODELS = os.path.join(latentdrive.REPOSITORY, "models")
+POLICIES = sorted(p for p in os.listdir(MODELS) if p.startswith("policy-"))
+
+
+def latentdrive_binary() -> str:
+    """The CLI the package was built beside (scripts/test-python.sh sets $LATENTDRIVE_BIN)."""
+    path = os.environ.get("LATENTDRIVE_BIN") or os.path.join(
+        os.environ.get("CARGO_TARGET_DIR", os.path.expanduser("~/.cache/latentdrive/target")),
+        "release",
+        "latentdrive",
+    )
+    assert os.access(path, os.X_OK), f"no latentdrive binary at {path}: cargo build --release"
+    return path
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_the_torch_network_gives_the_rust_q_values(name):
+    folder = os.path.join(MODELS, name)
+    policy = load_policy(folder)
+    latents = np.random.default_rng(3).normal(0, 2, (256, 64)).astype(np.float32)
+    rust = np.frombuffer(_latentdrive.q_values(folder, latents.astype("<f4").tobytes()), "<f4")
+    rust = rust.reshape(256, len(policy.actions))
+    import torch
+
+    with torch.no_grad():
+        q = policy.network(torch.from_numpy(latents)).numpy()
+    # The same network to float rounding (the sums run in another order: a few 1e-5 of the
+    # values' scale where terms cancel).
+    np.testing.assert_allclose(q, rust, rtol=0, atol=1e-4 * np.abs(rust).max())
+    # The same greedy actions, but where two Q-values are within that rounding of each other.
+    top2 = np.sort(rust, axis=1)[:, -2:]
+    clear = top2[:, 1] - top2[:, 0] > 1e-3 * np.abs(rust).max()
+    assert clear.sum() > 200
+    assert (policy.act(latents)[clear] == rust.argmax(axis=1)[clear]).all()
+    assert policy.act(latents[0]) == int(q[0].argmax())
+
+
+def test_a_bad_weights_file_is_a_python_error(tmp_path):
+    good = open(os.path.join(MODELS, POLICIES[0], "online.safetensors"), "rb").read()
+    for i, bad in enumerate([b"", good[:100], b"\xff" * 8 + good[8:], good[:-40]]):
+        path = tmp_path / f"bad{i}.safetensors"
+        path.write_bytes(bad)
+        with pytest.raises(ValueError):
+            read_safetensors(str(path))
+    with pytest.raises(FileNotFoundError, match="neither a policy folder"):
+        load_policy(str(tmp_path))
+    with pytest.raises(ValueError):
+        _latentdrive.q_values(os.path.join(MODELS, POLICIES[0]), b"\0" * 10)
+
+
+def cli_eval(policy: str, track: str, weather: str, episodes: int) -> dict:
+    """`latentdrive eval --json`, one environment at a time (as the Python env encodes)."""
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+        f.write("[eval]\nenvs = 1\nlanes = 1\n")
+    out = subprocess.run(
+        [latentdrive_binary(), "--config", f.name, "eval", "--checkpoint", policy,
+         "--track", track, "--weather", weather, "--episodes", str(episodes), "--json"],
+        cwd=latentdrive.REPOSITORY, capture_output=True, text=True, timeout=600, check=False,
+    )
+    os.unlink(f.name)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout)
+
+
+@pytest.mark.parametrize(
+    "name, track, weather, episodes",
+    [("policy-best-right-turn", "right-turn", "clear", 4), ("policy-best-left-turn", "left-turn", "sunset", 2)],
+)
+def test_greedy_evaluation_reproduces_latentdrive_eval(name, track, weather, episodes):
+    folder = os.path.join(MODELS, name)
+    ours = evaluate(load_policy(folder), track, weather, episodes, seed=EVAL_SEED)
+    theirs = cli_eval(folder, track, weather, episodes)
+    assert ours["episodes"] == theirs["episodes"] == episodes
+    for key in ("success_rate", "crash_rate", "mean_length"):
+        assert ours[key] == theirs[key], (key, ours, theirs)
+    for key in ("mean_return", "own_lane_fraction", "mean_abs_dsteer"):
+        assert ours[key] == pytest.approx(theirs[key], rel=1e-6, abs=1e-9), (key, ours, theirs)
+    assert [row[0] for row in ours["per_episode"]] == list(range(EVAL_SEED, EVAL_SEED + episodes))
