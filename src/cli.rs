@@ -469,7 +469,8 @@ pub enum SimCommand {
 /// Track and weather overrides shared by the simulator commands.
 #[derive(Debug, Args)]
 pub struct WorldArgs {
-    /// Track layout: straight, right-turn, left-turn, curvy [default: the config's].
+    /// Track layout: straight, right-turn, left-turn, curvy, s-bend, hairpin, random, town
+    /// [default: the config's]. Given, it replaces the config's `sim.tracks` mix too.
     #[arg(long)]
     pub track: Option<TrackKind>,
     /// Weather: clear, overcast, wet, sunset, fog, night, heavy-rain [default: the config's].

@@ -75,6 +75,7 @@ fn load_config(cli: &Cli) -> Result<Config> {
 fn apply_world(config: &mut Config, world: &WorldArgs) {
     if let Some(t) = world.track {
         config.sim.track = t;
+        config.sim.tracks.clear();
     }
     if let Some(w) = world.weather {
         config.sim.weather = w;

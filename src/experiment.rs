@@ -14,6 +14,7 @@ use latentdrive_common::layout::RunDir;
 use latentdrive_common::messages::{EpisodeRecord, read_csv_lossy};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -26,9 +27,11 @@ pub struct Plan {
     pub dir: String,
     /// Seeds of every configuration.
     pub seeds: Vec<u64>,
-    /// Tracks a policy is trained on (one policy per configuration, track and seed).
-    pub tracks: Vec<TrackKind>,
-    /// Tracks every policy is evaluated on [default: its training track].
+    /// Tracks a policy is trained on (one policy per configuration, track and seed): a track
+    /// family, or `mix` for the configuration's `sim.tracks` (one family per episode).
+    pub tracks: Vec<TrainOn>,
+    /// Tracks every policy is evaluated on [default: its training track; for `mix`, each
+    /// family of its `sim.tracks` and the held-out one].
     #[serde(default)]
     pub eval_tracks: Vec<TrackKind>,
     /// Weathers of the evaluations [default: clear].
@@ -50,6 +53,55 @@ fn default_weathers() -> Vec<Weather> {
 
 fn default_episodes() -> usize {
     50
+}
+
+/// What a run trains on: one track family, or `mix`: the families of its configuration's
+/// `sim.tracks`, drawn per episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum TrainOn {
+    Track(TrackKind),
+    Mix,
+}
+
+impl TrainOn {
+    /// `mix` or the family's name (the run folder's name, the table's "trained on").
+    pub fn name(self) -> &'static str {
+        match self {
+            TrainOn::Track(kind) => kind.name(),
+            TrainOn::Mix => "mix",
+        }
+    }
+}
+
+impl fmt::Display for TrainOn {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for TrainOn {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "mix" {
+            return Ok(TrainOn::Mix);
+        }
+        s.parse::<TrackKind>()
+            .map(TrainOn::Track)
+            .map_err(|e| format!("{e}, or mix"))
+    }
+}
+
+impl Serialize for TrainOn {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> Deserialize<'de> for TrainOn {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        name.parse().map_err(serde::de::Error::custom)
+    }
 }
 
 /// One named configuration: overrides of the base configuration, as a TOML table.
@@ -84,7 +136,7 @@ impl PlanConfig {
 impl Plan {
     /// Every run as (configuration, training track, seed), seed by seed, so that a plan cut
     /// short has compared every configuration on its first seeds.
-    pub fn runs(&self) -> Vec<(&PlanConfig, TrackKind, u64)> {
+    pub fn runs(&self) -> Vec<(&PlanConfig, TrainOn, u64)> {
         let mut seeds: Vec<u64> = Vec::new();
         for pc in &self.configs {
             for &s in pc.seeds(self) {
@@ -142,7 +194,7 @@ pub fn run_config(
     base: &Config,
     plan: &Plan,
     pc: &PlanConfig,
-    track: TrackKind,
+    track: TrainOn,
     seed: u64,
 ) -> Result<Config> {
     let own_base;
@@ -166,7 +218,20 @@ pub fn run_config(
         .collect();
     cfg.run.dir = run_dir(plan, pc, track, seed).display().to_string();
     cfg.run.max_steps = pc.max_steps(plan);
-    cfg.sim.track = track;
+    match track {
+        TrainOn::Track(kind) => {
+            cfg.sim.track = kind;
+            cfg.sim.tracks.clear();
+        }
+        TrainOn::Mix => {
+            anyhow::ensure!(
+                !cfg.sim.tracks.is_empty(),
+                "configuration `{}` trains on `mix`, but its sim.tracks is empty",
+                pc.name
+            );
+            cfg.sim.track = cfg.sim.tracks[0];
+        }
+    }
     cfg.actor.seed = seed.wrapping_mul(1000).wrapping_add(3);
     cfg.learner.seed = seed.wrapping_mul(1000).wrapping_add(5);
     cfg.replay.seed = seed.wrapping_mul(1000).wrapping_add(11);
@@ -187,7 +252,7 @@ fn slug(name: &str) -> String {
     out.trim_end_matches('-').to_string()
 }
 
-fn run_dir(plan: &Plan, pc: &PlanConfig, track: TrackKind, seed: u64) -> PathBuf {
+fn run_dir(plan: &Plan, pc: &PlanConfig, track: TrainOn, seed: u64) -> PathBuf {
     Path::new(&plan.dir)
         .join(slug(&pc.name))
         .join(track.name())
@@ -332,7 +397,7 @@ pub fn run(
 fn run_one(
     plan: &Plan,
     pc: &PlanConfig,
-    track: TrackKind,
+    track: TrainOn,
     seed: u64,
     cfg: Config,
     tag: &str,
@@ -376,10 +441,14 @@ fn run_one(
     let kept = dir.join("policy");
     latentdrive_policy::folder::copy(Path::new(&checkpoint), &kept)?;
     let checkpoint = kept.display().to_string();
-    let eval_tracks = if plan.eval_tracks.is_empty() {
-        vec![track]
-    } else {
-        plan.eval_tracks.clone()
+    let eval_tracks = match track {
+        _ if !plan.eval_tracks.is_empty() => plan.eval_tracks.clone(),
+        TrainOn::Track(kind) => vec![kind],
+        TrainOn::Mix => {
+            let mut all = cfg.sim.tracks.clone();
+            all.push(TrackKind::HELD_OUT);
+            all
+        }
     };
     let prefix = label
         .as_deref()
@@ -586,7 +655,7 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
 /// The training-success curves of a configuration's finished runs on `track` (the runs the
 /// table counts: `finished_result`), one per seed: a run still training (or stopped part way)
 /// would pull the mean down where its curve ends.
-fn finished_curves(plan: &Plan, pc: &PlanConfig, track: TrackKind) -> Result<Vec<Curve>> {
+fn finished_curves(plan: &Plan, pc: &PlanConfig, track: TrainOn) -> Result<Vec<Curve>> {
     let mut curves = Vec::new();
     for &seed in pc.seeds(plan) {
         let dir = run_dir(plan, pc, track, seed);
@@ -728,7 +797,7 @@ mod tests {
         let plan = Plan {
             dir: dir.display().to_string(),
             seeds: vec![1],
-            tracks: vec![TrackKind::RightTurn],
+            tracks: vec![TrainOn::Track(TrackKind::RightTurn)],
             eval_tracks: vec![],
             eval_weathers: default_weathers(),
             eval_episodes: 5,
@@ -827,7 +896,7 @@ mod tests {
         let plan = Plan {
             dir: dir.display().to_string(),
             seeds: vec![1, 2],
-            tracks: vec![TrackKind::RightTurn],
+            tracks: vec![TrainOn::Track(TrackKind::RightTurn)],
             eval_tracks: vec![],
             eval_weathers: default_weathers(),
             eval_episodes: 5,
@@ -849,7 +918,7 @@ mod tests {
             ));
         }
         for seed in [1, 2] {
-            let run = run_dir(&plan, pc, TrackKind::RightTurn, seed);
+            let run = run_dir(&plan, pc, TrainOn::Track(TrackKind::RightTurn), seed);
             std::fs::create_dir_all(&run).unwrap();
             std::fs::write(run.join("episodes.csv"), &csv).unwrap();
         }
@@ -867,11 +936,11 @@ mod tests {
             checkpoint: String::new(),
         };
         std::fs::write(
-            run_dir(&plan, pc, TrackKind::RightTurn, 1).join("result.json"),
+            run_dir(&plan, pc, TrainOn::Track(TrackKind::RightTurn), 1).join("result.json"),
             serde_json::to_vec(&result).unwrap(),
         )
         .unwrap();
-        let curves = finished_curves(&plan, pc, TrackKind::RightTurn).unwrap();
+        let curves = finished_curves(&plan, pc, TrainOn::Track(TrackKind::RightTurn)).unwrap();
         assert_eq!(curves.len(), 1);
         assert_eq!(curves[0].len(), 10);
         assert_eq!(curves[0][9], (1000.0, 1.0));
@@ -883,7 +952,7 @@ mod tests {
         let plan = |names: &[&str]| Plan {
             dir: "x".into(),
             seeds: vec![1],
-            tracks: vec![TrackKind::RightTurn],
+            tracks: vec![TrainOn::Track(TrackKind::RightTurn)],
             eval_tracks: vec![],
             eval_weathers: default_weathers(),
             eval_episodes: 5,
@@ -951,14 +1020,20 @@ gamma = 0.5
             &paper_base,
             &plan,
             &plan.configs[0],
-            TrackKind::RightTurn,
+            TrainOn::Track(TrackKind::RightTurn),
             1,
         )
         .unwrap();
         assert_eq!(paper.run.max_steps, 3000);
         assert_eq!(paper.sim.actions, paper_base.sim.actions);
-        let best =
-            run_config(&paper_base, &plan, &plan.configs[1], TrackKind::LeftTurn, 7).unwrap();
+        let best = run_config(
+            &paper_base,
+            &plan,
+            &plan.configs[1],
+            TrainOn::Track(TrackKind::LeftTurn),
+            7,
+        )
+        .unwrap();
         assert_eq!(best.run.max_steps, 1000);
         assert_eq!(best.sim.actions.len(), 5, "from config/best.toml");
         assert_eq!(
@@ -971,5 +1046,52 @@ gamma = 0.5
         )
         .unwrap();
         assert!(check_plan(&bad).is_err());
+    }
+
+    #[test]
+    fn a_mix_trains_on_its_configurations_tracks_and_is_named_mix() {
+        let plan: Plan = toml::from_str(
+            r#"
+dir = "x"
+seeds = [1]
+tracks = ["mix", "curvy"]
+max_steps = 1000
+[[config]]
+name = "general"
+[config.overrides.sim]
+tracks = ["s-bend", "hairpin", "random"]
+[[config]]
+name = "one"
+"#,
+        )
+        .unwrap();
+        check_plan(&plan).unwrap();
+        let base = Config::default();
+        let mix = run_config(&base, &plan, &plan.configs[0], TrainOn::Mix, 1).unwrap();
+        assert_eq!(
+            mix.sim.tracks,
+            [TrackKind::SBend, TrackKind::Hairpin, TrackKind::Random]
+        );
+        assert!(
+            mix.run.dir.ends_with("general/mix/seed-1"),
+            "{}",
+            mix.run.dir
+        );
+        let curvy = TrainOn::Track(TrackKind::Curvy);
+        let one = run_config(&base, &plan, &plan.configs[0], curvy, 1).unwrap();
+        assert!(
+            one.sim.tracks.is_empty(),
+            "a named track trains on that track alone"
+        );
+        assert_eq!(one.sim.track, TrackKind::Curvy);
+        let err = run_config(&base, &plan, &plan.configs[1], TrainOn::Mix, 1).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("sim.tracks is empty"),
+            "{err:#}"
+        );
+        let unknown = toml::from_str::<Plan>(
+            "dir = \"x\"\nseeds = [1]\ntracks = [\"moon\"]\nmax_steps = 10\n[[config]]\nname = \"a\"\n",
+        );
+        assert!(format!("{}", unknown.unwrap_err()).contains("or mix"));
     }
 }

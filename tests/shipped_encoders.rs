@@ -71,7 +71,7 @@ fn test_set() -> &'static [Frame] {
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("test.mcap");
         let collect = CollectConfig {
-            episodes: (2 * TrackKind::ALL.len() * Weather::ALL.len()) as u32,
+            episodes: (2 * TrackKind::ORIGINAL.len() * Weather::ALL.len()) as u32,
             seed: 2,
             ..CollectConfig::default()
         };

@@ -39,15 +39,51 @@ pub enum TrackKind {
     LeftTurn,
     /// Alternating bends of random radius and angle.
     Curvy,
+    /// A straight, a bend one way, a short straight, a bend the other way (60–100° each,
+    /// radius 18–35 m), a straight.
+    SBend,
+    /// A straight, a tight 150–180° bend either way (radius 14–18 m) with a guard rail along
+    /// its outer edge, a straight: the road comes back beside itself.
+    Hairpin,
+    /// Bends both ways of random radius (12–60 m) and angle with straights between, and guard
+    /// rails at the road's edge on random stretches of either side.
+    Random,
+    /// City blocks: 90° corners to the right and to the left in random order, 25–60 m of
+    /// straight between, guard rails on random stretches. The held-out family
+    /// ([`TrackKind::HELD_OUT`]): never in training's `sim.tracks`, only evaluated.
+    Town,
 }
 
 impl TrackKind {
-    pub const ALL: [TrackKind; 4] = [
+    // New families go at the end: a kind's number seeds its tracks, so inserting one would
+    // change every later kind's tracks.
+    pub const ALL: [TrackKind; 8] = [
+        TrackKind::Straight,
+        TrackKind::RightTurn,
+        TrackKind::LeftTurn,
+        TrackKind::Curvy,
+        TrackKind::SBend,
+        TrackKind::Hairpin,
+        TrackKind::Random,
+        TrackKind::Town,
+    ];
+
+    /// The families the paper's work and the first perception data sets knew.
+    pub const ORIGINAL: [TrackKind; 4] = [
         TrackKind::Straight,
         TrackKind::RightTurn,
         TrackKind::LeftTurn,
         TrackKind::Curvy,
     ];
+
+    /// The family kept out of training (refused in `sim.tracks`): how a policy drives roads
+    /// it never saw. It has corners both ways.
+    pub const HELD_OUT: TrackKind = TrackKind::Town;
+
+    /// Every family training may draw from (all but [`TrackKind::HELD_OUT`]).
+    pub fn training() -> impl Iterator<Item = TrackKind> {
+        Self::ALL.into_iter().filter(|&k| k != Self::HELD_OUT)
+    }
 
     pub fn name(self) -> &'static str {
         match self {
@@ -55,6 +91,10 @@ impl TrackKind {
             TrackKind::RightTurn => "right-turn",
             TrackKind::LeftTurn => "left-turn",
             TrackKind::Curvy => "curvy",
+            TrackKind::SBend => "s-bend",
+            TrackKind::Hairpin => "hairpin",
+            TrackKind::Random => "random",
+            TrackKind::Town => "town",
         }
     }
 }
@@ -145,6 +185,10 @@ pub enum RewardKind {
 pub struct SimConfig {
     /// Track layout.
     pub track: TrackKind,
+    /// Track families training episodes are drawn from, one per episode by its seed (empty:
+    /// always `track`). The held-out family may not be one of them. Evaluations name their
+    /// track themselves.
+    pub tracks: Vec<TrackKind>,
     /// Weather preset.
     pub weather: Weather,
     /// Weathers training episodes are drawn from, one per episode by its seed (empty: always
@@ -176,6 +220,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         SimConfig {
             track: TrackKind::RightTurn,
+            tracks: Vec::new(),
             weather: Weather::Clear,
             weathers: Vec::new(),
             dt: 0.1,
@@ -240,6 +285,18 @@ impl SimConfig {
         if !(0.0..=6.0).contains(&self.steer_change_penalty) {
             return Err(invalid("sim.steer_change_penalty", "must be in [0, 6]"));
         }
+        if self.tracks.contains(&TrackKind::HELD_OUT) {
+            return Err(invalid(
+                "sim.tracks",
+                format!(
+                    "`{}` is the held-out family: it is only evaluated, never trained on",
+                    TrackKind::HELD_OUT
+                ),
+            ));
+        }
+        if self.tracks.len() > 64 {
+            return Err(invalid("sim.tracks", "at most 64 entries"));
+        }
         Ok(())
     }
 }
@@ -248,8 +305,11 @@ impl SimConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CollectConfig {
-    /// Episodes to record (spread evenly over every track kind and weather preset).
+    /// Episodes to record (spread evenly over `tracks` and every weather preset).
     pub episodes: u32,
+    /// Track families recorded (default: the original four, which every shipped encoder's
+    /// data set was recorded on).
+    pub tracks: Vec<TrackKind>,
     /// Record one frame in this many steps (consecutive frames are nearly identical).
     pub frame_every: u32,
     /// An episode of random driving stops after this many steps.
@@ -266,6 +326,7 @@ impl Default for CollectConfig {
     fn default() -> Self {
         CollectConfig {
             episodes: 2000,
+            tracks: TrackKind::ORIGINAL.to_vec(),
             frame_every: 2,
             max_episode_steps: 150,
             max_hold_steps: 12,
@@ -277,6 +338,9 @@ impl Default for CollectConfig {
 
 impl CollectConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.tracks.is_empty() || self.tracks.len() > 64 {
+            return Err(invalid("collect.tracks", "needs 1 to 64 track families"));
+        }
         if self.episodes == 0 {
             return Err(invalid("collect.episodes", "must be at least 1"));
         }

@@ -564,7 +564,9 @@ mod records {
         let bad = |what: String| ReadError::Record(format!("chunk: {what}"));
         let out = match compression.as_str() {
             "" => packed.to_vec(),
-            "zstd" => zstd::bulk::decompress(packed, size).map_err(|e| bad(format!("zstd: {e}")))?,
+            "zstd" => {
+                zstd::bulk::decompress(packed, size).map_err(|e| bad(format!("zstd: {e}")))?
+            }
             "lz4" => {
                 let mut out = Vec::new();
                 lz4::Decoder::new(packed)
@@ -596,7 +598,10 @@ mod records {
         while r.at < records.len() {
             let opcode = r.take(1, "record opcode")?[0];
             let len = r.u64("record length")?;
-            let body = r.take(usize::try_from(len).unwrap_or(usize::MAX), "a chunk's record")?;
+            let body = r.take(
+                usize::try_from(len).unwrap_or(usize::MAX),
+                "a chunk's record",
+            )?;
             if opcode == CHUNK {
                 return Err(ReadError::Record("a chunk inside a chunk".into()));
             }
@@ -828,12 +833,19 @@ mod tests {
             ("compression", file_with_chunk("brotli", &overrun)),
             ("zstd", file_with_chunk("zstd", &overrun)),
         ] {
-            let err = parse_dataset(&file, Path::new("x.mcap")).unwrap_err().to_string();
-            assert!(err.contains("x.mcap") && err.contains("chunk"), "{what}: {err}");
+            let err = parse_dataset(&file, Path::new("x.mcap"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("x.mcap") && err.contains("chunk"),
+                "{what}: {err}"
+            );
         }
         // The same file with a well-formed chunk reads on (to no frames: an error of its own).
         let fine = file_with_chunk("", &[]);
-        let err = parse_dataset(&fine, Path::new("x.mcap")).unwrap_err().to_string();
+        let err = parse_dataset(&fine, Path::new("x.mcap"))
+            .unwrap_err()
+            .to_string();
         assert!(!err.contains("chunk"), "{err}");
     }
 

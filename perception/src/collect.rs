@@ -28,12 +28,12 @@ pub struct CollectSummary {
     pub stats: DatasetStats,
 }
 
-/// The scenario of episode `k`: track kinds and weathers in turn, every pair equally often.
-fn scenario_of(k: u64, seed: u64) -> Scenario {
-    let tracks = TrackKind::ALL.len() as u64;
+/// The scenario of episode `k`: `kinds` and weathers in turn, every pair equally often.
+fn scenario_of(kinds: &[TrackKind], k: u64, seed: u64) -> Scenario {
+    let tracks = kinds.len() as u64;
     let weathers = Weather::ALL.len() as u64;
     Scenario {
-        track: TrackKind::ALL[(k % tracks) as usize],
+        track: kinds[(k % tracks) as usize],
         // Shifted per round so that every track meets every weather.
         weather: Weather::ALL[((k % weathers + k / (tracks * weathers)) % weathers) as usize],
         seed: seed.wrapping_mul(1_000_003).wrapping_add(k),
@@ -78,7 +78,7 @@ pub fn collect(
     let mut next = 0u64;
     let mut first = Vec::with_capacity(n);
     for _ in 0..n {
-        first.push(scenario_of(next, collect.seed));
+        first.push(scenario_of(&collect.tracks, next, collect.seed));
         next += 1;
     }
     let mut env = VecEnv::new(cfg.clone(), &first, Some(gpu))?;
@@ -124,7 +124,7 @@ pub fn collect(
                 finished += 1;
                 progress(finished);
                 if next < total {
-                    let s = scenario_of(next, collect.seed);
+                    let s = scenario_of(&collect.tracks, next, collect.seed);
                     resets.push((i, start_episode(&cfg, s, &mut rng)));
                     episode_of[i] = next;
                     next += 1;
@@ -176,12 +176,14 @@ mod tests {
 
     #[test]
     fn every_track_meets_every_weather() {
-        let mut pairs = std::collections::HashSet::new();
-        let all = (TrackKind::ALL.len() * Weather::ALL.len()) as u64;
-        for k in 0..2 * all {
-            let s = scenario_of(k, 1);
-            pairs.insert((s.track, s.weather));
+        for kinds in [&TrackKind::ORIGINAL[..], &TrackKind::ALL[..]] {
+            let mut pairs = std::collections::HashSet::new();
+            let all = (kinds.len() * Weather::ALL.len()) as u64;
+            for k in 0..2 * all {
+                let s = scenario_of(kinds, k, 1);
+                pairs.insert((s.track, s.weather));
+            }
+            assert_eq!(pairs.len() as u64, all);
         }
-        assert_eq!(pairs.len() as u64, all);
     }
 }

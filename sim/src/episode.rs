@@ -18,8 +18,9 @@ pub struct Scenario {
 }
 
 impl Scenario {
-    /// The configured track with this seed, in the configured weather, or, when `weathers`
-    /// lists several, in the one this seed draws from them (a fixed function of the seed).
+    /// The configured track with this seed, in the configured weather; when `tracks` or
+    /// `weathers` list several, the one this seed draws from them (fixed functions of the
+    /// seed, independent of each other).
     pub fn from_config(cfg: &SimConfig, seed: u64) -> Self {
         let weather = if cfg.weathers.is_empty() {
             cfg.weather
@@ -27,12 +28,26 @@ impl Scenario {
             let mixed = (seed ^ 0x5DEE_CE66_D1CE_4E5B).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 33;
             cfg.weathers[(mixed % cfg.weathers.len() as u64) as usize]
         };
+        let track = if cfg.tracks.is_empty() {
+            cfg.track
+        } else {
+            cfg.tracks
+                [(splitmix64(seed ^ 0x7A3C_51E9_0D2B_F468) % cfg.tracks.len() as u64) as usize]
+        };
         Scenario {
-            track: cfg.track,
+            track,
             weather,
             seed,
         }
     }
+}
+
+/// SplitMix64's finalizer: a seed's bits, well mixed.
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
 }
 
 /// Everything a step reports besides the images.
@@ -320,6 +335,44 @@ mod tests {
             .map(|s| Scenario::from_config(&many, s).weather)
             .collect();
         assert_eq!(drawn, again, "a function of the seed");
+    }
+
+    #[test]
+    fn episodes_draw_their_track_by_seed_independently_of_their_weather() {
+        let one = cfg();
+        assert!((0..50).all(|s| Scenario::from_config(&one, s).track == TrackKind::RightTurn));
+        let tracks: Vec<TrackKind> = TrackKind::training().collect();
+        let weathers = [
+            Weather::Clear,
+            Weather::Overcast,
+            Weather::Wet,
+            Weather::Fog,
+        ];
+        let mixed = SimConfig {
+            tracks: tracks.clone(),
+            weathers: weathers.to_vec(),
+            ..cfg()
+        };
+        let n = 28_000u64;
+        let mut pairs = std::collections::HashMap::new();
+        for s in 0..n {
+            let sc = Scenario::from_config(&mixed, s);
+            assert_eq!(
+                sc,
+                Scenario::from_config(&mixed, s),
+                "a function of the seed"
+            );
+            *pairs.entry((sc.track, sc.weather)).or_insert(0u64) += 1;
+        }
+        // Every (track, weather) pair about equally often: the two draws are independent.
+        let expected = n as f64 / (tracks.len() * weathers.len()) as f64;
+        assert_eq!(pairs.len(), tracks.len() * weathers.len());
+        for (pair, count) in pairs {
+            assert!(
+                (count as f64 - expected).abs() < 0.15 * expected,
+                "{pair:?} drawn {count} times, expected {expected}"
+            );
+        }
     }
 
     #[test]

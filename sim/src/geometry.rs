@@ -212,7 +212,7 @@ mod tests {
 
     #[test]
     fn fractions_match_brute_force_on_the_bend() {
-        for kind in [TrackKind::RightTurn, TrackKind::LeftTurn, TrackKind::Curvy] {
+        for kind in TrackKind::ALL {
             let t = Track::generate(kind, 2, 300.0);
             for s in (40..140).step_by(9) {
                 for (d, yaw) in [

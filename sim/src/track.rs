@@ -301,6 +301,39 @@ fn layout(kind: TrackKind, rng: &mut Rng, need: f64) -> Vec<Piece> {
     use std::f64::consts::FRAC_PI_2;
     let mut pieces = Vec::new();
     match kind {
+        TrackKind::SBend => {
+            let sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
+            let mut used = rng.range(40.0, 70.0);
+            pieces.push(Piece::Straight(used));
+            for (k, between) in [(sign, rng.range(0.0, 15.0)), (-sign, 0.0)] {
+                let radius = rng.range(18.0, 35.0);
+                let angle = rng.range(60f64.to_radians(), 100f64.to_radians());
+                pieces.push(Piece::Arc {
+                    radius,
+                    angle: k * angle,
+                });
+                used += radius * angle;
+                if between > 0.5 {
+                    pieces.push(Piece::Straight(between));
+                    used += between;
+                }
+            }
+            pieces.push(Piece::Straight((need - used).max(40.0)));
+        }
+        TrackKind::Hairpin => {
+            let sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
+            let before = rng.range(45.0, 75.0);
+            let radius = rng.range(HAIRPIN_RADIUS.0, HAIRPIN_RADIUS.1);
+            let angle = rng.range(150f64.to_radians(), std::f64::consts::PI);
+            pieces.push(Piece::Straight(before));
+            pieces.push(Piece::Arc {
+                radius,
+                angle: sign * angle,
+            });
+            let used = before + radius * angle;
+            pieces.push(Piece::Straight((need - used).max(40.0)));
+        }
+        TrackKind::Random | TrackKind::Town => return winding(kind, rng, need),
         TrackKind::Straight => pieces.push(Piece::Straight(need)),
         TrackKind::RightTurn | TrackKind::LeftTurn => {
             let sign = if kind == TrackKind::LeftTurn {
@@ -344,6 +377,96 @@ fn layout(kind: TrackKind, rng: &mut Rng, need: f64) -> Vec<Piece> {
         }
     }
     pieces
+}
+
+/// Radii of the random road's bends, metres.
+pub const RANDOM_RADIUS: (f64, f64) = (12.0, 60.0);
+/// Radii of the hairpin's bend, metres.
+pub const HAIRPIN_RADIUS: (f64, f64) = (14.0, 18.0);
+/// Apart from its neighbouring stretch, no part of a road comes closer to another than this
+/// (centre line to centre line, metres): two roads with their sidewalks and a gap.
+pub const FOLD_CLEARANCE: f32 = 2.0 * (ROAD_HALF_WIDTH + SIDEWALK_WIDTH) + 6.0;
+/// Arc length within which two parts of a road are neighbours (a hairpin's legs are not).
+const NEIGHBOURS: f32 = 30.0;
+/// Layouts of a winding family tried before one that keeps clear of itself is taken.
+const WINDING_TRIES: usize = 64;
+
+/// A random road or a town's corners: bends both ways (the first two of opposite turn), the
+/// overall heading kept within ±150°, and no part of the road near another
+/// ([`FOLD_CLEARANCE`]); a layout that folds onto itself is drawn again (from the same
+/// generator, so the seed still decides it), and after [`WINDING_TRIES`] the gentlest form
+/// (alternating bends) is taken.
+fn winding(kind: TrackKind, rng: &mut Rng, need: f64) -> Vec<Piece> {
+    for attempt in 0..=WINDING_TRIES {
+        let alternate = attempt == WINDING_TRIES;
+        let pieces = winding_once(kind, rng, need, alternate);
+        let (points, _) = sample(&pieces);
+        let points: Vec<Point2<f32>> = points
+            .iter()
+            .map(|p| Point2::new(p.x as f32, p.y as f32))
+            .collect();
+        if alternate || closest_approach(&points) >= FOLD_CLEARANCE {
+            return pieces;
+        }
+    }
+    unreachable!("the last attempt is always taken")
+}
+
+fn winding_once(kind: TrackKind, rng: &mut Rng, need: f64, alternate: bool) -> Vec<Piece> {
+    let mut pieces = Vec::new();
+    let mut used = rng.range(20.0, 40.0);
+    pieces.push(Piece::Straight(used));
+    let mut heading = 0.0f64;
+    let mut sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
+    let mut bends = 0;
+    while used < need {
+        let (radius, mut angle, straight) = match kind {
+            TrackKind::Town => (
+                rng.range(14.0, 22.0),
+                std::f64::consts::FRAC_PI_2 * rng.range(0.95, 1.05),
+                rng.range(25.0, 60.0),
+            ),
+            _ => (
+                rng.range(RANDOM_RADIUS.0, RANDOM_RADIUS.1),
+                rng.range(0.3, 1.7),
+                rng.range(0.0, 30.0),
+            ),
+        };
+        angle *= sign;
+        if (heading + angle).abs() > 2.62 {
+            angle = -angle;
+        }
+        heading += angle;
+        pieces.push(Piece::Arc { radius, angle });
+        used += radius * angle.abs();
+        if straight > 5.0 {
+            pieces.push(Piece::Straight(straight));
+            used += straight;
+        }
+        bends += 1;
+        // The second bend turns the other way, so both directions are always there.
+        let flip = alternate || bends == 1 || rng.chance(0.6);
+        sign = if flip {
+            -angle.signum()
+        } else {
+            angle.signum()
+        };
+    }
+    pieces
+}
+
+/// The smallest distance between two centre-line samples that are not neighbours (more than
+/// [`NEIGHBOURS`] metres of road apart), sampled every 2 m.
+fn closest_approach(points: &[Point2<f32>]) -> f32 {
+    let step = (2.0 / SAMPLE_SPACING) as usize;
+    let gap = (NEIGHBOURS as f64 / SAMPLE_SPACING) as usize;
+    let mut best = f32::INFINITY;
+    for i in (0..points.len()).step_by(step) {
+        for j in (i + gap..points.len()).step_by(step) {
+            best = best.min((points[i] - points[j]).norm());
+        }
+    }
+    best
 }
 
 fn sample(pieces: &[Piece]) -> (Vec<Point2<f64>>, Vec<f64>) {
@@ -402,23 +525,50 @@ fn stretches(rng: &mut Rng, len: f32, lo: f64, hi: f64, p_cover: f64) -> Vec<(f3
     out
 }
 
+/// A guard rail right at the road's edge on `side` from `s0` to `s1`.
+fn guard_rail(side: Side, s0: f32, s1: f32) -> Rail {
+    Rail {
+        class: Class::Fence,
+        side,
+        d_inner: ROAD_HALF_WIDTH + 0.05,
+        thickness: 0.25,
+        height: 0.9,
+        s0,
+        s1,
+        color: [178, 180, 184],
+    }
+}
+
+/// The arc-length span of a track's turning part (first to last sample whose heading differs
+/// from the start's and the end's) and the sign of its total turn (+1 left).
+fn bend_span(track: &Track) -> (f32, f32, f32) {
+    let (h0, h1) = (track.headings[0], *track.headings.last().unwrap_or(&0.0));
+    let first = track.headings.iter().position(|&h| h != h0).unwrap_or(0);
+    let last = track.headings.iter().rposition(|&h| h != h1).unwrap_or(0);
+    (track.s[first], track.s[last], (h1 - h0).signum())
+}
+
 fn rails(track: &Track, rng: &mut Rng) -> Vec<Rail> {
     let len = track.length();
     let mut rails = Vec::new();
     for side in [Side::Left, Side::Right] {
-        if track.kind == TrackKind::LeftTurn {
+        match track.kind {
             // Guard rails right at the road edge along the whole track: the paper's case, where
             // driving straight out of the turn meets the barrier before leaving the road.
-            rails.push(Rail {
-                class: Class::Fence,
-                side,
-                d_inner: ROAD_HALF_WIDTH + 0.05,
-                thickness: 0.25,
-                height: 0.9,
-                s0: 0.0,
-                s1: len,
-                color: [178, 180, 184],
-            });
+            TrackKind::LeftTurn => rails.push(guard_rail(side, 0.0, len)),
+            // A hairpin's outer edge is railed through the bend.
+            TrackKind::Hairpin => {
+                let (s0, s1, turn) = bend_span(track);
+                if side.sign() == -turn {
+                    rails.push(guard_rail(side, (s0 - 10.0).max(0.0), (s1 + 10.0).min(len)));
+                }
+            }
+            TrackKind::Random | TrackKind::Town => {
+                for (s0, s1) in stretches(rng, len, 30.0, 90.0, 0.4) {
+                    rails.push(guard_rail(side, s0, s1));
+                }
+            }
+            _ => {}
         }
         let outer = ROAD_HALF_WIDTH + SIDEWALK_WIDTH;
         for (s0, s1) in stretches(rng, len, 15.0, 45.0, 0.35) {
@@ -643,6 +793,14 @@ const CLOTHES_COLOURS: [[u8; 3]; 5] = [
 mod tests {
     use super::*;
 
+    /// `the_original_families_tracks_are_unchanged`'s digests, taken before the new families.
+    const ORIGINAL_DIGESTS: [u64; 4] = [
+        3696360067816691933,
+        10231128339795704971,
+        3615012157427420403,
+        7582461948589953201,
+    ];
+
     #[test]
     fn same_seed_same_track_other_seed_other_track() {
         for kind in TrackKind::ALL {
@@ -668,9 +826,149 @@ mod tests {
                     TrackKind::RightTurn => assert!((turn + 1.57).abs() < 0.1, "{turn}"),
                     TrackKind::LeftTurn => assert!((turn - 1.57).abs() < 0.1, "{turn}"),
                     TrackKind::Curvy => assert!(turn.abs() < 1.8),
+                    TrackKind::SBend => assert!(turn.abs() < 0.71, "{seed}: {turn}"),
+                    TrackKind::Hairpin => {
+                        assert!((2.6..=3.15).contains(&turn.abs()), "{seed}: {turn}")
+                    }
+                    TrackKind::Random | TrackKind::Town => {
+                        assert!(turn.abs() <= 2.63, "{kind} {seed}: {turn}")
+                    }
                 }
             }
         }
+    }
+
+    /// Signed curvature (1/m, positive left) of each centre-line segment.
+    fn curvatures(t: &Track) -> Vec<f32> {
+        (1..t.points.len())
+            .map(|i| wrap_angle(t.headings[i] - t.headings[i - 1]) / (t.s[i] - t.s[i - 1]))
+            .collect()
+    }
+
+    /// Total turn of each bend (a run of same-signed curvature), radians.
+    fn bends(t: &Track) -> Vec<f32> {
+        let mut out: Vec<f32> = Vec::new();
+        // The curvature of the segment before (0: a straight, which ends a bend).
+        let mut last = 0.0f32;
+        for (i, k) in curvatures(t).into_iter().enumerate() {
+            let dh = wrap_angle(t.headings[i + 1] - t.headings[i]);
+            match out.last_mut() {
+                Some(bend) if k != 0.0 && last != 0.0 && k.signum() == last.signum() => *bend += dh,
+                _ if k != 0.0 => out.push(dh),
+                _ => {}
+            }
+            last = k;
+        }
+        out
+    }
+
+    #[test]
+    fn new_families_have_their_shapes() {
+        for seed in 0..40 {
+            // An S-bend: two bends of 60–100°, one each way.
+            let t = Track::generate(TrackKind::SBend, seed, 300.0);
+            let b = bends(&t);
+            assert_eq!(b.len(), 2, "s-bend {seed}: {b:?}");
+            assert!(b[0].signum() != b[1].signum(), "s-bend {seed}: {b:?}");
+            assert!(b.iter().all(|a| (1.04..=1.75).contains(&a.abs())), "{b:?}");
+            // A hairpin: one bend of 150–180°, radius 14–18 m, its outer edge railed.
+            let t = Track::generate(TrackKind::Hairpin, seed, 300.0);
+            let b = bends(&t);
+            assert_eq!(b.len(), 1, "hairpin {seed}: {b:?}");
+            assert!((2.61..=3.15).contains(&b[0].abs()), "hairpin {seed}: {b:?}");
+            let k = curvatures(&t).iter().fold(0.0f32, |m, k| m.max(k.abs()));
+            assert!(
+                (1.0 / 18.1..=1.0 / 13.9).contains(&k),
+                "hairpin {seed}: radius {}",
+                1.0 / k
+            );
+            let outer = if b[0] > 0.0 { Side::Right } else { Side::Left };
+            let railed: Vec<&Rail> = t.rails.iter().filter(|r| r.d_inner < 4.0).collect();
+            assert_eq!(railed.len(), 1, "hairpin {seed}");
+            assert_eq!(railed[0].side, outer, "hairpin {seed}");
+            // Random roads and towns: bends both ways; random radii 12–60 m, town corners 90°.
+            for kind in [TrackKind::Random, TrackKind::Town] {
+                let t = Track::generate(kind, seed, 300.0);
+                let b = bends(&t);
+                assert!(
+                    b.iter().any(|a| *a > 0.0) && b.iter().any(|a| *a < 0.0),
+                    "{kind} {seed}: {b:?}"
+                );
+                for k in curvatures(&t) {
+                    assert!(
+                        k.abs() <= 1.0 / 11.9,
+                        "{kind} {seed}: radius {}",
+                        1.0 / k.abs()
+                    );
+                }
+                if kind == TrackKind::Town {
+                    // Each corner 90° (± 5 %): straights of 25 m or more keep them apart.
+                    assert!(
+                        b.iter().all(|a| (1.49..=1.65).contains(&a.abs())),
+                        "{seed}: {b:?}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn no_road_folds_onto_itself() {
+        for kind in TrackKind::ALL {
+            for seed in 0..60 {
+                let t = Track::generate(kind, seed, 300.0);
+                let c = closest_approach(&t.points);
+                assert!(c >= FOLD_CLEARANCE, "{kind} {seed}: parts {c} m apart");
+            }
+        }
+    }
+
+    #[test]
+    fn random_roads_have_guard_rails_on_random_stretches_of_either_edge() {
+        let (mut left, mut right, mut railed, mut total) = (0, 0, 0.0, 0.0);
+        for seed in 0..30 {
+            let t = Track::generate(TrackKind::Random, seed, 300.0);
+            for r in t.rails.iter().filter(|r| r.d_inner < 4.0) {
+                assert_eq!(r.d_inner, ROAD_HALF_WIDTH + 0.05);
+                match r.side {
+                    Side::Left => left += 1,
+                    Side::Right => right += 1,
+                }
+                railed += r.s1 - r.s0;
+            }
+            total += 2.0 * t.length();
+        }
+        assert!(left > 20 && right > 20, "{left} left, {right} right");
+        let share = railed / total;
+        assert!((0.2..=0.6).contains(&share), "{share} of both edges railed");
+    }
+
+    #[test]
+    fn the_original_families_tracks_are_unchanged() {
+        // The new families must not move the old ones' tracks (their seeds stay comparable):
+        // a digest of seed 3's centre line and scenery, per original family.
+        let digest = |t: &Track| {
+            let mut h = 0u64;
+            let mut eat = |x: f32| h = (h ^ x.to_bits() as u64).wrapping_mul(0x100_0000_01B3);
+            for p in &t.points {
+                eat(p.x);
+                eat(p.y);
+            }
+            for r in &t.rails {
+                eat(r.s0);
+                eat(r.s1);
+            }
+            for p in &t.props {
+                eat(p.pos.x);
+                eat(p.pos.y);
+            }
+            h
+        };
+        let got: Vec<u64> = TrackKind::ORIGINAL
+            .iter()
+            .map(|&k| digest(&Track::generate(k, 3, 300.0)))
+            .collect();
+        assert_eq!(got, ORIGINAL_DIGESTS);
     }
 
     #[test]

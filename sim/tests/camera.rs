@@ -134,7 +134,12 @@ fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
 #[test]
 fn weather_changes_rgb_and_never_a_label() {
     let cfg = SimConfig::default();
-    for track in [TrackKind::RightTurn, TrackKind::LeftTurn] {
+    for track in [
+        TrackKind::RightTurn,
+        TrackKind::LeftTurn,
+        TrackKind::Hairpin,
+        TrackKind::Random,
+    ] {
         let scenarios: Vec<Scenario> = Weather::ALL
             .iter()
             .map(|&w| scenario(track, w, 7))
@@ -210,6 +215,8 @@ fn run_hash(seed: u64) -> u64 {
     let scenarios = [
         scenario(TrackKind::Curvy, Weather::Fog, seed),
         scenario(TrackKind::RightTurn, Weather::Sunset, seed + 1),
+        scenario(TrackKind::Hairpin, Weather::Night, seed + 2),
+        scenario(TrackKind::Random, Weather::HeavyRain, seed + 3),
     ];
     let mut env = VecEnv::new(cfg.clone(), &scenarios, Some(gpu())).unwrap();
     let mut h = DefaultHasher::new();
