@@ -57,7 +57,7 @@ fn default_episodes() -> usize {
 
 /// What a run trains on: one track family, or `mix`: the families of its configuration's
 /// `sim.tracks`, drawn per episode.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum TrainOn {
     Track(TrackKind),
     Mix,

@@ -68,8 +68,12 @@ fn role_crates_meet_only_in_shared_crates() {
     );
     // The fuzzer reaches the decoders without the simulator, the network or burn.
     assert_eq!(links("fuzz"), ["common", "dataset", "replay"]);
-    // The Python package's native module: the simulator and the encoder, no role.
-    assert_eq!(links("python"), ["common", "dataset", "perception", "sim"]);
+    // The Python package's native module: the simulator, the encoder and the policy network
+    // (the reference for its PyTorch loader), no role.
+    assert_eq!(
+        links("python"),
+        ["common", "dataset", "perception", "policy", "sim"]
+    );
     // The binary wires them all.
     assert_eq!(
         links("latentdrive"),

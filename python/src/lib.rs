@@ -169,7 +169,7 @@ impl Sim {
 fn q_values<'py>(py: Python<'py>, policy: &str, latents: &[u8]) -> PyResult<Bound<'py, PyBytes>> {
     let saved = folder::load(Path::new(policy), &Config::default()).map_err(value_error)?;
     let row = 4 * LATENT_DIM;
-    if latents.is_empty() || latents.len() % row != 0 {
+    if latents.is_empty() || !latents.len().is_multiple_of(row) {
         return Err(value_error(format!(
             "latents must be a whole number of rows of {LATENT_DIM} float32, not {} bytes",
             latents.len()
