@@ -298,43 +298,9 @@ pub fn wrap_angle(a: f32) -> f32 {
 }
 
 fn layout(kind: TrackKind, rng: &mut Rng, need: f64) -> Vec<Piece> {
-    use std::f64::consts::FRAC_PI_2;
-    let mut pieces = Vec::new();
+    use std::f64::consts::{FRAC_PI_2, PI};
     match kind {
-        TrackKind::SBend => {
-            let sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
-            let mut used = rng.range(40.0, 70.0);
-            pieces.push(Piece::Straight(used));
-            for (k, between) in [(sign, rng.range(0.0, 15.0)), (-sign, 0.0)] {
-                let radius = rng.range(18.0, 35.0);
-                let angle = rng.range(60f64.to_radians(), 100f64.to_radians());
-                pieces.push(Piece::Arc {
-                    radius,
-                    angle: k * angle,
-                });
-                used += radius * angle;
-                if between > 0.5 {
-                    pieces.push(Piece::Straight(between));
-                    used += between;
-                }
-            }
-            pieces.push(Piece::Straight((need - used).max(40.0)));
-        }
-        TrackKind::Hairpin => {
-            let sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
-            let before = rng.range(45.0, 75.0);
-            let radius = rng.range(HAIRPIN_RADIUS.0, HAIRPIN_RADIUS.1);
-            let angle = rng.range(150f64.to_radians(), std::f64::consts::PI);
-            pieces.push(Piece::Straight(before));
-            pieces.push(Piece::Arc {
-                radius,
-                angle: sign * angle,
-            });
-            let used = before + radius * angle;
-            pieces.push(Piece::Straight((need - used).max(40.0)));
-        }
-        TrackKind::Random | TrackKind::Town => return winding(kind, rng, need),
-        TrackKind::Straight => pieces.push(Piece::Straight(need)),
+        TrackKind::Straight => vec![Piece::Straight(need)],
         TrackKind::RightTurn | TrackKind::LeftTurn => {
             let sign = if kind == TrackKind::LeftTurn {
                 1.0
@@ -344,37 +310,83 @@ fn layout(kind: TrackKind, rng: &mut Rng, need: f64) -> Vec<Piece> {
             let before = rng.range(45.0, 75.0);
             let radius = rng.range(16.0, 24.0);
             let angle = FRAC_PI_2 * rng.range(0.95, 1.05);
-            pieces.push(Piece::Straight(before));
-            pieces.push(Piece::Arc {
-                radius,
-                angle: sign * angle,
-            });
-            let used = before + radius * angle;
-            pieces.push(Piece::Straight((need - used).max(40.0)));
+            one_bend(before, radius, sign * angle, need)
         }
-        TrackKind::Curvy => {
-            let mut used = rng.range(20.0, 35.0);
-            pieces.push(Piece::Straight(used));
-            let mut heading = 0.0f64;
-            let mut sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
-            while used < need {
-                let radius = rng.range(25.0, 60.0);
-                let mut angle = sign * rng.range(0.35, 1.0);
-                // Keep the overall heading within ±100° so that the road never folds back.
-                if (heading + angle).abs() > 1.75 {
-                    angle = -angle;
-                }
-                heading += angle;
-                pieces.push(Piece::Arc { radius, angle });
-                used += radius * angle.abs();
-                let straight = rng.range(0.0, 25.0);
-                if straight > 5.0 {
-                    pieces.push(Piece::Straight(straight));
-                    used += straight;
-                }
-                sign = if rng.chance(0.8) { -sign } else { sign };
-            }
+        TrackKind::Hairpin => {
+            let sign = random_sign(rng);
+            let before = rng.range(45.0, 75.0);
+            let radius = rng.range(HAIRPIN_RADIUS.0, HAIRPIN_RADIUS.1);
+            let angle = rng.range(150f64.to_radians(), PI);
+            one_bend(before, radius, sign * angle, need)
         }
+        TrackKind::SBend => s_bend(rng, need),
+        TrackKind::Curvy => curvy(rng, need),
+        TrackKind::Random | TrackKind::Town => winding(kind, rng, need),
+    }
+}
+
+/// A straight of `before`, one bend (signed `angle`: positive turns left), and a straight
+/// to the track's length (at least 40 m).
+fn one_bend(before: f64, radius: f64, angle: f64, need: f64) -> Vec<Piece> {
+    let used = before + radius * angle.abs();
+    vec![
+        Piece::Straight(before),
+        Piece::Arc { radius, angle },
+        Piece::Straight((need - used).max(40.0)),
+    ]
+}
+
+/// +1 or -1, evenly.
+fn random_sign(rng: &mut Rng) -> f64 {
+    if rng.chance(0.5) { 1.0 } else { -1.0 }
+}
+
+/// A straight, a 60–100° bend either way, a straight of up to 15 m, a bend the other way, a
+/// straight.
+fn s_bend(rng: &mut Rng, need: f64) -> Vec<Piece> {
+    let sign = random_sign(rng);
+    let mut used = rng.range(40.0, 70.0);
+    let mut pieces = vec![Piece::Straight(used)];
+    for (k, between) in [(sign, rng.range(0.0, 15.0)), (-sign, 0.0)] {
+        let radius = rng.range(18.0, 35.0);
+        let angle = rng.range(60f64.to_radians(), 100f64.to_radians());
+        pieces.push(Piece::Arc {
+            radius,
+            angle: k * angle,
+        });
+        used += radius * angle;
+        if between > 0.5 {
+            pieces.push(Piece::Straight(between));
+            used += between;
+        }
+    }
+    pieces.push(Piece::Straight((need - used).max(40.0)));
+    pieces
+}
+
+/// Alternating bends of random radius (25–60 m) and angle, the heading kept within ±100°.
+fn curvy(rng: &mut Rng, need: f64) -> Vec<Piece> {
+    let mut pieces = Vec::new();
+    let mut used = rng.range(20.0, 35.0);
+    pieces.push(Piece::Straight(used));
+    let mut heading = 0.0f64;
+    let mut sign = random_sign(rng);
+    while used < need {
+        let radius = rng.range(25.0, 60.0);
+        let mut angle = sign * rng.range(0.35, 1.0);
+        // Keep the overall heading within ±100° so that the road never folds back.
+        if (heading + angle).abs() > 1.75 {
+            angle = -angle;
+        }
+        heading += angle;
+        pieces.push(Piece::Arc { radius, angle });
+        used += radius * angle.abs();
+        let straight = rng.range(0.0, 25.0);
+        if straight > 5.0 {
+            pieces.push(Piece::Straight(straight));
+            used += straight;
+        }
+        sign = if rng.chance(0.8) { -sign } else { sign };
     }
     pieces
 }
@@ -417,7 +429,7 @@ fn winding_once(kind: TrackKind, rng: &mut Rng, need: f64, alternate: bool) -> V
     let mut used = rng.range(20.0, 40.0);
     pieces.push(Piece::Straight(used));
     let mut heading = 0.0f64;
-    let mut sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
+    let mut sign = random_sign(rng);
     let mut bends = 0;
     while used < need {
         let (radius, mut angle, straight) = match kind {
