@@ -37,7 +37,12 @@ _ARCHITECTURE = re.compile(r"^mlp ((?:\d+-)+\d+) relu$")
 
 def policy_folder(path: str) -> str:
     """The policy folder ``path`` names: itself when it holds the weights, else a run folder's
-    newest complete checkpoint (``learner/checkpoints/<updates>/`` with its state file)."""
+    newest complete checkpoint (``learner/checkpoints/<updates>/`` with its state file). A
+    relative path that is not here is looked for in the repository (``models/policy-*``)."""
+    if not os.path.isabs(path) and not os.path.exists(path):
+        in_repository = os.path.join(_latentdrive.REPOSITORY, path)
+        if os.path.exists(in_repository):
+            path = in_repository
     if os.path.isfile(os.path.join(path, WEIGHTS_FILE)):
         return path
     checkpoints = os.path.join(path, CHECKPOINTS)

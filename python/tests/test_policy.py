@@ -64,6 +64,14 @@ def test_a_bad_weights_file_is_a_python_error(tmp_path):
         _latentdrive.q_values(os.path.join(MODELS, POLICIES[0]), b"\0" * 10)
 
 
+def test_a_shipped_policy_loads_by_its_repository_path_from_anywhere(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    policy = load_policy("models/policy-best-right-turn")
+    assert policy.actions == [-0.4, -0.2, 0.0, 0.2, 0.4]
+    assert os.path.isdir(policy.encoder)
+    assert [m.out_features for m in policy.network if hasattr(m, "out_features")] == [100, 50, 25, 15, 8, 5]
+
+
 def cli_eval(policy: str, track: str, weather: str, episodes: int) -> dict:
     """`latentdrive eval --json`, one environment at a time (as the Python env encodes)."""
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
