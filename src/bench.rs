@@ -316,7 +316,7 @@ pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
             .callback(move |sample| {
                 if let Ok((_, Message::Weights(w))) =
                     wire::decode(&sample.payload().to_bytes(), &limits)
-                    && latentdrive_policy::QPolicy::from_bytes(
+                    && latentdrive_policy::QPolicy::from_any_bytes(
                         &w.safetensors,
                         w.num_actions as usize,
                     )

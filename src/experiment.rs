@@ -4,7 +4,7 @@
 //! where it stopped: finished runs are skipped, an unfinished one resumes from its checkpoint.
 
 use crate::evaluate::Driver;
-use crate::plots::{Series, line_chart, moving_average};
+use crate::plots::{Grid, Series, line_chart, moving_average};
 use crate::progress::Progress;
 use crate::train::{TrainOptions, train};
 use anyhow::{Context, Result};
@@ -174,6 +174,11 @@ pub struct RunResult {
     /// Environment steps at which training success (mean of 100 episodes) first reached 90 %.
     pub steps_to_90: Option<u64>,
     pub seconds_to_90: Option<f64>,
+    /// The same for 95 % (absent from results written before it was counted).
+    #[serde(default)]
+    pub steps_to_95: Option<u64>,
+    #[serde(default)]
+    pub seconds_to_95: Option<f64>,
     pub evals: Vec<EvalReport>,
     pub checkpoint: String,
 }
@@ -263,8 +268,8 @@ fn run_dir(plan: &Plan, pc: &PlanConfig, track: TrainOn, seed: u64) -> PathBuf {
 pub type Curve = Vec<(f64, f64)>;
 
 /// Training success over episodes.csv: (env steps, success mean of 100) points, and when it
-/// first reached 90 % (steps, seconds since the first episode).
-pub fn success_curve(run: &Path) -> (Curve, Option<(u64, f64)>) {
+/// first reached `level` (steps, seconds since the first episode).
+pub fn success_curve(run: &Path, level: f64) -> (Curve, Option<(u64, f64)>) {
     let Ok(text) = std::fs::read_to_string(RunDir::new(run).episodes()) else {
         return (Vec::new(), None);
     };
@@ -279,7 +284,7 @@ pub fn success_curve(run: &Path) -> (Curve, Option<(u64, f64)>) {
         .iter()
         .zip(&rows)
         .enumerate()
-        .find(|(i, (c, _))| *i >= 99 && c.1 >= 0.9)
+        .find(|(i, (c, _))| *i >= 99 && c.1 >= level)
         .map(|(_, (c, r))| {
             let since = r.t_ms - first_t.unwrap_or(r.t_ms);
             (c.0 as u64, since as f64 / 1000.0)
@@ -473,7 +478,8 @@ fn run_one(
             evals.push(report);
         }
     }
-    let (_, reached) = success_curve(&dir);
+    let (_, reached) = success_curve(&dir, 0.9);
+    let (_, reached_95) = success_curve(&dir, 0.95);
     let result = RunResult {
         config: pc.name.clone(),
         track: track.to_string(),
@@ -483,6 +489,8 @@ fn run_one(
         seconds: summary.seconds,
         steps_to_90: reached.map(|r| r.0),
         seconds_to_90: reached.map(|r| r.1),
+        steps_to_95: reached_95.map(|r| r.0),
+        seconds_to_95: reached_95.map(|r| r.1),
         evals,
         checkpoint,
     };
@@ -497,8 +505,15 @@ fn finished_result(done: &Path, budget: u64) -> Result<Option<RunResult>> {
     let Ok(text) = std::fs::read_to_string(done) else {
         return Ok(None);
     };
-    let result: RunResult =
+    let mut result: RunResult =
         serde_json::from_str(&text).with_context(|| format!("reading {}", done.display()))?;
+    if result.steps_to_95.is_none()
+        && let Some(dir) = done.parent()
+    {
+        // Written before 95 % was counted (or never reached): read it from the run's episodes.
+        let (_, reached) = success_curve(dir, 0.95);
+        (result.steps_to_95, result.seconds_to_95) = (reached.map(|r| r.0), reached.map(|r| r.1));
+    }
     Ok(result
         .max_steps
         .is_none_or(|m| m >= budget)
@@ -562,6 +577,10 @@ pub struct ResultRow {
     pub env_steps: u64,
     pub steps_to_90: Option<u64>,
     pub seconds_to_90: Option<f64>,
+    #[serde(default)]
+    pub steps_to_95: Option<u64>,
+    #[serde(default)]
+    pub seconds_to_95: Option<f64>,
 }
 
 /// `results.csv` (one row per run and evaluation, [`ResultRow`]) and `results.md` (means ±
@@ -570,12 +589,12 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
     let dir = Path::new(&plan.dir);
     std::fs::create_dir_all(dir)?;
     let mut csv = String::from(
-        "config,train_track,seed,eval_track,eval_weather,episodes,success_rate,own_lane_fraction,mean_abs_dsteer,mean_return,crash_rate,train_seconds,env_steps,steps_to_90,seconds_to_90\n",
+        "config,train_track,seed,eval_track,eval_weather,episodes,success_rate,own_lane_fraction,mean_abs_dsteer,mean_return,crash_rate,train_seconds,env_steps,steps_to_90,seconds_to_90,steps_to_95,seconds_to_95\n",
     );
     for r in results {
         for e in &r.evals {
             csv.push_str(&format!(
-                "{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.2},{:.4},{:.0},{},{},{}\n",
+                "{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.2},{:.4},{:.0},{},{},{},{},{}\n",
                 csv_field(&r.config),
                 r.track,
                 r.seed,
@@ -590,7 +609,9 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
                 r.seconds,
                 r.env_steps,
                 r.steps_to_90.map_or(String::new(), |s| s.to_string()),
-                r.seconds_to_90.map_or(String::new(), |s| format!("{s:.0}"))
+                r.seconds_to_90.map_or(String::new(), |s| format!("{s:.0}")),
+                r.steps_to_95.map_or(String::new(), |s| s.to_string()),
+                r.seconds_to_95.map_or(String::new(), |s| format!("{s:.0}"))
             ));
         }
     }
@@ -610,7 +631,7 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
         }
     }
     let mut md = String::from(
-        "| config | trained on | evaluated on | weather | seeds | success | own lane | mean \\|Δsteer\\| | return | train time | steps to 90 % | time to 90 % |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| config | trained on | evaluated on | weather | seeds | success | own lane | mean \\|Δsteer\\| | return | train time | steps to 90 % | time to 90 % | steps (time) to 95 % |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for ((c, t, et, ew), rows) in &groups {
         let col = |f: &dyn Fn(&EvalReport) -> f64| {
@@ -626,29 +647,95 @@ pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
                 .map(|(r, _)| r.seconds / 60.0)
                 .collect::<Vec<_>>(),
         );
-        let reached: Vec<f64> = rows
-            .iter()
-            .filter_map(|(r, _)| r.steps_to_90.map(|s| s as f64))
-            .collect();
-        let reached_s: Vec<f64> = rows
-            .iter()
-            .filter_map(|(r, _)| r.seconds_to_90.map(|s| s / 60.0))
-            .collect();
-        let (steps, time) = if reached.len() == rows.len() {
-            (
-                format!("{:.0}", mean_std(&reached).0),
-                format!("{:.1} min", mean_std(&reached_s).0),
-            )
-        } else {
-            let some = format!("{} of {} runs", reached.len(), rows.len());
-            (some.clone(), some)
+        let (steps, time) = reached(rows, |r| r.steps_to_90.zip(r.seconds_to_90));
+        let to_95 = match reached(rows, |r| r.steps_to_95.zip(r.seconds_to_95)) {
+            (some, same) if some == same => some,
+            (steps, time) => format!("{steps} ({time})"),
         };
         md.push_str(&format!(
-            "| {c} | {t} | {et} | {ew} | {} | {s:.1} ± {ss:.1} % | {l:.1} ± {ls:.1} % | {j:.3} ± {js:.3} | {ret:.1} ± {rets:.1} | {secs:.1} min | {steps} | {time} |\n",
+            "| {c} | {t} | {et} | {ew} | {} | {s:.1} ± {ss:.1} % | {l:.1} ± {ls:.1} % | {j:.3} ± {js:.3} | {ret:.1} ± {rets:.1} | {secs:.1} min | {steps} | {time} | {to_95} |\n",
             rows.len()
         ));
     }
     std::fs::write(dir.join("results.md"), md)?;
+    write_grids(plan, results)
+}
+
+/// The mean steps and minutes at which the runs' training success first reached a level
+/// (`at`: steps and seconds), or "k of n runs" when not all of them reached it.
+fn reached(
+    rows: &[(&RunResult, &EvalReport)],
+    at: impl Fn(&RunResult) -> Option<(u64, f64)>,
+) -> (String, String) {
+    let hits: Vec<(f64, f64)> = rows
+        .iter()
+        .filter_map(|(r, _)| at(r).map(|(steps, secs)| (steps as f64, secs / 60.0)))
+        .collect();
+    if hits.len() == rows.len() {
+        let steps: Vec<f64> = hits.iter().map(|h| h.0).collect();
+        let minutes: Vec<f64> = hits.iter().map(|h| h.1).collect();
+        (
+            format!("{:.0}", mean_std(&steps).0),
+            format!("{:.1} min", mean_std(&minutes).0),
+        )
+    } else {
+        let some = format!("{} of {} runs", hits.len(), rows.len());
+        (some.clone(), some)
+    }
+}
+
+/// `grid-<config>-<track>.png` for each configuration and training track evaluated in more
+/// than one cell: greedy success, mean over seeds, per evaluation track (rows) and weather
+/// (columns).
+fn write_grids(plan: &Plan, results: &[RunResult]) -> Result<()> {
+    for pc in &plan.configs {
+        for &track in &plan.tracks {
+            let runs: Vec<&RunResult> = results
+                .iter()
+                .filter(|r| r.config == pc.name && r.track == track.name())
+                .collect();
+            let mut rows: Vec<String> = Vec::new();
+            let mut columns: Vec<String> = Vec::new();
+            for e in runs.iter().flat_map(|r| &r.evals) {
+                if !rows.contains(&e.track) {
+                    rows.push(e.track.clone());
+                }
+                if !columns.contains(&e.weather) {
+                    columns.push(e.weather.clone());
+                }
+            }
+            if rows.len() * columns.len() < 2 {
+                continue;
+            }
+            let cell = |row: &str, column: &str| {
+                let xs: Vec<f64> = runs
+                    .iter()
+                    .flat_map(|r| &r.evals)
+                    .filter(|e| e.track == row && e.weather == column)
+                    .map(|e| e.success_rate * 100.0)
+                    .collect();
+                (!xs.is_empty()).then(|| mean_std(&xs).0)
+            };
+            let values = rows
+                .iter()
+                .map(|row| columns.iter().map(|c| cell(row, c)).collect())
+                .collect();
+            let title = format!(
+                "{} trained on {track}: greedy success, {} seed{}",
+                pc.name,
+                runs.len(),
+                if runs.len() == 1 { "" } else { "s" }
+            );
+            let grid = Grid {
+                title: &title,
+                rows,
+                columns,
+                values,
+            };
+            let file = format!("grid-{}-{track}.png", slug(&pc.name));
+            grid.write(&Path::new(&plan.dir).join(file))?;
+        }
+    }
     Ok(())
 }
 
@@ -660,7 +747,7 @@ fn finished_curves(plan: &Plan, pc: &PlanConfig, track: TrainOn) -> Result<Vec<C
     for &seed in pc.seeds(plan) {
         let dir = run_dir(plan, pc, track, seed);
         if finished_result(&dir.join("result.json"), pc.max_steps(plan))?.is_some() {
-            curves.push(success_curve(&dir).0);
+            curves.push(success_curve(&dir, 0.9).0);
         }
     }
     curves.retain(|c| !c.is_empty());
@@ -824,6 +911,8 @@ mod tests {
             seconds: 60.0,
             steps_to_90: None,
             seconds_to_90: Some(30.0),
+            steps_to_95: None,
+            seconds_to_95: None,
             evals: vec![eval],
             checkpoint: String::new(),
         };
@@ -932,6 +1021,8 @@ mod tests {
             seconds: 1.0,
             steps_to_90: None,
             seconds_to_90: None,
+            steps_to_95: None,
+            seconds_to_95: None,
             evals: vec![],
             checkpoint: String::new(),
         };

@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result};
 use plotters::prelude::*;
+use plotters::style::text_anchor;
 use std::path::Path;
 use std::sync::Once;
 
@@ -234,6 +235,110 @@ fn render(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>]) -> R
     Ok(buf)
 }
 
+/// A table of percentages drawn as coloured cells (red at 0 %, yellow at 50 %, green at
+/// 100 %, grey where there is no value), each with its figure: e.g. success per track family
+/// (rows) and weather (columns).
+pub struct Grid<'a> {
+    pub title: &'a str,
+    pub rows: Vec<String>,
+    pub columns: Vec<String>,
+    /// `values[row][column]`, in percent.
+    pub values: Vec<Vec<Option<f64>>>,
+}
+
+/// Cell size and margins of a grid chart, in pixels.
+const CELL: (u32, u32) = (120, 40);
+const GRID_LEFT: u32 = 130;
+const GRID_TOP: u32 = 80;
+
+/// The colour of a percentage: red → yellow → green.
+fn heat(percent: f64) -> RGBColor {
+    let t = (percent / 100.0).clamp(0.0, 1.0);
+    let (r, g) = if t < 0.5 {
+        (1.0, t * 2.0)
+    } else {
+        (2.0 - t * 2.0, 1.0)
+    };
+    let mix = |c: f64| (90.0 + 150.0 * c) as u8;
+    RGBColor(mix(r), mix(g), 90)
+}
+
+impl Grid<'_> {
+    /// The chart's size in pixels.
+    fn size(&self) -> (u32, u32) {
+        (
+            GRID_LEFT + CELL.0 * self.columns.len() as u32 + 20,
+            GRID_TOP + CELL.1 * self.rows.len() as u32 + 20,
+        )
+    }
+
+    /// The chart as RGB pixels of [`Grid::size`].
+    fn render(&self) -> Result<Vec<u8>> {
+        register_font();
+        let (w, h) = self.size();
+        let mut buf = vec![255u8; (w * h * 3) as usize];
+        {
+            let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+            let err = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("{e}");
+            root.fill(&WHITE).map_err(err)?;
+            let centred = |size| {
+                ("sans-serif", size)
+                    .into_font()
+                    .color(&BLACK)
+                    .pos(text_anchor::Pos::new(
+                        text_anchor::HPos::Center,
+                        text_anchor::VPos::Center,
+                    ))
+            };
+            root.draw(&Text::new(self.title, ((w / 2) as i32, 24), centred(20)))
+                .map_err(err)?;
+            let (cw, ch) = (CELL.0 as i32, CELL.1 as i32);
+            let (left, top) = (GRID_LEFT as i32, GRID_TOP as i32);
+            for (j, column) in self.columns.iter().enumerate() {
+                let x = left + cw * j as i32 + cw / 2;
+                root.draw(&Text::new(column.as_str(), (x, top - 14), centred(15)))
+                    .map_err(err)?;
+            }
+            for (i, row) in self.rows.iter().enumerate() {
+                let y = top + ch * i as i32;
+                let label =
+                    ("sans-serif", 15)
+                        .into_font()
+                        .color(&BLACK)
+                        .pos(text_anchor::Pos::new(
+                            text_anchor::HPos::Right,
+                            text_anchor::VPos::Center,
+                        ));
+                root.draw(&Text::new(row.as_str(), (left - 10, y + ch / 2), label))
+                    .map_err(err)?;
+                for j in 0..self.columns.len() {
+                    let x = left + cw * j as i32;
+                    let value = self.values.get(i).and_then(|r| r.get(j)).copied().flatten();
+                    let fill = value.map_or(RGBColor(200, 200, 200), heat);
+                    root.draw(&Rectangle::new(
+                        [(x + 1, y + 1), (x + cw - 1, y + ch - 1)],
+                        fill.filled(),
+                    ))
+                    .map_err(err)?;
+                    let text = value.map_or("–".to_string(), |v| format!("{v:.0} %"));
+                    root.draw(&Text::new(text, (x + cw / 2, y + ch / 2), centred(16)))
+                        .map_err(err)?;
+                }
+            }
+            root.present().map_err(err)?;
+        }
+        Ok(buf)
+    }
+
+    /// Draws the grid into a PNG at `path`.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let (w, h) = self.size();
+        let buf = self.render()?;
+        latentdrive_common::image::write_rgb_png(path, w, h, &buf)
+            .with_context(|| format!("writing {}", path.display()))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -340,5 +445,31 @@ mod tests {
             shaded > area / 3,
             "{shaded} light-blue pixels with a band covering the plot"
         );
+    }
+
+    #[test]
+    fn a_grid_colours_each_cell_by_its_value() {
+        let grid = Grid {
+            title: "success",
+            rows: vec!["a".into(), "b".into()],
+            columns: vec!["x".into(), "y".into()],
+            values: vec![vec![Some(0.0), Some(100.0)], vec![None, Some(50.0)]],
+        };
+        let (w, h) = grid.size();
+        let buf = grid.render().unwrap();
+        assert_eq!(buf.len(), (w * h * 3) as usize);
+        // The pixel near each cell's top-left corner (clear of its text) has the cell's colour.
+        let at = |i: u32, j: u32| {
+            let (x, y) = (GRID_LEFT + CELL.0 * j + 4, GRID_TOP + CELL.1 * i + 4);
+            let k = ((y * w + x) * 3) as usize;
+            RGBColor(buf[k], buf[k + 1], buf[k + 2])
+        };
+        assert_eq!(at(0, 0), heat(0.0));
+        assert_eq!(at(0, 1), heat(100.0));
+        assert_eq!(at(1, 0), RGBColor(200, 200, 200));
+        assert_eq!(at(1, 1), heat(50.0));
+        assert_eq!(heat(0.0), RGBColor(240, 90, 90));
+        assert_eq!(heat(100.0), RGBColor(90, 240, 90));
+        assert_eq!(heat(50.0), RGBColor(240, 240, 90));
     }
 }

@@ -8,7 +8,7 @@ mod shipped;
 use latentdrive::evaluate::Driver;
 use latentdrive::progress::Progress;
 use latentdrive_common::config::{Config, TrackKind, Weather};
-use latentdrive_policy::{PolicyState, QNetwork, folder};
+use latentdrive_policy::{NetShape, PolicyState, QNetwork, folder};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -129,7 +129,7 @@ fn a_policy_that_drives_into_walls_fails_the_check() {
     // The shipped paper policy's configuration and encoder, with untrained weights.
     let shipped = shipped::models_dir().join("policy-paper-right-turn");
     let cfg = Config::load(&shipped.join("config.toml")).unwrap();
-    let untrained = QNetwork::new(3, &Default::default()).to_bytes();
+    let untrained = QNetwork::new(&NetShape::paper(3).unwrap(), &Default::default()).to_bytes();
     let state = PolicyState {
         updates: 0,
         weights_version: 0,

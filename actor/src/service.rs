@@ -375,7 +375,7 @@ impl WeightsIn {
             self.ask(session, keys);
         }
         let (v, bytes, k) = fresh?;
-        match QPolicy::from_bytes(&bytes, k as usize) {
+        match QPolicy::from_any_bytes(&bytes, k as usize) {
             Ok(p) if p.num_actions() == self.num_actions && v >= version => Some((v, p)),
             Ok(_) => {
                 status.rejected_weights += 1;

@@ -11,7 +11,7 @@ use latentdrive_actor::world::World;
 use latentdrive_common::config::{Config, TrackKind};
 use latentdrive_common::transition::Latent;
 use latentdrive_perception::LatentEncoder;
-use latentdrive_policy::{QNetwork, QPolicy};
+use latentdrive_policy::{NetShape, QNetwork, QPolicy};
 use latentdrive_sim::Gpu;
 use safetensors::{SafeTensors, tensor::TensorView};
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -51,7 +51,8 @@ fn allocations() -> u64 {
 /// A policy that always steers straight on: every weight 0, the last layer's bias favouring
 /// the middle action.
 fn straight_on(num_actions: usize) -> QPolicy {
-    let bytes = QNetwork::new(num_actions, &burn::prelude::Device::default()).to_bytes();
+    let shape = NetShape::paper(num_actions).unwrap();
+    let bytes = QNetwork::new(&shape, &burn::prelude::Device::default()).to_bytes();
     let file = SafeTensors::deserialize(&bytes).unwrap();
     let last = "layers.5.bias";
     let tensors: Vec<(String, Vec<usize>, Vec<u8>)> = file
@@ -79,7 +80,7 @@ fn straight_on(num_actions: usize) -> QPolicy {
             (name.clone(), view)
         })
         .collect();
-    QPolicy::from_bytes(&safetensors::serialize(views, None).unwrap(), num_actions).unwrap()
+    QPolicy::from_bytes(&safetensors::serialize(views, None).unwrap(), &shape).unwrap()
 }
 
 #[test]

@@ -675,10 +675,18 @@ impl ReplayConfig {
     }
 }
 
+/// Most hidden layers the Q-network may have (`learner.hidden`).
+pub const MAX_HIDDEN_LAYERS: usize = 8;
+/// Widest hidden layer the Q-network may have (`learner.hidden`).
+pub const MAX_HIDDEN_WIDTH: usize = 4096;
+
 /// `[learner]`: the DQN.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
+    /// Widths of the Q-network's hidden layers, input side first (the paper's 100, 50, 25, 15,
+    /// 8).
+    pub hidden: Vec<usize>,
     /// Transitions per update (the paper's 512).
     pub batch_size: usize,
     /// Discount factor γ (the paper's 0.999).
@@ -712,6 +720,7 @@ pub struct LearnerConfig {
 impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
+            hidden: vec![100, 50, 25, 15, 8],
             batch_size: 512,
             gamma: 0.999,
             learning_rate: 1e-4,
@@ -732,6 +741,19 @@ impl Default for LearnerConfig {
 
 impl LearnerConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.hidden.len() > MAX_HIDDEN_LAYERS
+            || self
+                .hidden
+                .iter()
+                .any(|w| !(1..=MAX_HIDDEN_WIDTH).contains(w))
+        {
+            return Err(invalid(
+                "learner.hidden",
+                format!(
+                    "must be at most {MAX_HIDDEN_LAYERS} widths, each between 1 and {MAX_HIDDEN_WIDTH}"
+                ),
+            ));
+        }
         if self.batch_size == 0 || self.batch_size > 16384 {
             return Err(invalid("learner.batch_size", "must be between 1 and 16384"));
         }

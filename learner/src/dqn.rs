@@ -14,7 +14,7 @@ use latentdrive_common::Rng;
 use latentdrive_common::config::{Config, ConfigError, LearnerConfig};
 use latentdrive_common::transition::{LATENT_DIM, SampledTransition, Transition};
 use latentdrive_policy::folder::{WEIGHTS_FILE, write_atomic};
-use latentdrive_policy::qnet::{MAX_ACTIONS, QNetError, QNetwork, QPolicy};
+use latentdrive_policy::qnet::{MAX_ACTIONS, NetShape, QNetError, QNetwork, QPolicy};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -51,7 +51,14 @@ impl DqnConfig {
         if !(1..=MAX_ACTIONS).contains(&self.num_actions) {
             return Err(DqnError::Actions(self.num_actions));
         }
-        self.learner.validate().map_err(DqnError::Config)
+        self.learner.validate().map_err(DqnError::Config)?;
+        self.shape().map(|_| ())
+    }
+
+    /// The Q-network's shape: `learner.hidden` widths, one output per action.
+    pub fn shape(&self) -> Result<NetShape, DqnError> {
+        NetShape::new(&self.learner.hidden, self.num_actions)
+            .map_err(|e| DqnError::Network(e.to_string()))
     }
 }
 
@@ -64,6 +71,9 @@ pub enum DqnError {
     /// The action count is outside what the network allows.
     #[error("invalid action count {0} (expected 1..={MAX_ACTIONS})")]
     Actions(usize),
+    /// The network's shape is not one the Q-network allows.
+    #[error("invalid Q-network: {0}")]
+    Network(String),
     /// A batch that cannot be learned from (empty, an action out of range, a non-finite value).
     #[error("invalid batch: {0}")]
     Batch(String),
@@ -207,7 +217,7 @@ impl Dqn {
         cfg.validate()?;
         let device = Device::default().autodiff();
         device.seed(cfg.learner.seed);
-        let online = QNetwork::new(cfg.num_actions, &device);
+        let online = QNetwork::new(&cfg.shape()?, &device);
         let target = online.valid();
         let optimizer = adam(&cfg);
         Ok(Dqn {
@@ -436,8 +446,9 @@ impl Dqn {
         }
         let device = Device::default().autodiff();
         let plain = device.clone().inner();
-        let online = load_net(&dir.join(ONLINE_FILE), cfg.num_actions, &device)?;
-        let target = load_net(&dir.join(TARGET_FILE), cfg.num_actions, &plain)?.valid();
+        let shape = cfg.shape()?;
+        let online = load_net(&dir.join(ONLINE_FILE), &shape, &device)?;
+        let target = load_net(&dir.join(TARGET_FILE), &shape, &plain)?.valid();
         let optimizer_path = dir.join(OPTIMIZER_FILE);
         let bytes = read(&optimizer_path)?;
         let optimizer = load_optimizer(&cfg, bytes).map_err(|reason| DqnError::File {
@@ -497,9 +508,9 @@ fn read(path: &Path) -> Result<Vec<u8>, DqnError> {
     })
 }
 
-fn load_net(path: &Path, num_actions: usize, device: &Device) -> Result<QNetwork, DqnError> {
+fn load_net(path: &Path, shape: &NetShape, device: &Device) -> Result<QNetwork, DqnError> {
     let bytes = read(path)?;
-    QNetwork::from_bytes(&bytes, num_actions, device).map_err(|e: QNetError| DqnError::File {
+    QNetwork::from_bytes(&bytes, shape, device).map_err(|e: QNetError| DqnError::File {
         path: path.to_path_buf(),
         reason: e.to_string(),
     })

@@ -603,3 +603,34 @@ fn dqn_and_policy_can_move_to_other_threads() {
     send::<latentdrive_policy::QPolicy>();
     sync::<latentdrive_policy::QPolicy>();
 }
+
+#[test]
+fn a_network_of_other_widths_trains_resumes_and_is_refused_by_other_widths() {
+    let dir = temp_dir("widths");
+    let cfg = learner(LearnerConfig {
+        hidden: vec![32, 16],
+        ..LearnerConfig::default()
+    });
+    let mut a = Dqn::new(cfg.clone()).unwrap();
+    let before = a.online_bytes();
+    for i in 0..3 {
+        a.update(&random_batch(64, 3, 40 + i)).unwrap();
+    }
+    assert!(a.online_bytes() != before);
+    a.save(&dir).unwrap();
+    let b = Dqn::load(&dir, cfg).unwrap();
+    assert!(b.online_bytes() == a.online_bytes());
+    // The paper's widths do not fit these weights: an error naming the weights file.
+    let err = Dqn::load(&dir, DqnConfig::default())
+        .err()
+        .expect("the paper's widths");
+    assert!(err.to_string().contains(ONLINE_FILE), "{err}");
+    for hidden in [vec![0], vec![8; 9]] {
+        let bad = learner(LearnerConfig {
+            hidden,
+            ..LearnerConfig::default()
+        });
+        assert!(Dqn::new(bad).is_err());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -15,7 +15,7 @@
 //! shipped policies (`models/policy-*`) and an experiment's kept policies are the three files
 //! alone.
 
-use crate::qnet::{QNetError, QPolicy};
+use crate::qnet::{NetShape, QNetError, QPolicy};
 use latentdrive_common::config::{Config, ConfigError};
 use latentdrive_common::layout::RunDir;
 use serde::{Deserialize, Serialize};
@@ -129,12 +129,12 @@ pub fn load(path: &Path, fallback: &Config) -> Result<SavedPolicy, PolicyError> 
     };
     let weights_path = dir.join(WEIGHTS_FILE);
     let bytes = fs::read(&weights_path).map_err(io_error(&weights_path))?;
-    let policy = QPolicy::from_bytes(&bytes, config.sim.actions.len()).map_err(|source| {
-        PolicyError::Weights {
+    let policy = NetShape::new(&config.learner.hidden, config.sim.actions.len())
+        .and_then(|shape| QPolicy::from_bytes(&bytes, &shape))
+        .map_err(|source| PolicyError::Weights {
             path: weights_path,
             source,
-        }
-    })?;
+        })?;
     let state = read_state(&dir)?;
     Ok(SavedPolicy {
         dir,
@@ -223,7 +223,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::qnet::QNetwork;
+    use crate::qnet::{NetShape, QNetwork};
 
     struct TempDir(PathBuf);
 
@@ -256,7 +256,10 @@ mod tests {
         let tmp = TempDir::new("save");
         let mut cfg = Config::default();
         cfg.sim.actions = vec![-0.4, -0.2, 0.0, 0.2, 0.4];
-        let net = QNetwork::new(5, &burn::prelude::Device::default());
+        let net = QNetwork::new(
+            &NetShape::paper(5).unwrap(),
+            &burn::prelude::Device::default(),
+        );
         let dir = tmp.0.join("policy");
         save(&dir, &net.to_bytes(), &cfg, &state(512)).unwrap();
         assert!(is_complete(&dir));
@@ -289,11 +292,31 @@ mod tests {
     }
 
     #[test]
+    fn a_policy_of_other_widths_loads_with_its_config() {
+        let tmp = TempDir::new("wide");
+        let mut cfg = Config::default();
+        cfg.learner.hidden = vec![128, 64];
+        let shape = NetShape::new(&cfg.learner.hidden, 3).unwrap();
+        let net = QNetwork::new(&shape, &burn::prelude::Device::default());
+        save(&tmp.0, &net.to_bytes(), &cfg, &state(1)).unwrap();
+        let loaded = load(&tmp.0, &Config::default()).unwrap();
+        let x = vec![0.5f32; 64];
+        assert_eq!(
+            loaded.policy.q_values(&x, 1),
+            QPolicy::new(&net).q_values(&x, 1)
+        );
+    }
+
+    #[test]
     fn a_run_folder_resolves_to_its_newest_complete_checkpoint() {
         let tmp = TempDir::new("resolve");
         let run = RunDir::new(&tmp.0);
         let cfg = Config::default();
-        let bytes = QNetwork::new(3, &burn::prelude::Device::default()).to_bytes();
+        let bytes = QNetwork::new(
+            &NetShape::paper(3).unwrap(),
+            &burn::prelude::Device::default(),
+        )
+        .to_bytes();
         for updates in [5000, 10_000] {
             save(&run.checkpoint(updates), &bytes, &cfg, &state(updates)).unwrap();
         }
@@ -315,14 +338,28 @@ mod tests {
     fn broken_files_are_errors_naming_the_file() {
         let tmp = TempDir::new("broken");
         let cfg = Config::default();
-        let bytes = QNetwork::new(3, &burn::prelude::Device::default()).to_bytes();
+        let bytes = QNetwork::new(
+            &NetShape::paper(3).unwrap(),
+            &burn::prelude::Device::default(),
+        )
+        .to_bytes();
         save(&tmp.0, &bytes, &cfg, &state(1)).unwrap();
         // Weights of another action count.
-        let five = QNetwork::new(5, &burn::prelude::Device::default()).to_bytes();
+        let five = QNetwork::new(
+            &NetShape::paper(5).unwrap(),
+            &burn::prelude::Device::default(),
+        )
+        .to_bytes();
         fs::write(tmp.0.join(WEIGHTS_FILE), &five).unwrap();
         let err = load(&tmp.0, &cfg).unwrap_err();
         assert!(matches!(err, PolicyError::Weights { .. }), "{err}");
         assert!(err.to_string().contains(WEIGHTS_FILE), "{err}");
+        // Weights of other hidden widths than its config.toml names.
+        let wide = NetShape::new(&[128, 128], 3).unwrap();
+        let wide = QNetwork::new(&wide, &burn::prelude::Device::default()).to_bytes();
+        fs::write(tmp.0.join(WEIGHTS_FILE), &wide).unwrap();
+        let err = load(&tmp.0, &cfg).unwrap_err();
+        assert!(matches!(err, PolicyError::Weights { .. }), "{err}");
         fs::write(tmp.0.join(WEIGHTS_FILE), &bytes).unwrap();
         fs::write(tmp.0.join(CONFIG_FILE), "[sim]\nspeed = 3\n").unwrap();
         let err = load(&tmp.0, &cfg).unwrap_err();

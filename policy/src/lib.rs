@@ -1,4 +1,4 @@
-//! The control model every role shares: the paper's Q-network ([`qnet`]: its definition, its
+//! The control model every role shares: the Q-network ([`qnet`]: its definition, its
 //! weights file and the inference-only copy actors act with) and the folder a policy is saved
 //! in ([`folder`]: file names, `config.toml`, the state file, loading and saving with atomic
 //! writes that reach the disk).
@@ -10,4 +10,4 @@ pub mod folder;
 pub mod qnet;
 
 pub use folder::{PolicyError, PolicyState, SavedPolicy};
-pub use qnet::{QNetError, QNetwork, QPolicy};
+pub use qnet::{NetShape, QNetError, QNetwork, QPolicy};

@@ -1,9 +1,10 @@
-//! The paper's control model: an MLP from the 64-float latent to one Q-value per action, its
-//! weights files (safetensors), and [`QPolicy`], the inference-only copy that actors act with.
+//! The control model: an MLP from the 64-float latent to one Q-value per action, its weights
+//! files (safetensors), and [`QPolicy`], the inference-only copy that actors act with.
 //!
-//! Layers: 64 → 100 → 50 → 25 → 15 → 8 → `num_actions`, ReLU between layers and none on the
-//! output. Tensors are named `layers.{i}.weight` (`[d_in, d_out]`, burn's layout) and
-//! `layers.{i}.bias` (`[d_out]`), `i` = 0..6.
+//! Layers: 64 → hidden widths → `num_actions` ([`NetShape`]; the paper's hidden widths are
+//! [`HIDDEN`] = 100, 50, 25, 15, 8), ReLU between layers and none on the output. Tensors are
+//! named `layers.{i}.weight` (`[d_in, d_out]`, burn's layout) and `layers.{i}.bias`
+//! (`[d_out]`), `i` from 0, input side first.
 
 use burn::module::{Param, ParamId};
 use burn::nn::{Linear, LinearConfig};
@@ -15,11 +16,13 @@ use safetensors::{Dtype, SafeTensors};
 use std::collections::BTreeMap;
 use std::sync::Mutex;
 
-/// Widths of the hidden layers, input side first.
+/// The paper's widths of the hidden layers, input side first.
 pub const HIDDEN: [usize; 5] = [100, 50, 25, 15, 8];
 
 /// Largest action set: actions travel as `u8` indices.
 pub const MAX_ACTIONS: usize = 256;
+
+pub use latentdrive_common::config::{MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH};
 
 /// Why a weights buffer was refused.
 #[derive(Debug, thiserror::Error)]
@@ -27,6 +30,11 @@ pub enum QNetError {
     /// The requested action count is outside `1..=MAX_ACTIONS`.
     #[error("invalid action count {0} (expected 1..={MAX_ACTIONS})")]
     ActionCount(usize),
+    /// The hidden widths are not 0..=MAX_HIDDEN_LAYERS widths of 1..=MAX_HIDDEN_WIDTH.
+    #[error(
+        "invalid hidden widths {0:?} (expected at most {MAX_HIDDEN_LAYERS} widths of 1..={MAX_HIDDEN_WIDTH})"
+    )]
+    Hidden(Vec<usize>),
     /// Not a safetensors container (truncated, random bytes, bad header).
     #[error("not a safetensors file: {0}")]
     Format(String),
@@ -64,22 +72,92 @@ pub struct QNetwork {
     layers: Vec<Linear>,
 }
 
-/// `(d_in, d_out)` of each layer for `num_actions` outputs.
-fn layer_dims(num_actions: usize) -> Vec<(usize, usize)> {
-    let mut widths = vec![LATENT_DIM];
-    widths.extend(HIDDEN);
-    widths.push(num_actions);
-    widths.windows(2).map(|w| (w[0], w[1])).collect()
+/// A network's shape: the widths of its hidden layers and the size of its action set (the
+/// input is always the [`LATENT_DIM`]-float latent).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct NetShape {
+    hidden: Vec<usize>,
+    num_actions: usize,
 }
 
-/// Every tensor the weights file of a `num_actions` network holds, with its shape.
-fn expected_tensors(num_actions: usize) -> BTreeMap<String, Vec<usize>> {
-    let mut out = BTreeMap::new();
-    for (i, (d_in, d_out)) in layer_dims(num_actions).into_iter().enumerate() {
-        out.insert(format!("layers.{i}.weight"), vec![d_in, d_out]);
-        out.insert(format!("layers.{i}.bias"), vec![d_out]);
+impl NetShape {
+    /// A shape, checked: `1..=MAX_ACTIONS` actions, at most [`MAX_HIDDEN_LAYERS`] hidden
+    /// layers of `1..=MAX_HIDDEN_WIDTH` units.
+    pub fn new(hidden: &[usize], num_actions: usize) -> Result<NetShape, QNetError> {
+        if !(1..=MAX_ACTIONS).contains(&num_actions) {
+            return Err(QNetError::ActionCount(num_actions));
+        }
+        if hidden.len() > MAX_HIDDEN_LAYERS
+            || hidden.iter().any(|w| !(1..=MAX_HIDDEN_WIDTH).contains(w))
+        {
+            return Err(QNetError::Hidden(hidden.to_vec()));
+        }
+        Ok(NetShape {
+            hidden: hidden.to_vec(),
+            num_actions,
+        })
     }
-    out
+
+    /// The paper's network for `num_actions` actions.
+    pub fn paper(num_actions: usize) -> Result<NetShape, QNetError> {
+        NetShape::new(&HIDDEN, num_actions)
+    }
+
+    /// The shape a weights file's `layers.{i}.weight` tensors describe, for a reader that does
+    /// not know the widths beforehand (an actor takes the network the learner broadcasts). Only
+    /// the shape is read here; [`QNetwork::from_bytes`] then checks the file against it.
+    pub fn of_file(bytes: &[u8], num_actions: usize) -> Result<NetShape, QNetError> {
+        let file = SafeTensors::deserialize(bytes).map_err(|e| QNetError::Format(e.to_string()))?;
+        let mut hidden = Vec::new();
+        while hidden.len() <= MAX_HIDDEN_LAYERS {
+            let name = format!("layers.{}.weight", hidden.len() + 1);
+            if !file.names().contains(&name.as_str()) {
+                break;
+            }
+            let weight = file
+                .tensor(&name)
+                .map_err(|e| QNetError::Format(e.to_string()))?;
+            match weight.shape() {
+                &[d_in, _] => hidden.push(d_in),
+                other => {
+                    return Err(QNetError::Shape {
+                        name,
+                        expected: vec![0, 0],
+                        found: other.to_vec(),
+                    });
+                }
+            }
+        }
+        NetShape::new(&hidden, num_actions)
+    }
+
+    /// The hidden widths, input side first.
+    pub fn hidden(&self) -> &[usize] {
+        &self.hidden
+    }
+
+    /// The size of the action set.
+    pub fn num_actions(&self) -> usize {
+        self.num_actions
+    }
+
+    /// `(d_in, d_out)` of each layer, input side first.
+    fn layer_dims(&self) -> Vec<(usize, usize)> {
+        let mut widths = vec![LATENT_DIM];
+        widths.extend(&self.hidden);
+        widths.push(self.num_actions);
+        widths.windows(2).map(|w| (w[0], w[1])).collect()
+    }
+
+    /// Every tensor the weights file of this network holds, with its shape.
+    fn expected_tensors(&self) -> BTreeMap<String, Vec<usize>> {
+        let mut out = BTreeMap::new();
+        for (i, (d_in, d_out)) in self.layer_dims().into_iter().enumerate() {
+            out.insert(format!("layers.{i}.weight"), vec![d_in, d_out]);
+            out.insert(format!("layers.{i}.bias"), vec![d_out]);
+        }
+        out
+    }
 }
 
 /// A parameter with a fixed id. burn keys optimizer state by parameter id and ids are random
@@ -92,16 +170,9 @@ fn with_id<const D: usize>(param: Param<Tensor<D>>, id: u64) -> Param<Tensor<D>>
 impl QNetwork {
     /// A freshly initialized network (burn's default Kaiming-uniform init, drawn from the
     /// device's generator: seed it with `device.seed(..)` for reproducible weights).
-    ///
-    /// # Panics
-    ///
-    /// If `num_actions` is outside `1..=MAX_ACTIONS` (configurations are validated before).
-    pub fn new(num_actions: usize, device: &Device) -> QNetwork {
-        assert!(
-            (1..=MAX_ACTIONS).contains(&num_actions),
-            "invalid action count {num_actions}"
-        );
-        let layers = layer_dims(num_actions)
+    pub fn new(shape: &NetShape, device: &Device) -> QNetwork {
+        let layers = shape
+            .layer_dims()
             .into_iter()
             .enumerate()
             .map(|(i, (d_in, d_out))| {
@@ -129,6 +200,19 @@ impl QNetwork {
         x
     }
 
+    /// The network's shape.
+    pub fn shape(&self) -> NetShape {
+        let dims: Vec<usize> = self
+            .layers
+            .iter()
+            .map(|l| l.weight.val().dims()[1])
+            .collect();
+        NetShape {
+            hidden: dims[..dims.len() - 1].to_vec(),
+            num_actions: dims[dims.len() - 1],
+        }
+    }
+
     /// The layer widths, e.g. `mlp 64-100-50-25-15-8-3 relu`.
     pub fn architecture(&self) -> String {
         let mut widths = vec![LATENT_DIM];
@@ -154,16 +238,16 @@ impl QNetwork {
         store.get_bytes().expect("serialized Q-network weights")
     }
 
-    /// A network from a weights file, on `device`. The file must hold exactly this
-    /// architecture for `num_actions` (no tensor missing or extra, every shape right, f32) and
-    /// only finite values; anything else is an error, never a panic.
+    /// A network from a weights file, on `device`. The file must hold exactly a network of
+    /// `shape` (no tensor missing or extra, every shape right, f32) and only finite values;
+    /// anything else is an error, never a panic.
     pub fn from_bytes(
         bytes: &[u8],
-        num_actions: usize,
+        shape: &NetShape,
         device: &Device,
     ) -> Result<QNetwork, QNetError> {
-        check_weights(bytes, num_actions)?;
-        let mut net = QNetwork::new(num_actions, device);
+        check_weights(bytes, shape)?;
+        let mut net = QNetwork::new(shape, device);
         let mut store = SafetensorsStore::from_bytes(Some(bytes.to_vec())).allow_partial(false);
         let result = net
             .load_from(&mut store)
@@ -180,12 +264,9 @@ impl QNetwork {
 
 /// Checks a weights file against the architecture before burn sees it (burn-store aborts the
 /// process if applying a tensor panics, so nothing questionable may reach it).
-fn check_weights(bytes: &[u8], num_actions: usize) -> Result<(), QNetError> {
-    if !(1..=MAX_ACTIONS).contains(&num_actions) {
-        return Err(QNetError::ActionCount(num_actions));
-    }
+fn check_weights(bytes: &[u8], shape: &NetShape) -> Result<(), QNetError> {
     let file = SafeTensors::deserialize(bytes).map_err(|e| QNetError::Format(e.to_string()))?;
-    let expected = expected_tensors(num_actions);
+    let expected = shape.expected_tensors();
     let names = file.names();
     let missing: Vec<String> = expected
         .keys()
@@ -200,7 +281,7 @@ fn check_weights(bytes: &[u8], num_actions: usize) -> Result<(), QNetError> {
     unexpected.sort();
     if !missing.is_empty() || !unexpected.is_empty() {
         return Err(QNetError::Tensors {
-            num_actions,
+            num_actions: shape.num_actions,
             missing,
             unexpected,
         });
@@ -290,10 +371,17 @@ impl QPolicy {
         }
     }
 
-    /// A policy from a weights file (see [`QNetwork::from_bytes`]).
-    pub fn from_bytes(bytes: &[u8], num_actions: usize) -> Result<QPolicy, QNetError> {
-        let net = QNetwork::from_bytes(bytes, num_actions, &Device::default())?;
+    /// A policy from a weights file holding a network of `shape` (see
+    /// [`QNetwork::from_bytes`]).
+    pub fn from_bytes(bytes: &[u8], shape: &NetShape) -> Result<QPolicy, QNetError> {
+        let net = QNetwork::from_bytes(bytes, shape, &Device::default())?;
         Ok(QPolicy::new(&net))
+    }
+
+    /// A policy from a weights file of any hidden widths with `num_actions` outputs (the
+    /// widths are read from the file, [`NetShape::of_file`], then checked as a whole).
+    pub fn from_any_bytes(bytes: &[u8], num_actions: usize) -> Result<QPolicy, QNetError> {
+        QPolicy::from_bytes(bytes, &NetShape::of_file(bytes, num_actions)?)
     }
 
     /// Size of the action set.
@@ -388,16 +476,55 @@ mod tests {
 
     #[test]
     fn file_names_match_the_module() {
-        let net = QNetwork::new(5, &Device::default());
-        let names: Vec<String> = net
-            .collect(None, None, false)
-            .into_iter()
-            .map(|t| t.name)
-            .collect();
-        let expected: Vec<String> = expected_tensors(5).into_keys().collect();
-        let mut sorted = names.clone();
-        sorted.sort();
-        assert_eq!(sorted, expected);
-        assert_eq!(net.num_actions(), 5);
+        for shape in [
+            NetShape::paper(5).unwrap(),
+            NetShape::new(&[256, 256], 7).unwrap(),
+            NetShape::new(&[], 3).unwrap(),
+        ] {
+            let net = QNetwork::new(&shape, &Device::default());
+            let names: Vec<String> = net
+                .collect(None, None, false)
+                .into_iter()
+                .map(|t| t.name)
+                .collect();
+            let expected: Vec<String> = shape.expected_tensors().into_keys().collect();
+            let mut sorted = names.clone();
+            sorted.sort();
+            assert_eq!(sorted, expected);
+            assert_eq!(net.shape(), shape);
+            assert_eq!(net.num_actions(), shape.num_actions());
+        }
+    }
+
+    #[test]
+    fn shapes_are_checked() {
+        assert!(NetShape::new(&[100], 0).is_err());
+        assert!(NetShape::new(&[100], MAX_ACTIONS + 1).is_err());
+        assert!(NetShape::new(&[0], 3).is_err());
+        assert!(NetShape::new(&[MAX_HIDDEN_WIDTH + 1], 3).is_err());
+        assert!(NetShape::new(&[8; MAX_HIDDEN_LAYERS + 1], 3).is_err());
+        assert!(NetShape::new(&[MAX_HIDDEN_WIDTH; MAX_HIDDEN_LAYERS], MAX_ACTIONS).is_ok());
+    }
+
+    #[test]
+    fn a_file_tells_its_shape() {
+        for shape in [
+            NetShape::paper(3).unwrap(),
+            NetShape::new(&[256, 128], 5).unwrap(),
+            NetShape::new(&[], 2).unwrap(),
+        ] {
+            let bytes = QNetwork::new(&shape, &Device::default()).to_bytes();
+            assert_eq!(
+                NetShape::of_file(&bytes, shape.num_actions()).unwrap(),
+                shape
+            );
+            let policy = QPolicy::from_any_bytes(&bytes, shape.num_actions()).unwrap();
+            assert_eq!(policy.num_actions(), shape.num_actions());
+        }
+        // The widths come from the file, the action count is still checked against it.
+        let bytes = QNetwork::new(&NetShape::paper(3).unwrap(), &Device::default()).to_bytes();
+        assert!(QPolicy::from_any_bytes(&bytes, 5).is_err());
+        assert!(QPolicy::from_bytes(&bytes, &NetShape::new(&[256], 3).unwrap()).is_err());
+        assert!(NetShape::of_file(b"not a file", 3).is_err());
     }
 }

@@ -3,7 +3,7 @@
 
 use burn::prelude::*;
 use latentdrive_common::Rng;
-use latentdrive_policy::qnet::{QNetError, QNetwork, QPolicy};
+use latentdrive_policy::qnet::{NetShape, QNetError, QNetwork, QPolicy};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use std::collections::BTreeMap;
 
@@ -39,24 +39,29 @@ fn rewrite(bytes: &[u8], edit: impl FnOnce(&mut Tensors)) -> Vec<u8> {
     safetensors::serialize(views, None).expect("serializes")
 }
 
+/// The paper's network with `num_actions` outputs.
+fn paper(num_actions: usize) -> NetShape {
+    NetShape::paper(num_actions).expect("a valid action count")
+}
+
 fn net_bytes(num_actions: usize) -> Vec<u8> {
-    QNetwork::new(num_actions, &Device::default()).to_bytes()
+    QNetwork::new(&paper(num_actions), &Device::default()).to_bytes()
 }
 
 #[test]
 fn round_trip_gives_bit_identical_q_values() {
     for num_actions in [3, 5, 7, 9] {
-        let net = QNetwork::new(num_actions, &Device::default());
+        let net = QNetwork::new(&paper(num_actions), &Device::default());
         let original = QPolicy::new(&net);
         let bytes = net.to_bytes();
-        let restored = QPolicy::from_bytes(&bytes, num_actions).expect("loads");
+        let restored = QPolicy::from_bytes(&bytes, &paper(num_actions)).expect("loads");
         assert_eq!(restored.num_actions(), num_actions);
         let x = latents(17, num_actions as u64);
         let (a, b) = (original.q_values(&x, 17), restored.q_values(&x, 17));
         assert_eq!(a.len(), 17 * num_actions);
         assert_eq!(bits(&a), bits(&b));
         // The file of the restored network is the same file.
-        let again = QNetwork::from_bytes(&bytes, num_actions, &Device::default()).unwrap();
+        let again = QNetwork::from_bytes(&bytes, &paper(num_actions), &Device::default()).unwrap();
         assert!(
             again.to_bytes() == bytes,
             "the same weights give other bytes"
@@ -68,7 +73,7 @@ fn round_trip_gives_bit_identical_q_values() {
 fn the_policys_forward_is_the_networks() {
     for num_actions in [3, 5, 9] {
         let device = Device::default();
-        let net = QNetwork::new(num_actions, &device);
+        let net = QNetwork::new(&paper(num_actions), &device);
         let x = latents(16, 30 + num_actions as u64);
         let reference: Vec<f32> = net
             .forward(Tensor::<2>::from_data(
@@ -96,7 +101,7 @@ fn the_policys_forward_is_the_networks() {
 
 #[test]
 fn policy_batch_one_matches_batch_n_and_greedy_is_the_argmax() {
-    let policy = QPolicy::from_bytes(&net_bytes(5), 5).unwrap();
+    let policy = QPolicy::from_bytes(&net_bytes(5), &paper(5)).unwrap();
     let x = latents(9, 4);
     let all = policy.q_values(&x, 9);
     let greedy = policy.greedy(&x, 9);
@@ -125,14 +130,14 @@ fn truncated_random_and_empty_bytes_are_format_errors() {
         &random[..],
         &[][..],
     ] {
-        let err = QPolicy::from_bytes(bad, 3).unwrap_err();
+        let err = QPolicy::from_bytes(bad, &paper(3)).unwrap_err();
         assert!(matches!(err, QNetError::Format(_)), "{err}");
     }
 }
 
 #[test]
 fn a_five_action_network_is_not_a_three_action_one() {
-    let err = QPolicy::from_bytes(&net_bytes(5), 3).unwrap_err();
+    let err = QPolicy::from_bytes(&net_bytes(5), &paper(3)).unwrap_err();
     match err {
         QNetError::Shape {
             name,
@@ -144,9 +149,9 @@ fn a_five_action_network_is_not_a_three_action_one() {
         }
         other => panic!("expected a shape error, got {other}"),
     }
-    assert!(QPolicy::from_bytes(&net_bytes(3), 9).is_err());
+    assert!(QPolicy::from_bytes(&net_bytes(3), &paper(9)).is_err());
     assert!(matches!(
-        QPolicy::from_bytes(&net_bytes(3), 0).unwrap_err(),
+        NetShape::paper(0).unwrap_err(),
         QNetError::ActionCount(0)
     ));
 }
@@ -157,7 +162,7 @@ fn missing_extra_and_transposed_tensors_are_refused() {
     let missing = rewrite(&bytes, |t| {
         t.remove("layers.2.bias");
     });
-    match QPolicy::from_bytes(&missing, 3).unwrap_err() {
+    match QPolicy::from_bytes(&missing, &paper(3)).unwrap_err() {
         QNetError::Tensors {
             missing,
             unexpected,
@@ -174,7 +179,7 @@ fn missing_extra_and_transposed_tensors_are_refused() {
             (Dtype::F32, vec![1], 0f32.to_le_bytes().to_vec()),
         );
     });
-    match QPolicy::from_bytes(&extra, 3).unwrap_err() {
+    match QPolicy::from_bytes(&extra, &paper(3)).unwrap_err() {
         QNetError::Tensors { unexpected, .. } => {
             assert_eq!(unexpected, vec!["layers.6.weight".to_string()])
         }
@@ -186,7 +191,7 @@ fn missing_extra_and_transposed_tensors_are_refused() {
         w.1 = vec![100, 64];
     });
     assert!(matches!(
-        QPolicy::from_bytes(&transposed, 3).unwrap_err(),
+        QPolicy::from_bytes(&transposed, &paper(3)).unwrap_err(),
         QNetError::Shape { .. }
     ));
 }
@@ -199,7 +204,7 @@ fn non_finite_and_non_f32_weights_are_refused() {
             let w = t.get_mut("layers.3.weight").unwrap();
             w.2[40..44].copy_from_slice(&bad.to_le_bytes());
         });
-        match QPolicy::from_bytes(&poisoned, 3).unwrap_err() {
+        match QPolicy::from_bytes(&poisoned, &paper(3)).unwrap_err() {
             QNetError::NonFinite { name } => assert_eq!(name, "layers.3.weight"),
             other => panic!("{other}"),
         }
@@ -210,9 +215,9 @@ fn non_finite_and_non_f32_weights_are_refused() {
         b.2 = vec![0u8; 3 * 8];
     });
     assert!(matches!(
-        QPolicy::from_bytes(&as_f64, 3).unwrap_err(),
+        QPolicy::from_bytes(&as_f64, &paper(3)).unwrap_err(),
         QNetError::Dtype { .. }
     ));
     // The untouched file still loads: the edits above are what was refused.
-    assert!(QPolicy::from_bytes(&rewrite(&bytes, |_| {}), 3).is_ok());
+    assert!(QPolicy::from_bytes(&rewrite(&bytes, |_| {}), &paper(3)).is_ok());
 }
