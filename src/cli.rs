@@ -222,9 +222,9 @@ pub struct TrainCmdArgs {
 #[derive(Debug, Args)]
 pub struct PolicyEvalArgs {
     /// A learner checkpoint folder, a run folder (its newest checkpoint) or a shipped policy
-    /// folder (models/policy-*).
+    /// folder (models/policy-*) [default: models/policy-general, the shipped general driver].
     #[arg(long)]
-    pub checkpoint: PathBuf,
+    pub checkpoint: Option<PathBuf>,
     #[command(flatten)]
     pub world: WorldArgs,
     /// Episodes [default: the config's `eval.episodes`].

@@ -620,28 +620,42 @@ fn train(mut config: Config, args: TrainCmdArgs, tell: Telling) -> Result<()> {
     if let Some(ck) = &summary.checkpoint {
         crate::progress!("final checkpoint: {ck}");
         if args.eval_episodes > 0 {
-            crate::progress!(
-                "greedy evaluation of the final policy: {} episodes on {} / {}",
-                args.eval_episodes,
-                config.sim.track,
-                config.sim.weather
-            );
-            eval(
-                config,
-                PolicyEvalArgs {
-                    checkpoint: ck.into(),
-                    world: WorldArgs {
-                        track: None,
-                        weather: None,
-                    },
-                    episodes: Some(args.eval_episodes),
-                    json: false,
-                    record: None,
-                    strip: None,
-                    strip_frames: 8,
-                },
-            )?;
+            final_evaluation(&config, ck, args.eval_episodes)?;
         }
+    }
+    Ok(())
+}
+
+/// `train --eval-episodes N`: N greedy episodes on the trained track, or on each family of a
+/// `sim.tracks` mix and the held-out one.
+fn final_evaluation(config: &Config, checkpoint: &str, episodes: usize) -> Result<()> {
+    let tracks = if config.sim.tracks.is_empty() {
+        vec![config.sim.track]
+    } else {
+        let mut all = config.sim.tracks.clone();
+        all.push(TrackKind::HELD_OUT);
+        all
+    };
+    for track in tracks {
+        crate::progress!(
+            "greedy evaluation of the final policy: {episodes} episodes on {track} / {}",
+            config.sim.weather
+        );
+        eval(
+            config.clone(),
+            PolicyEvalArgs {
+                checkpoint: Some(checkpoint.into()),
+                world: WorldArgs {
+                    track: Some(track),
+                    weather: None,
+                },
+                episodes: Some(episodes),
+                json: false,
+                record: None,
+                strip: None,
+                strip_frames: 8,
+            },
+        )?;
     }
     Ok(())
 }
@@ -650,7 +664,16 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
     let track = args.world.track.unwrap_or(config.sim.track);
     let weather = args.world.weather.unwrap_or(config.sim.weather);
     let episodes = args.episodes.unwrap_or(config.eval.episodes as usize);
-    let driver = Driver::load(&config, &args.checkpoint)?;
+    let checkpoint = args
+        .checkpoint
+        .unwrap_or_else(|| latentdrive_policy::folder::GENERAL_POLICY.into());
+    let driver = Driver::load(&config, &checkpoint).with_context(|| {
+        format!(
+            "loading the policy {} (--checkpoint; the default is the shipped general driver, \
+             found from the repository root)",
+            checkpoint.display()
+        )
+    })?;
     let progress = driver.progress(episodes);
     let report = driver.evaluate(track, weather, episodes, args.record.as_deref(), &progress)?;
     if let Some(path) = &args.strip {

@@ -979,6 +979,26 @@ mod tests {
     }
 
     #[test]
+    fn the_general_setting_is_the_best_one_on_the_mix() {
+        // config/general.toml repeats config/best.toml's keys (a configuration file has no
+        // base): they may differ only in the tracks and the encoder.
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let best = Config::load(&root.join("config/best.toml")).unwrap();
+        let general = Config::load(&root.join("config/general.toml")).unwrap();
+        assert_eq!(
+            general.sim.tracks,
+            TrackKind::training().collect::<Vec<_>>()
+        );
+        assert!(!general.sim.tracks.contains(&TrackKind::HELD_OUT));
+        latentdrive_perception::LatentEncoder::load(&root.join(&general.actor.encoder)).unwrap();
+        let mut same = general.clone();
+        same.sim.tracks = best.sim.tracks.clone();
+        same.actor.encoder = best.actor.encoder.clone();
+        same.run = best.run.clone();
+        assert_eq!(same, best);
+    }
+
+    #[test]
     fn curves_count_only_finished_runs() {
         let dir = std::env::temp_dir().join(format!("ld-curves-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);

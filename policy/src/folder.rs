@@ -29,6 +29,9 @@ pub const WEIGHTS_FILE: &str = "online.safetensors";
 pub const CONFIG_FILE: &str = latentdrive_common::layout::CONFIG_FILE;
 /// The learner's counters; written last, it marks the folder complete.
 pub const STATE_FILE: &str = "learner_state.json";
+/// The shipped general driver (one policy for every track family), which `latentdrive eval`
+/// evaluates when it is given no policy; relative to the repository root.
+pub const GENERAL_POLICY: &str = "models/policy-general";
 /// The files of a policy folder, in the order they are written.
 pub const FILES: [&str; 3] = [WEIGHTS_FILE, CONFIG_FILE, STATE_FILE];
 
