@@ -113,6 +113,23 @@ fn help_explains_the_commands() {
 }
 
 #[test]
+fn eval_without_a_checkpoint_takes_the_general_driver_and_says_where_it_looked() {
+    // Outside the repository there is no models/policy-general: a clear error naming it.
+    let dir = temp_dir("eval-default");
+    std::fs::create_dir_all(&dir).unwrap();
+    let output = bin()
+        .current_dir(&dir)
+        .args(["eval", "--episodes", "1"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("models/policy-general"), "{stderr}");
+    assert!(stderr.contains("--checkpoint"), "{stderr}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn eval_of_the_shipped_policy_prints_the_documented_json_and_records_mcap() {
     let dir = temp_dir("eval");
     std::fs::create_dir_all(&dir).unwrap();
