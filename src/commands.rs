@@ -632,9 +632,7 @@ fn final_evaluation(config: &Config, checkpoint: &str, episodes: usize) -> Resul
     let tracks = if config.sim.tracks.is_empty() {
         vec![config.sim.track]
     } else {
-        let mut all = config.sim.tracks.clone();
-        all.push(TrackKind::HELD_OUT);
-        all
+        crate::experiment::mix_families(config)
     };
     for track in tracks {
         crate::progress!(

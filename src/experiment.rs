@@ -449,11 +449,7 @@ fn run_one(
     let eval_tracks = match track {
         _ if !plan.eval_tracks.is_empty() => plan.eval_tracks.clone(),
         TrainOn::Track(kind) => vec![kind],
-        TrainOn::Mix => {
-            let mut all = cfg.sim.tracks.clone();
-            all.push(TrackKind::HELD_OUT);
-            all
-        }
+        TrainOn::Mix => mix_families(&cfg),
     };
     let prefix = label
         .as_deref()
@@ -497,6 +493,14 @@ fn run_one(
     std::fs::write(&done, serde_json::to_vec_pretty(&result)?)
         .with_context(|| format!("writing {}", done.display()))?;
     Ok(result)
+}
+
+/// The families a policy trained on `cfg`'s `sim.tracks` mix is evaluated on: those of the mix
+/// and the held-out one.
+pub fn mix_families(cfg: &Config) -> Vec<TrackKind> {
+    let mut all = cfg.sim.tracks.clone();
+    all.push(TrackKind::HELD_OUT);
+    all
 }
 
 /// The run's `result.json` at `done` when it exists and covers `budget` environment steps
