@@ -49,10 +49,16 @@ fn sixty_four_actors_hold_memory_and_rates_steady() {
     assert_eq!(r["failures"], serde_json::json!([]), "{r}");
     assert_eq!(f("actors"), 64.0);
     assert!(f("measured_s") >= 35.0, "{r}");
-    // Learning and ingest went on all along.
+    // Learning and ingest went on all along. The rates themselves depend on the machine (a
+    // busy CI machine runs the learner at a fifth of BENCHMARKS.md's pace), so the test holds
+    // the rate limiter's contract instead: inserts follow the learner's updates, batch size
+    // × updates ÷ samples per insert (config/default.toml: 512 and 512), within a factor of two.
     assert!(f("updates_per_sec") > 1.0, "{r}");
-    assert!(f("ingest_per_sec_median") > 100.0, "{r}");
+    assert!(f("ingest_per_sec_median") > 10.0, "{r}");
     assert!(f("ingest_slowest_window") >= 0.5, "{r}");
+    let held = f("updates_per_sec") * 512.0 / f("samples_per_insert");
+    let ratio = f("ingest_per_sec_median") / held;
+    assert!((0.5..=2.0).contains(&ratio), "ingest {ratio:.2}× the limiter's rate: {r}");
     // The actors heed the flow signal: what the replay service holds back stays small.
     assert!(f("max_pending_batches") <= 256.0, "{r}");
     assert!(f("max_waiting_queries") <= 8.0, "{r}");
