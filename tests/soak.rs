@@ -58,7 +58,10 @@ fn sixty_four_actors_hold_memory_and_rates_steady() {
     assert!(f("ingest_slowest_window") >= 0.5, "{r}");
     let held = f("updates_per_sec") * 512.0 / f("samples_per_insert");
     let ratio = f("ingest_per_sec_median") / held;
-    assert!((0.5..=2.0).contains(&ratio), "ingest {ratio:.2}× the limiter's rate: {r}");
+    assert!(
+        (0.5..=2.0).contains(&ratio),
+        "ingest {ratio:.2}× the limiter's rate: {r}"
+    );
     // The actors heed the flow signal: what the replay service holds back stays small.
     assert!(f("max_pending_batches") <= 256.0, "{r}");
     assert!(f("max_waiting_queries") <= 8.0, "{r}");
