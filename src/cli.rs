@@ -123,6 +123,10 @@ pub struct ExperimentArgs {
     /// runs at once make each slower, so their minutes no longer compare with a run alone.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
     pub jobs: u64,
+    /// Train and evaluate only these runs: a configuration's name (`best`), or one of its
+    /// seeds (`best/2`); repeatable. Finished runs of the others still make the tables.
+    #[arg(long, value_name = "NAME[/SEED]")]
+    pub only: Vec<crate::experiment::RunFilter>,
 }
 
 /// Where a role joins the network and which run it belongs to.

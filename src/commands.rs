@@ -705,7 +705,7 @@ fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {
     let results = if args.report_only {
         crate::experiment::report(&plan)?
     } else {
-        crate::experiment::run(&config, &plan, args.jobs, shutdown_flag())?
+        crate::experiment::run(&config, &plan, args.jobs, &args.only, shutdown_flag())?
     };
     crate::outln!(
         "{} runs; results in {}/results.md and results.csv",

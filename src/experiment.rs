@@ -1,7 +1,9 @@
 //! `latentdrive experiment --plan FILE`: named configurations × training tracks × seeds, each a
 //! `train` followed by greedy evaluations on the named tracks and weathers; one results table
 //! (CSV and Markdown) and learning curves with the seeds' spread. A killed experiment resumes
-//! where it stopped: finished runs are skipped, an unfinished one resumes from its checkpoint.
+//! where it stopped: finished runs are skipped, an unfinished one resumes from its checkpoint,
+//! and a trained run evaluates only the cells it lacks (one the plan gained since, or one a
+//! stop cut off: each evaluation is saved as it finishes).
 
 use crate::evaluate::Driver;
 use crate::plots::{Grid, Series, line_chart, moving_average};
@@ -292,19 +294,32 @@ pub fn success_curve(run: &Path, level: f64) -> (Curve, Option<(u64, f64)>) {
     (curve, reached)
 }
 
-/// Runs the plan (skipping finished runs), `jobs` runs at a time, writing the results table and
-/// curves after each run. The runs start in the plan's order (seed by seed); with `jobs` > 1
+/// Runs the plan (skipping finished runs, and those `only` leaves out when it names any), `jobs`
+/// runs at a time, writing the results table and curves after each run. The runs start in the
+/// plan's order (seed by seed); with `jobs` > 1
 /// each run's progress lines start with its `[i/n]`. A failed run stops new ones from starting;
 /// the runs in flight finish and keep their results, then the error is returned.
 pub fn run(
     base: &Config,
     plan: &Plan,
     jobs: u64,
+    only: &[RunFilter],
     shutdown: Arc<AtomicBool>,
 ) -> Result<Vec<RunResult>> {
     check_plan(plan)?;
     anyhow::ensure!(jobs >= 1, "jobs must be at least 1");
     let runs = plan.runs();
+    for f in only {
+        anyhow::ensure!(
+            runs.iter().any(|&(pc, _, seed)| f.selects(pc, seed)),
+            "--only {f}: no run of the plan has that configuration and seed (configurations: {})",
+            plan.configs
+                .iter()
+                .map(|c| c.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
     let n = runs.len();
     // Each run's result, in plan order: the finished ones now, the others as they finish.
     let mut slots: Vec<Option<RunResult>> = Vec::with_capacity(n);
@@ -313,13 +328,17 @@ pub fn run(
         let cfg = run_config(base, plan, pc, track, seed)?;
         let done = run_dir(plan, pc, track, seed).join("result.json");
         let before = finished_result(&done, cfg.run.max_steps)?;
-        if before.is_some() {
-            crate::progress!(
-                "[{}/{n}] {} / {} / seed {seed}: done before",
-                i + 1,
-                pc.name,
-                track
-            );
+        let missing = before
+            .as_ref()
+            .map_or(usize::MAX, |r| missing_cells(plan, track, &cfg, r).len());
+        let selected = only.is_empty() || only.iter().any(|f| f.selects(pc, seed));
+        let what = match missing {
+            0 => Some("done before"),
+            _ if !selected => Some("not selected (--only)"),
+            _ => None,
+        };
+        if let Some(what) = what {
+            crate::progress!("[{}/{n}] {} / {} / seed {seed}: {what}", i + 1, pc.name, track);
         } else {
             todo.push((i, cfg));
         }
@@ -411,6 +430,65 @@ fn run_one(
 ) -> Result<RunResult> {
     let dir = run_dir(plan, pc, track, seed);
     let done = dir.join("result.json");
+    let mut result = match finished_result(&done, cfg.run.max_steps)? {
+        // Trained before: only evaluations the plan gained since (or that a stop cut off).
+        Some(result) => result,
+        None => train_run(plan, pc, track, seed, &cfg, tag, label.as_deref(), shutdown)?,
+    };
+    let prefix = label
+        .as_deref()
+        .map(|l| format!("{l} "))
+        .unwrap_or("  ".into());
+    let cells = missing_cells(plan, track, &cfg, &result);
+    if cells.is_empty() {
+        return Ok(result);
+    }
+    crate::progress!(
+        "{tag} {} / {} / seed {seed}: {} evaluations of {} episodes",
+        pc.name,
+        track,
+        cells.len(),
+        plan.eval_episodes
+    );
+    let driver = Driver::load(&cfg, Path::new(&result.checkpoint))?;
+    for (et, ew) in cells {
+        if shutdown.load(Ordering::SeqCst) {
+            anyhow::bail!("stopped; run the same command again to continue");
+        }
+        let progress = if label.is_none() {
+            driver.progress(plan.eval_episodes)
+        } else {
+            Progress::hidden()
+        };
+        let report = driver.evaluate(et, ew, plan.eval_episodes, None, &progress)?;
+        crate::progress!(
+            "{prefix}eval {} / {}: success {:.0}%",
+            et,
+            ew,
+            report.success_rate * 100.0
+        );
+        result.evals.push(report);
+        // Each evaluation is kept as it finishes: a stop loses at most the one in progress.
+        write_result(&done, &result)?;
+    }
+    Ok(result)
+}
+
+/// Trains one run (resumed from its checkpoint when it has one), keeps its final policy and
+/// writes its `result.json`, with no evaluations yet.
+#[allow(clippy::too_many_arguments)]
+fn train_run(
+    plan: &Plan,
+    pc: &PlanConfig,
+    track: TrainOn,
+    seed: u64,
+    cfg: &Config,
+    tag: &str,
+    label: Option<&str>,
+    shutdown: &Arc<AtomicBool>,
+) -> Result<RunResult> {
+    let dir = run_dir(plan, pc, track, seed);
+    let done = dir.join("result.json");
     if done.exists() {
         // The plan's budget grew since: train on from the last checkpoint.
         std::fs::remove_file(&done).with_context(|| format!("removing {}", done.display()))?;
@@ -428,7 +506,7 @@ fn run_one(
         TrainOptions {
             in_process: false,
             resume,
-            label: label.clone(),
+            label: label.map(str::to_string),
             verbose: false,
             quiet: false,
         },
@@ -445,35 +523,6 @@ fn run_one(
     // that a run's table entry can be re-evaluated once the checkpoints are gone.
     let kept = dir.join("policy");
     latentdrive_policy::folder::copy(Path::new(&checkpoint), &kept)?;
-    let checkpoint = kept.display().to_string();
-    let eval_tracks = match track {
-        _ if !plan.eval_tracks.is_empty() => plan.eval_tracks.clone(),
-        TrainOn::Track(kind) => vec![kind],
-        TrainOn::Mix => mix_families(&cfg),
-    };
-    let prefix = label
-        .as_deref()
-        .map(|l| format!("{l} "))
-        .unwrap_or("  ".into());
-    let mut evals = Vec::new();
-    let driver = Driver::load(&cfg, Path::new(&checkpoint))?;
-    for &et in &eval_tracks {
-        for &ew in &plan.eval_weathers {
-            let progress = if label.is_none() {
-                driver.progress(plan.eval_episodes)
-            } else {
-                Progress::hidden()
-            };
-            let report = driver.evaluate(et, ew, plan.eval_episodes, None, &progress)?;
-            crate::progress!(
-                "{prefix}eval {} / {}: success {:.0}%",
-                et,
-                ew,
-                report.success_rate * 100.0
-            );
-            evals.push(report);
-        }
-    }
     let (_, reached) = success_curve(&dir, 0.9);
     let (_, reached_95) = success_curve(&dir, 0.95);
     let result = RunResult {
@@ -487,12 +536,92 @@ fn run_one(
         seconds_to_90: reached.map(|r| r.1),
         steps_to_95: reached_95.map(|r| r.0),
         seconds_to_95: reached_95.map(|r| r.1),
-        evals,
-        checkpoint,
+        evals: Vec::new(),
+        checkpoint: kept.display().to_string(),
     };
-    std::fs::write(&done, serde_json::to_vec_pretty(&result)?)
-        .with_context(|| format!("writing {}", done.display()))?;
+    write_result(&done, &result)?;
     Ok(result)
+}
+
+fn write_result(path: &Path, result: &RunResult) -> Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(result)?)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The plan's evaluation cells that `result` lacks, weather by weather (every track in clear
+/// first, in the plan's orders), so that an evaluation cut short has whole weathers.
+fn missing_cells(
+    plan: &Plan,
+    track: TrainOn,
+    cfg: &Config,
+    result: &RunResult,
+) -> Vec<(TrackKind, Weather)> {
+    let eval_tracks = match track {
+        _ if !plan.eval_tracks.is_empty() => plan.eval_tracks.clone(),
+        TrainOn::Track(kind) => vec![kind],
+        TrainOn::Mix => mix_families(cfg),
+    };
+    let mut cells = Vec::new();
+    for &ew in &plan.eval_weathers {
+        for &et in &eval_tracks {
+            let has = result
+                .evals
+                .iter()
+                .any(|e| e.track == et.to_string() && e.weather == ew.to_string());
+            if !has {
+                cells.push((et, ew));
+            }
+        }
+    }
+    cells
+}
+
+/// `--only NAME` or `--only NAME/SEED`: the runs of one configuration (by its name or folder
+/// name), or of one of its seeds.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunFilter {
+    pub config: String,
+    pub seed: Option<u64>,
+}
+
+impl RunFilter {
+    fn selects(&self, pc: &PlanConfig, seed: u64) -> bool {
+        (self.config == pc.name || self.config == slug(&pc.name))
+            && self.seed.is_none_or(|s| s == seed)
+    }
+}
+
+impl std::str::FromStr for RunFilter {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (config, seed) = match s.rsplit_once('/') {
+            Some((c, n)) => {
+                let seed = n
+                    .parse()
+                    .map_err(|_| format!("`{n}` is not a seed (NAME or NAME/SEED)"))?;
+                (c, Some(seed))
+            }
+            None => (s, None),
+        };
+        if config.is_empty() {
+            return Err("a configuration name is needed (NAME or NAME/SEED)".into());
+        }
+        Ok(RunFilter {
+            config: config.to_string(),
+            seed,
+        })
+    }
+}
+
+impl fmt::Display for RunFilter {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.seed {
+            Some(s) => write!(f, "{}/{s}", self.config),
+            None => f.write_str(&self.config),
+        }
+    }
 }
 
 /// The families a policy trained on `cfg`'s `sim.tracks` mix is evaluated on: those of the mix
@@ -1084,6 +1213,79 @@ mod tests {
         assert!(check_plan(&plan(&["more actions", "more-actions"])).is_err());
         assert!(check_plan(&plan(&["(!)"])).is_err());
         assert!(check_plan(&plan(&[])).is_err());
+    }
+
+    #[test]
+    fn only_selects_a_configuration_or_one_of_its_seeds() {
+        let f = |s: &str| s.parse::<RunFilter>();
+        let pc = PlanConfig {
+            name: "Best wide".into(),
+            ..Default::default()
+        };
+        let all = f("best-wide").unwrap();
+        assert_eq!(all.seed, None);
+        assert!(all.selects(&pc, 1) && all.selects(&pc, 3));
+        assert!(f("Best wide").unwrap().selects(&pc, 2), "by name too");
+        let two = f("best-wide/2").unwrap();
+        assert_eq!((two.to_string().as_str(), two.seed), ("best-wide/2", Some(2)));
+        assert!(two.selects(&pc, 2) && !two.selects(&pc, 3));
+        assert!(!f("best").unwrap().selects(&pc, 2));
+        assert!(f("best/two").unwrap_err().contains("not a seed"));
+        assert!(f("/2").is_err() && f("").is_err());
+    }
+
+    #[test]
+    fn a_trained_run_lacks_exactly_the_cells_the_plan_gained() {
+        let plan: Plan = toml::from_str(
+            r#"
+dir = "x"
+seeds = [1]
+tracks = ["mix"]
+eval_weathers = ["clear", "sunset"]
+max_steps = 1000
+[[config]]
+name = "paper"
+[config.overrides.sim]
+tracks = ["straight", "hairpin"]
+"#,
+        )
+        .unwrap();
+        let cfg = run_config(&Config::default(), &plan, &plan.configs[0], TrainOn::Mix, 1).unwrap();
+        let cell = |t: &str, w: &str| EvalReport {
+            track: t.into(),
+            weather: w.into(),
+            ..Default::default()
+        };
+        let mut result = RunResult {
+            config: "paper".into(),
+            track: "mix".into(),
+            seed: 1,
+            env_steps: 1000,
+            max_steps: Some(1000),
+            seconds: 1.0,
+            steps_to_90: None,
+            seconds_to_90: None,
+            steps_to_95: None,
+            seconds_to_95: None,
+            evals: vec![cell("straight", "clear"), cell("town", "sunset")],
+            checkpoint: "x/policy".into(),
+        };
+        use {TrackKind as T, Weather as W};
+        // The mix's families and the held-out one, weather by weather, in the plan's order.
+        assert_eq!(
+            missing_cells(&plan, TrainOn::Mix, &cfg, &result),
+            [
+                (T::Hairpin, W::Clear),
+                (T::Town, W::Clear),
+                (T::Straight, W::Sunset),
+                (T::Hairpin, W::Sunset),
+            ]
+        );
+        result.evals = ["straight", "hairpin", "town"]
+            .iter()
+            .flat_map(|t| [cell(t, "clear"), cell(t, "sunset")])
+            .collect();
+        assert!(missing_cells(&plan, TrainOn::Mix, &cfg, &result).is_empty());
     }
 
     #[test]

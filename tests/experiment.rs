@@ -1,7 +1,7 @@
 //! `latentdrive experiment` on the smoke plan, end to end: train, evaluate, table, curves;
 //! then again, which resumes (skips the finished run) instead of training twice; then with a
-//! larger budget, which trains the run on from its checkpoint. `--report-only` rewrites the
-//! tables from what finished.
+//! larger budget, which trains the run on from its checkpoint; a plan that gains a weather
+//! evaluates only the new cells. `--report-only` rewrites the tables from what finished.
 
 use latentdrive::experiment::{ResultRow, RunResult};
 use latentdrive_common::messages::{EpisodeRecord, read_csv};
@@ -114,6 +114,36 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         "the result is the one of before"
     );
     assert_eq!(episodes(&run_dir), curve, "nothing trained");
+    // The plan gains a weather: the trained run is evaluated on its new cells only, nothing
+    // is trained, and the cells of before stay as they were.
+    let plan = std::fs::read_to_string(&plan_path).unwrap().replace(
+        "eval_weathers = [\"clear\"]",
+        "eval_weathers = [\"clear\", \"sunset\"]",
+    );
+    std::fs::write(&plan_path, plan).unwrap();
+    let out = run();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let grown = result(&result_path);
+    assert_eq!(grown.evals[..2], first.evals[..]);
+    let added: Vec<(&str, &str)> = grown.evals[2..]
+        .iter()
+        .map(|e| (e.track.as_str(), e.weather.as_str()))
+        .collect();
+    assert_eq!(added, [("right-turn", "sunset"), ("left-turn", "sunset")]);
+    assert_eq!((grown.env_steps, grown.seconds), (first.env_steps, first.seconds));
+    assert_eq!(episodes(&run_dir), curve, "nothing trained");
+    assert_eq!(rows(&csv_path).len(), 4, "the table has the new cells");
+    // `--only` naming no run of the plan is an error that lists the configurations.
+    let out = experiment(&["--only", "paper/9"], &plan_path);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--only paper/9") && err.contains("configurations: paper"),
+        "{err}"
+    );
     // A larger budget continues the run from its checkpoint instead of starting over.
     assert_eq!(first.max_steps, Some(400));
     assert!(first.env_steps >= 400, "{}", first.env_steps);

@@ -22,7 +22,7 @@ pub enum EvalError {
 }
 
 /// `latentdrive eval`'s JSON.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 pub struct EvalReport {
     pub episodes: usize,
     pub success_rate: f64,
