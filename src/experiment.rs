@@ -338,7 +338,12 @@ pub fn run(
             _ => None,
         };
         if let Some(what) = what {
-            crate::progress!("[{}/{n}] {} / {} / seed {seed}: {what}", i + 1, pc.name, track);
+            crate::progress!(
+                "[{}/{n}] {} / {} / seed {seed}: {what}",
+                i + 1,
+                pc.name,
+                track
+            );
         } else {
             todo.push((i, cfg));
         }
@@ -1112,11 +1117,10 @@ mod tests {
     }
 
     #[test]
-    fn the_general_setting_is_the_best_one_on_the_mix() {
-        // config/general.toml repeats config/best.toml's keys (a configuration file has no
-        // base): they may differ only in the tracks and the encoder.
+    fn the_general_setting_is_the_studys_best_replay() {
+        // config/general.toml repeats the keys of the general plan's `best-replay` (a
+        // configuration file has no base): they may differ only in the run and the seeds.
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let best = Config::load(&root.join("config/best.toml")).unwrap();
         let general = Config::load(&root.join("config/general.toml")).unwrap();
         assert_eq!(
             general.sim.tracks,
@@ -1124,11 +1128,19 @@ mod tests {
         );
         assert!(!general.sim.tracks.contains(&TrackKind::HELD_OUT));
         latentdrive_perception::LatentEncoder::load(&root.join(&general.actor.encoder)).unwrap();
-        let mut same = general.clone();
-        same.sim.tracks = best.sim.tracks.clone();
-        same.actor.encoder = best.actor.encoder.clone();
-        same.run = best.run.clone();
-        assert_eq!(same, best);
+        let plan = load_plan(&root.join("config/plans/general.toml")).unwrap();
+        let pc = plan
+            .configs
+            .iter()
+            .find(|c| c.name == "best-replay")
+            .unwrap();
+        let mut study = run_config(&Config::default(), &plan, pc, TrainOn::Mix, 1).unwrap();
+        study.run = general.run.clone();
+        study.sim.track = general.sim.track;
+        study.actor.seed = general.actor.seed;
+        study.learner.seed = general.learner.seed;
+        study.replay.seed = general.replay.seed;
+        assert_eq!(study, general);
     }
 
     #[test]
@@ -1227,7 +1239,10 @@ mod tests {
         assert!(all.selects(&pc, 1) && all.selects(&pc, 3));
         assert!(f("Best wide").unwrap().selects(&pc, 2), "by name too");
         let two = f("best-wide/2").unwrap();
-        assert_eq!((two.to_string().as_str(), two.seed), ("best-wide/2", Some(2)));
+        assert_eq!(
+            (two.to_string().as_str(), two.seed),
+            ("best-wide/2", Some(2))
+        );
         assert!(two.selects(&pc, 2) && !two.selects(&pc, 3));
         assert!(!f("best").unwrap().selects(&pc, 2));
         assert!(f("best/two").unwrap_err().contains("not a seed"));

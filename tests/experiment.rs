@@ -134,14 +134,19 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         .map(|e| (e.track.as_str(), e.weather.as_str()))
         .collect();
     assert_eq!(added, [("right-turn", "sunset"), ("left-turn", "sunset")]);
-    assert_eq!((grown.env_steps, grown.seconds), (first.env_steps, first.seconds));
+    assert_eq!(
+        (grown.env_steps, grown.seconds),
+        (first.env_steps, first.seconds)
+    );
     assert_eq!(episodes(&run_dir), curve, "nothing trained");
     assert_eq!(rows(&csv_path).len(), 4, "the table has the new cells");
     // `--only` naming no run of the plan is an error that lists the configurations.
     let out = experiment(&["--only", "paper/9"], &plan_path);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success() && err.contains("--only paper/9") && err.contains("configurations: paper"),
+        !out.status.success()
+            && err.contains("--only paper/9")
+            && err.contains("configurations: paper"),
         "{err}"
     );
     // A larger budget continues the run from its checkpoint instead of starting over.
