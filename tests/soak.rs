@@ -62,8 +62,13 @@ fn sixty_four_actors_hold_memory_and_rates_steady() {
         (0.5..=2.0).contains(&ratio),
         "ingest {ratio:.2}× the limiter's rate: {r}"
     );
-    // The actors heed the flow signal: what the replay service holds back stays small.
-    assert!(f("max_pending_batches") <= 256.0, "{r}");
+    // The actors heed the flow signal: what the replay service holds back stays well under
+    // the bound past which it refuses batches (half of it; 101 batches in BENCHMARKS.md's
+    // 10-minute soak, 274 on a busy machine, where the signal takes seconds to act), and
+    // nothing is refused.
+    // (In batches of 64 transitions: config/default.toml's `actor.publish_batch`.)
+    let bound = (latentdrive_replay::ingest::MAX_HELD_TRANSITIONS / 64) as f64;
+    assert!(f("max_pending_batches") <= bound / 2.0, "{r}");
     assert!(f("max_waiting_queries") <= 8.0, "{r}");
     assert_eq!((f("gaps"), f("rejected")), (0.0, 0.0), "{r}");
     // A sample every second, both roles alive.
