@@ -86,8 +86,9 @@ pub fn run(base: &Config, args: SoakBenchArgs) -> Result<()> {
     stack.wait_for_statuses()?;
     let samples = drive(&mut stack, &args, csv.as_mut())?;
     let samples_per_insert = stack.cfg.replay.samples_per_insert;
+    let batch = stack.cfg.actor.publish_batch;
     drop(stack);
-    let report = report(&args, &samples, samples_per_insert)?;
+    let report = report(&args, &samples, samples_per_insert, batch)?;
     if args.json {
         crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
@@ -187,7 +188,12 @@ fn windows(samples: &[SoakSample], counter: fn(&SoakSample) -> u64) -> (f64, f64
     (median, if median > 0.0 { slowest / median } else { 0.0 })
 }
 
-fn report(args: &SoakBenchArgs, all: &[SoakSample], samples_per_insert: f64) -> Result<SoakReport> {
+fn report(
+    args: &SoakBenchArgs,
+    all: &[SoakSample],
+    samples_per_insert: f64,
+    batch: usize,
+) -> Result<SoakReport> {
     // Samples are in time order: the measurement is the tail after the warm-up.
     let start = all.partition_point(|s| s.t_s < args.warmup);
     let measured = &all[start..];
@@ -203,12 +209,16 @@ fn report(args: &SoakBenchArgs, all: &[SoakSample], samples_per_insert: f64) -> 
     let (ingest, ingest_slowest) = windows(measured, |s| s.accepted);
     let (sampled, sampled_slowest) = windows(measured, |s| s.sampled);
     let minutes = (last.t_s - first.t_s) / 60.0;
+    let max_pending = all.iter().map(|s| s.pending_batches).max().unwrap_or(0);
+    // Batches held back for the rate limiter are bounded memory by design (at most
+    // `MAX_HELD_TRANSITIONS`), not growth: the replay's allowance includes the largest queue.
+    let held_mb = (max_pending * batch * latentdrive_common::wire::TRANSITION_BYTES) as f64 / 1e6;
     let mut failures = Vec::new();
-    for (role, slope, start) in [
-        ("replay", replay_slope, first.replay_rss_mb),
-        ("learner", learner_slope, first.learner_rss_mb),
+    for (role, slope, start, held) in [
+        ("replay", replay_slope, first.replay_rss_mb, held_mb),
+        ("learner", learner_slope, first.learner_rss_mb, 0.0),
     ] {
-        let allowed = (GROWTH_SHARE * start).max(GROWTH_MB);
+        let allowed = (GROWTH_SHARE * start).max(GROWTH_MB) + held;
         if slope * minutes > allowed {
             failures.push(format!(
                 "{role} memory grew {:.1} MB over {:.1} min (allowed {allowed:.1})",
@@ -242,7 +252,7 @@ fn report(args: &SoakBenchArgs, all: &[SoakSample], samples_per_insert: f64) -> 
         samples_per_sec_median: sampled,
         samples_slowest_window: sampled_slowest,
         updates_per_sec: (last.updates - first.updates) as f64 / (last.t_s - first.t_s),
-        max_pending_batches: all.iter().map(|s| s.pending_batches).max().unwrap_or(0),
+        max_pending_batches: max_pending,
         max_waiting_queries: all.iter().map(|s| s.waiting_queries).max().unwrap_or(0),
         gaps: last.gaps,
         rejected: last.rejected,
@@ -339,7 +349,7 @@ mod tests {
             check: true,
             csv: None,
         };
-        let r = report(&args, &samples, 512.0).unwrap();
+        let r = report(&args, &samples, 512.0, 64).unwrap();
         assert_eq!(r.failures.len(), 2, "{:?}", r.failures);
         // Memory growth past the allowance is a failure too.
         let growing: Vec<SoakSample> = (0..=40)
@@ -348,7 +358,7 @@ mod tests {
                 ..at(t, 1000 * t as u64)
             })
             .collect();
-        let r = report(&args, &growing, 512.0).unwrap();
+        let r = report(&args, &growing, 512.0, 64).unwrap();
         assert_eq!(r.failures.len(), 1, "{:?}", r.failures);
         assert!(
             r.failures[0].starts_with("replay memory grew 40.0 MB"),
@@ -356,5 +366,16 @@ mod tests {
             r.failures
         );
         assert!((r.replay_rss_mb_per_min - 60.0).abs() < 1e-9);
+        // Unless the batches held back for the limiter account for it (1 200 batches of 64
+        // transitions of 544 bytes: 41.8 MB, with the 8 MB allowance past the 40 MB grown).
+        let holding: Vec<SoakSample> = growing
+            .iter()
+            .map(|s| SoakSample {
+                pending_batches: 1200,
+                ..s.clone()
+            })
+            .collect();
+        let r = report(&args, &holding, 512.0, 64).unwrap();
+        assert!(r.failures.is_empty(), "{:?}", r.failures);
     }
 }
