@@ -1177,20 +1177,7 @@ mod tests {
             std::fs::write(run.join("episodes.csv"), &csv).unwrap();
         }
         // Seed 1 finished, seed 2 is still training.
-        let result = RunResult {
-            config: "paper".into(),
-            track: "right-turn".into(),
-            seed: 1,
-            env_steps: 1000,
-            max_steps: Some(1000),
-            seconds: 1.0,
-            steps_to_90: None,
-            seconds_to_90: None,
-            steps_to_95: None,
-            seconds_to_95: None,
-            evals: vec![],
-            checkpoint: String::new(),
-        };
+        let result = trained("paper", "right-turn", vec![]);
         std::fs::write(
             run_dir(&plan, pc, TrainOn::Track(TrackKind::RightTurn), 1).join("result.json"),
             serde_json::to_vec(&result).unwrap(),
@@ -1225,6 +1212,24 @@ mod tests {
         assert!(check_plan(&plan(&["more actions", "more-actions"])).is_err());
         assert!(check_plan(&plan(&["(!)"])).is_err());
         assert!(check_plan(&plan(&[])).is_err());
+    }
+
+    /// A seed-1 run of 1 000 steps, trained, with these evaluations.
+    fn trained(config: &str, track: &str, evals: Vec<EvalReport>) -> RunResult {
+        RunResult {
+            config: config.into(),
+            track: track.into(),
+            seed: 1,
+            env_steps: 1000,
+            max_steps: Some(1000),
+            seconds: 1.0,
+            steps_to_90: None,
+            seconds_to_90: None,
+            steps_to_95: None,
+            seconds_to_95: None,
+            evals,
+            checkpoint: String::new(),
+        }
     }
 
     #[test]
@@ -1271,20 +1276,11 @@ tracks = ["straight", "hairpin"]
             weather: w.into(),
             ..Default::default()
         };
-        let mut result = RunResult {
-            config: "paper".into(),
-            track: "mix".into(),
-            seed: 1,
-            env_steps: 1000,
-            max_steps: Some(1000),
-            seconds: 1.0,
-            steps_to_90: None,
-            seconds_to_90: None,
-            steps_to_95: None,
-            seconds_to_95: None,
-            evals: vec![cell("straight", "clear"), cell("town", "sunset")],
-            checkpoint: "x/policy".into(),
-        };
+        let mut result = trained(
+            "paper",
+            "mix",
+            vec![cell("straight", "clear"), cell("town", "sunset")],
+        );
         use {TrackKind as T, Weather as W};
         // The mix's families and the held-out one, weather by weather, in the plan's order.
         assert_eq!(
