@@ -342,6 +342,9 @@ impl Watch {
     }
 }
 
+/// How far behind its offered pace the [`Pacer`] may fall and still catch up.
+const MAX_CATCH_UP: Duration = Duration::from_millis(100);
+
 /// Publishes the actors' batches in turn at an offered rate, and waits while the replay
 /// service asks them to.
 pub(crate) struct Pacer {
@@ -352,6 +355,8 @@ pub(crate) struct Pacer {
     next_actor: usize,
     /// Time spent waiting for the replay service.
     pub paused: Duration,
+    /// Time the pacer fell behind by more than [`MAX_CATCH_UP`], not made up.
+    lost: Duration,
 }
 
 impl Pacer {
@@ -363,6 +368,7 @@ impl Pacer {
             sent: 0,
             next_actor: 0,
             paused: Duration::ZERO,
+            lost: Duration::ZERO,
         }
     }
 
@@ -373,15 +379,25 @@ impl Pacer {
     /// Publishes the next batch if it is due, else sleeps a little (at most 5 ms).
     pub fn tick(&mut self, actors: &mut [Synthetic], watch: &Watch) -> Result<()> {
         if watch.blocked.load(Ordering::Relaxed) {
+            // Measured, not assumed: on a busy machine a 2 ms sleep lasts longer, and the
+            // uncounted rest would be sent as a burst when the replay service lets inserts on.
+            let slept = Instant::now();
             std::thread::sleep(Duration::from_millis(2));
-            self.paused += Duration::from_millis(2);
+            self.paused += slept.elapsed();
             return Ok(());
         }
         // Offered pace: batch `sent` is due at `sent / per_sec` seconds, not counting pauses.
         let due = Duration::from_secs_f64(self.sent as f64 / self.per_sec);
-        if let Some(wait) = due.checked_sub(self.start.elapsed() - self.paused) {
+        let active = self.start.elapsed() - self.paused - self.lost;
+        if let Some(wait) = due.checked_sub(active) {
             std::thread::sleep(wait.min(Duration::from_millis(5)));
             return Ok(());
+        }
+        // A pacer that was not scheduled for a while (a busy machine) does not make up the lost
+        // time in a burst, as actors stepping their environments would not: at most
+        // `MAX_CATCH_UP` of batches is sent late, the rest of the debt is forgotten.
+        if let Some(excess) = (active - due).checked_sub(MAX_CATCH_UP) {
+            self.lost += excess;
         }
         let n = actors.len();
         actors[self.next_actor % n].publish()?;
