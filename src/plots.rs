@@ -250,6 +250,8 @@ pub struct Grid<'a> {
 const CELL: (u32, u32) = (120, 40);
 const GRID_LEFT: u32 = 130;
 const GRID_TOP: u32 = 80;
+/// The grid's title font size.
+const TITLE_SIZE: u32 = 20;
 
 /// The colour of a percentage: red → yellow → green.
 fn heat(percent: f64) -> RGBColor {
@@ -264,10 +266,15 @@ fn heat(percent: f64) -> RGBColor {
 }
 
 impl Grid<'_> {
-    /// The chart's size in pixels.
+    /// The chart's size in pixels: the cells', or wider where the title needs it.
     fn size(&self) -> (u32, u32) {
+        register_font();
+        let title = ("sans-serif", TITLE_SIZE)
+            .into_font()
+            .box_size(self.title)
+            .map_or(0, |(w, _)| w + 40);
         (
-            GRID_LEFT + CELL.0 * self.columns.len() as u32 + 20,
+            (GRID_LEFT + CELL.0 * self.columns.len() as u32 + 20).max(title),
             GRID_TOP + CELL.1 * self.rows.len() as u32 + 20,
         )
     }
@@ -290,8 +297,12 @@ impl Grid<'_> {
                         text_anchor::VPos::Center,
                     ))
             };
-            root.draw(&Text::new(self.title, ((w / 2) as i32, 24), centred(20)))
-                .map_err(err)?;
+            root.draw(&Text::new(
+                self.title,
+                ((w / 2) as i32, 24),
+                centred(TITLE_SIZE),
+            ))
+            .map_err(err)?;
             let (cw, ch) = (CELL.0 as i32, CELL.1 as i32);
             let (left, top) = (GRID_LEFT as i32, GRID_TOP as i32);
             for (j, column) in self.columns.iter().enumerate() {
@@ -471,5 +482,32 @@ mod tests {
         assert_eq!(heat(0.0), RGBColor(240, 90, 90));
         assert_eq!(heat(100.0), RGBColor(90, 240, 90));
         assert_eq!(heat(50.0), RGBColor(240, 240, 90));
+    }
+
+    #[test]
+    fn a_long_title_widens_the_grid_and_is_drawn_whole() {
+        let title = "best-replay trained on mix: greedy success, 3 seeds, every family and weather";
+        let grid = Grid {
+            title,
+            rows: vec!["a".into()],
+            columns: vec!["x".into()],
+            values: vec![vec![Some(100.0)]],
+        };
+        let (w, h) = grid.size();
+        assert!(w > GRID_LEFT + CELL.0 + 20, "{w} px wide");
+        let buf = grid.render().unwrap();
+        // Ink in the title's band: none in the outer 10 px on either side (nothing clipped).
+        let dark = |x: u32, y: u32| {
+            let k = ((y * w + x) * 3) as usize;
+            buf[k] < 128
+        };
+        let inked: Vec<u32> = (0..w).filter(|&x| (8..40).any(|y| dark(x, y))).collect();
+        assert!(!inked.is_empty());
+        let (first, last) = (inked[0], inked[inked.len() - 1]);
+        assert!(
+            first >= 10 && last < w - 10,
+            "title ink from {first} to {last} of {w} px"
+        );
+        assert!(h > GRID_TOP);
     }
 }
