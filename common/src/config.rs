@@ -380,6 +380,10 @@ pub struct PerceptionConfig {
     /// Random photometric changes of training images (colour cast, brightness, contrast,
     /// desaturation, haze) so that the latent ignores weather-like changes.
     pub augment: bool,
+    /// Share of augmented training images also made dark but for a lamp-lit patch (low light).
+    pub augment_dark: f64,
+    /// Share of augmented training images also crossed by bright slanted streaks (rain-like).
+    pub augment_streaks: f64,
     /// What the model reads: "rgb" (the camera) or "labels" (the label autoencoder).
     pub input: PerceptionInput,
 }
@@ -396,6 +400,8 @@ impl Default for PerceptionConfig {
             seed: 7,
             threads: 0,
             augment: true,
+            augment_dark: 0.0,
+            augment_streaks: 0.0,
             input: PerceptionInput::Rgb,
         }
     }
@@ -423,6 +429,17 @@ impl PerceptionConfig {
         }
         if self.checkpoint_every == 0 {
             return Err(invalid("perception.checkpoint_every", "must be at least 1"));
+        }
+        for (key, share) in [
+            ("perception.augment_dark", self.augment_dark),
+            ("perception.augment_streaks", self.augment_streaks),
+        ] {
+            if !(0.0..=1.0).contains(&share) {
+                return Err(invalid(key, "must be a share in [0, 1]"));
+            }
+            if share > 0.0 && !self.augment {
+                return Err(invalid(key, "needs `augment = true`"));
+            }
         }
         Ok(())
     }
@@ -1076,6 +1093,12 @@ mod tests {
         assert!(aug.perception.augment);
         assert_eq!(aug.perception.train_steps, 2000);
         assert_eq!(aug.perception.learning_rate, 0.0005);
+        let low = Config::from_toml(include_str!("../../config/encoder-lowlight.toml")).unwrap();
+        assert_eq!(
+            (low.perception.augment_dark, low.perception.augment_streaks),
+            (0.3, 0.3)
+        );
+        assert_eq!(low.perception.train_steps, 3000);
     }
 
     #[test]
@@ -1120,6 +1143,14 @@ mod tests {
             ("[learner]\nthreads = 0\n", "learner.threads"),
             ("[actor]\noutbox_batches = 0\n", "actor.outbox_batches"),
             ("[eval]\nepisodes = 0\n", "eval.episodes"),
+            (
+                "[perception]\naugment_dark = 1.5\n",
+                "perception.augment_dark",
+            ),
+            (
+                "[perception]\naugment = false\naugment_streaks = 0.2\n",
+                "perception.augment_streaks",
+            ),
         ] {
             let err = Config::from_toml(text).unwrap_err();
             assert!(err.to_string().contains(key), "{text}: {err}");

@@ -5,10 +5,12 @@
 //! - [`dataset`]: the MCAP data set (Foxglove-readable), class statistics and loss weights.
 //! - [`collect`]: recording it from the simulator.
 //! - [`model`]: the architecture, layer by layer, and the loss.
-//! - [`train`], [`eval`]: training with checkpoints and resumption; IoU reports.
+//! - [`train`], [`eval`]: training with checkpoints and resumption; IoU reports;
+//!   [`augment`]: the low-light and streak changes of training images.
 //! - [`encoder`], [`store`]: the exported encoder (`encode(rgb, batch) -> [batch, 64]`) and
 //!   weight files; [`fast`]: its inference path (im2col + one matrix product per layer).
 
+pub mod augment;
 pub mod bench;
 pub mod collect;
 /// The data set format lives in a crate of its own (`latentdrive-dataset`), so that tools that

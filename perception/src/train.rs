@@ -5,6 +5,7 @@
 //! `encoder.safetensors` (the encoder alone, PyTorch naming), `manifest.json`, `metrics.csv`,
 //! `grid.png` and `checkpoint/` (weights, Adam's state, step) to resume from.
 
+use crate::augment::Extra;
 use crate::dataset::{
     Dataset, DatasetError, DatasetStats, Frame, class_weights, count_classes, read_dataset,
 };
@@ -99,19 +100,21 @@ struct CheckpointState {
 }
 
 /// A batch of frames as tensors: RGB `[B, 3, 128, 128]` and labels `[B, 128, 128]`.
-/// With `augment`, each image gets a random photometric change first (see [`augment`]).
+/// With `augment`, each image gets a random photometric change first (see [`augment`]), then
+/// the extra changes with their shares ([`Extra`]).
 pub fn batch_tensors(
     frames: &[&Frame],
     device: &Device,
-    mut augment_rng: Option<&mut Rng>,
+    mut augment: Option<(&mut Rng, Extra)>,
 ) -> (Tensor<4>, Tensor<3, Int>) {
     let mut rgb = Vec::with_capacity(frames.len() * RGB_BYTES);
     let mut labels = Vec::with_capacity(frames.len() * LABEL_BYTES);
     for f in frames {
         let at = rgb.len();
         rgb.extend_from_slice(&f.rgb);
-        if let Some(rng) = augment_rng.as_deref_mut() {
-            augment(&mut rgb[at..], rng);
+        if let Some((rng, extra)) = augment.as_mut() {
+            self::augment(&mut rgb[at..], rng);
+            extra.apply(&mut rgb[at..], rng);
         }
         labels.extend(f.labels.iter().map(|&c| c as i64));
     }
@@ -247,6 +250,7 @@ impl Trainer {
             // Photometric changes are the camera's: a label image is never altered.
             if self.cfg.augment && self.cfg.input == PerceptionInput::Rgb {
                 augment(&mut rgb[at..], &mut rng);
+                Extra::of(&self.cfg).apply(&mut rgb[at..], &mut rng);
             }
             labels.extend_from_slice(&f.labels);
         }
@@ -277,7 +281,8 @@ impl Trainer {
     /// Adam moments start over after it).
     pub fn burn_step_on(&mut self, frames: &[&Frame]) -> f32 {
         let mut rng = Rng::stream(self.cfg.seed ^ 0xA06, self.step);
-        let (x, y) = batch_tensors(frames, &self.device, self.cfg.augment.then_some(&mut rng));
+        let augment = self.cfg.augment.then_some((&mut rng, Extra::of(&self.cfg)));
+        let (x, y) = batch_tensors(frames, &self.device, augment);
         let model = self.model().clone();
         let loss = weighted_cross_entropy(model.logits(x), y, self.weights.clone());
         let value = loss.clone().into_scalar::<f32>();
