@@ -50,13 +50,11 @@ pub fn darken(rgb: &mut [u8], rng: &mut Rng) {
     let warm = rng.range(-0.1, 0.1);
     let tint = [1.0 + warm, 1.0, 1.0 - warm];
     let noise = rng.range(0.0, 0.03);
-    let mut pixel = 0usize;
-    for px in rgb.chunks_exact_mut(3) {
+    for (pixel, px) in rgb.chunks_exact_mut(3).enumerate() {
         let (x, y) = (
             (pixel % IMAGE_SIZE as usize) as f64,
             (pixel / IMAGE_SIZE as usize) as f64,
         );
-        pixel += 1;
         let d = (((x - cx) / rx).powi(2) + ((y - cy) / ry).powi(2)).sqrt();
         let beam = 1.0 - smoothstep(core, 1.0, d);
         let light = ambient + (peak - ambient) * beam;
