@@ -58,6 +58,10 @@ fn episodes(run: &Path) -> Vec<EpisodeRecord> {
 fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     let (dir, plan_path) = smoke_plan("experiment", &[]);
     let run = || experiment(&[], &plan_path);
+    let edit_plan = |from: &str, to: &str| {
+        let plan = std::fs::read_to_string(&plan_path).unwrap();
+        std::fs::write(&plan_path, plan.replace(from, to)).unwrap();
+    };
     let out = run();
     assert!(
         out.status.success(),
@@ -116,11 +120,10 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     assert_eq!(episodes(&run_dir), curve, "nothing trained");
     // The plan gains a weather: the trained run is evaluated on its new cells only, nothing
     // is trained, and the cells of before stay as they were.
-    let plan = std::fs::read_to_string(&plan_path).unwrap().replace(
+    edit_plan(
         "eval_weathers = [\"clear\"]",
         "eval_weathers = [\"clear\", \"sunset\"]",
     );
-    std::fs::write(&plan_path, plan).unwrap();
     let out = run();
     assert!(
         out.status.success(),
@@ -152,10 +155,7 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     // A larger budget continues the run from its checkpoint instead of starting over.
     assert_eq!(first.max_steps, Some(400));
     assert!(first.env_steps >= 400, "{}", first.env_steps);
-    let plan = std::fs::read_to_string(&plan_path)
-        .unwrap()
-        .replace("max_steps = 400", "max_steps = 1600");
-    std::fs::write(&plan_path, plan).unwrap();
+    edit_plan("max_steps = 400", "max_steps = 1600");
     let out = run();
     assert!(
         out.status.success(),

@@ -1,7 +1,7 @@
 //! The soak, short: 64 light actor sessions against one replay service and one learner for
 //! 40 s after a 20 s warm-up (`latentdrive bench soak`; the 10-minute run is the same command
 //! with its defaults, recorded in BENCHMARKS.md). Memory of both roles stays within the
-//! verdict's allowance, ingest and sampling never stall for 10 s, the sample queries waiting stay few, and
+//! verdict's allowance, ingest and sampling never stall for 10 s, few sample queries wait, and
 //! nothing is lost or refused.
 
 use std::process::{Command, Stdio};

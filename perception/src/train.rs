@@ -244,13 +244,14 @@ impl Trainer {
         let mut rng = Rng::stream(self.cfg.seed ^ 0xA06, self.step);
         let mut rgb = Vec::with_capacity(frames.len() * RGB_BYTES);
         let mut labels = Vec::with_capacity(frames.len() * LABEL_BYTES);
+        let extra = Extra::of(&self.cfg);
         for f in frames {
             let at = rgb.len();
             rgb.extend_from_slice(&model_input(self.cfg.input, f));
             // Photometric changes are the camera's: a label image is never altered.
             if self.cfg.augment && self.cfg.input == PerceptionInput::Rgb {
                 augment(&mut rgb[at..], &mut rng);
-                Extra::of(&self.cfg).apply(&mut rgb[at..], &mut rng);
+                extra.apply(&mut rgb[at..], &mut rng);
             }
             labels.extend_from_slice(&f.labels);
         }
