@@ -185,6 +185,10 @@ pub struct Agent {
     rng: Rng,
     novelty: Option<Novelty>,
     latents: Vec<Latent>,
+    /// Each env's action before its current latent (`None` at an episode's first step).
+    previous: Vec<Option<u8>>,
+    /// The network's input rows when it sees the previous action.
+    inputs: Vec<f32>,
     actions: Vec<usize>,
     greedy: Vec<usize>,
     nsteps: Vec<NStep>,
@@ -213,6 +217,8 @@ impl Agent {
             rng: Rng::stream(cfg.actor.seed, 0xAC70_0000 + id as u64),
             novelty,
             latents: vec![[0.0; LATENT_DIM]; n],
+            previous: vec![None; n],
+            inputs: Vec::new(),
             actions: vec![0; n],
             greedy: Vec::with_capacity(n),
             nsteps: (0..n)
@@ -254,11 +260,12 @@ impl Agent {
         &self.latents
     }
 
-    /// Chooses every env's action ε-greedily with `policy` (uniform without one).
+    /// Chooses every env's action ε-greedily with `policy` (uniform without one), which sees
+    /// each env's previous action too if its network takes it.
     pub fn act(&mut self, policy: Option<&QPolicy>, epsilon: f64) -> &[usize] {
-        let n = self.len();
         let greedy = policy.map(|p| {
-            p.greedy_into(self.latents.as_flattened(), n, &mut self.greedy);
+            let latents = self.latents.as_flattened();
+            p.greedy_after_into(latents, &self.previous, &mut self.inputs, &mut self.greedy);
             self.greedy.as_slice()
         });
         epsilon_greedy(
@@ -307,6 +314,7 @@ impl Agent {
             let t = Transition {
                 state: self.latents[i],
                 action: self.actions[i] as u8,
+                prev_action: self.previous[i],
                 reward: info.reward + bonus,
                 next_state: next[i],
                 done: info.terminated,
@@ -317,6 +325,7 @@ impl Agent {
                 policy_version: version,
             };
             self.nsteps[i].push_into(t, info.done(), transitions);
+            self.previous[i] = (!info.done()).then_some(self.actions[i] as u8);
             if info.done() {
                 ended.push(self.end_episode(i, info));
             }
@@ -346,6 +355,7 @@ impl Agent {
     /// Env `env`'s new episode begins at `latent`.
     pub fn restart(&mut self, env: usize, latent: Latent) {
         self.latents[env] = latent;
+        self.previous[env] = None;
     }
 
     /// Success rate over the last 100 episodes (0 before the first).
@@ -573,13 +583,17 @@ mod tests {
         assert_eq!(e.next, agent.scenario(1, 1));
         agent.restart(1, latent(20.0));
         assert_eq!(agent.latents()[1][0], 20.0);
+        assert_eq!((t[0].prev_action, t[1].prev_action), (None, None));
         // Env 0 runs to the step limit: a success.
-        agent.act(None, 1.0);
-        agent.observe(
+        let b = agent.act(None, 1.0).to_vec();
+        let (t, _) = agent.observe(
             &[info(2, 1.0, None), info(1, 1.0, None)],
             vec![latent(2.0), latent(21.0)],
             4,
         );
+        // Each transition names the action before its state; a new episode starts with none.
+        assert_eq!(t[0].prev_action, Some(a[0] as u8));
+        assert_eq!((t[0].action, t[1].prev_action), (b[0] as u8, None));
         agent.act(None, 1.0);
         let (_, ended) = agent.observe(
             &[info(3, 1.0, Some("limit")), info(2, 1.0, None)],
@@ -601,6 +615,43 @@ mod tests {
         let r = &summary.record;
         assert_eq!((r.length, r.success, r.env_steps), (3, true, 99));
         assert_eq!(r.episode, episode_id(7, 0, 0));
+    }
+
+    /// A network that sees the previous action gets each env's own: one whose only weights
+    /// read the previous action's one-hot repeats that action, every env its own.
+    #[test]
+    fn a_network_that_sees_the_previous_action_gets_each_envs_own() {
+        use latentdrive_policy::qnet::NetShape;
+        use safetensors::{Dtype, tensor::TensorView};
+        let shape = NetShape::new(&[], 3).unwrap().with_previous_action(true);
+        // The one layer, `[67, 3]`: zero but for an identity from the one-hot inputs.
+        let mut weight = vec![0f32; (LATENT_DIM + 3) * 3];
+        for k in 0..3 {
+            weight[(LATENT_DIM + k) * 3 + k] = 1.0;
+        }
+        let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let (w, b) = (bytes(&weight), bytes(&[0.0; 3]));
+        let views = [
+            (
+                "layers.0.weight",
+                TensorView::new(Dtype::F32, vec![LATENT_DIM + 3, 3], &w).unwrap(),
+            ),
+            (
+                "layers.0.bias",
+                TensorView::new(Dtype::F32, vec![3], &b).unwrap(),
+            ),
+        ];
+        let file = safetensors::serialize(views, None).unwrap();
+        let policy = QPolicy::from_bytes(&file, &shape).unwrap();
+        let mut agent = Agent::new(&cfg(16), 1);
+        agent.start(vec![latent(0.0); 16]);
+        let first = agent.act(None, 1.0).to_vec();
+        assert!(first.iter().any(|&a| a != first[0]), "{first:?}");
+        agent.observe(&[info(1, 1.0, None); 16], vec![latent(0.0); 16], 1);
+        assert_eq!(agent.act(Some(&policy), 0.0), first.as_slice());
+        // After an episode's end, no previous action: all zeros, ties go to action 0.
+        agent.observe(&[info(2, 1.0, Some("crash")); 16], vec![latent(0.0); 16], 1);
+        assert_eq!(agent.act(Some(&policy), 0.0), &[0; 16]);
     }
 
     #[test]

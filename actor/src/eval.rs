@@ -178,6 +178,10 @@ struct Lane {
     /// Whether it stepped since it was last booked.
     stepped: bool,
     latents: Vec<f32>,
+    /// Each environment's action before its current frame (`None` at an episode's start).
+    previous: Vec<Option<u8>>,
+    /// The policy's input rows, when it sees the previous action.
+    inputs: Vec<f32>,
     actions: Vec<usize>,
 }
 
@@ -218,6 +222,8 @@ impl Lane {
                         active: Vec::new(),
                         stepped: false,
                         latents: Vec::new(),
+                        previous: Vec::new(),
+                        inputs: Vec::new(),
                         actions: Vec::new(),
                     };
                     lane.start(own, first_episode + at);
@@ -235,6 +241,7 @@ impl Lane {
         self.scenarios = scenarios.to_vec();
         self.tallies = vec![EpisodeTally::default(); scenarios.len()];
         self.active = vec![true; scenarios.len()];
+        self.previous = vec![None; scenarios.len()];
         self.stepped = false;
     }
 
@@ -251,7 +258,12 @@ impl Lane {
         e.encoder
             .encode_into(self.env.rgb_batch(), n, &mut self.latents);
         debug_assert_eq!(self.latents.len(), n * LATENT_DIM);
-        e.policy.greedy_into(&self.latents, n, &mut self.actions);
+        e.policy.greedy_after_into(
+            &self.latents,
+            &self.previous,
+            &mut self.inputs,
+            &mut self.actions,
+        );
     }
 
     /// Steps every environment with its chosen action; finished episodes are parked on a
@@ -268,6 +280,9 @@ impl Lane {
             self.env.reset(&parked)?;
         }
         self.env.step(&self.actions)?;
+        for (before, &a) in self.previous.iter_mut().zip(&self.actions) {
+            *before = Some(a as u8);
+        }
         self.stepped = true;
         Ok(())
     }
@@ -388,9 +403,12 @@ pub fn drive_snapshots(
     let mut env = VecEnv::new(cfg.sim.clone(), &[scenario], Some(e.gpu.clone()))?;
     let mut shots = Vec::new();
     let every = every.max(1);
+    let (mut previous, mut inputs, mut greedy) = (None, Vec::new(), Vec::new());
     loop {
         let latent = encoder.encode(env.rgb_batch(), 1);
-        let action = policy.greedy(&latent, 1)[0];
+        policy.greedy_after_into(&latent, &[previous], &mut inputs, &mut greedy);
+        let action = greedy[0];
+        previous = Some(action as u8);
         let step = env.infos()[0].step;
         if step % every == 0 {
             shots.push(Snapshot {

@@ -704,6 +704,10 @@ pub struct LearnerConfig {
     /// Widths of the Q-network's hidden layers, input side first (the paper's 100, 50, 25, 15,
     /// 8).
     pub hidden: Vec<usize>,
+    /// The network also sees the previous action, one-hot after the latent (all zeros at an
+    /// episode's first step): what `sim.steer_change_penalty` charges depends on it. Off in the
+    /// paper. Needs one-step transitions (`actor.n_step = 1`).
+    pub previous_action: bool,
     /// Transitions per update (the paper's 512).
     pub batch_size: usize,
     /// Discount factor γ (the paper's 0.999).
@@ -738,6 +742,7 @@ impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
             hidden: vec![100, 50, 25, 15, 8],
+            previous_action: false,
             batch_size: 512,
             gamma: 0.999,
             learning_rate: 1e-4,
@@ -1000,9 +1005,19 @@ impl Config {
     }
 
     /// What no section can check alone: settings that would deadlock the rate limiter or can
-    /// never be sampled.
+    /// never be sampled, and a previous action that n-step transitions do not carry.
     fn validate_across_sections(&self) -> Result<(), ConfigError> {
         let (replay, learner) = (&self.replay, &self.learner);
+        if learner.previous_action && self.actor.n_step > 1 {
+            return Err(invalid(
+                "learner.previous_action",
+                format!(
+                    "needs one-step transitions (actor.n_step = 1, not {}): a transition \
+                     carries the action before its first state, not the one before its last",
+                    self.actor.n_step
+                ),
+            ));
+        }
         if learner.batch_size > replay.capacity {
             return Err(invalid(
                 "learner.batch_size",
@@ -1129,6 +1144,7 @@ mod tests {
         assert!(err.to_string().contains("replay.rate_tolerance"), "{err}");
         assert!(err.to_string().contains("at least 33"), "{err}");
         assert!(Config::from_toml("[replay]\nrate_tolerance = 33.0\n").is_ok());
+        assert!(Config::from_toml("[learner]\nprevious_action = true\n").is_ok());
         // With the limiter off, any tolerance of at least one insert will do.
         assert!(
             Config::from_toml("[replay]\nsamples_per_insert = 0.0\nrate_tolerance = 1.0\n").is_ok()
@@ -1150,6 +1166,10 @@ mod tests {
             (
                 "[perception]\naugment = false\naugment_streaks = 0.2\n",
                 "perception.augment_streaks",
+            ),
+            (
+                "[learner]\nprevious_action = true\n[actor]\nn_step = 3\n",
+                "learner.previous_action",
             ),
         ] {
             let err = Config::from_toml(text).unwrap_err();

@@ -18,6 +18,10 @@ pub struct Transition {
     pub state: Latent,
     /// Index into the action set.
     pub action: u8,
+    /// The action taken just before `state` (`None` at an episode's first step). The
+    /// previous action of `next_state` is `action` (previous-action inputs need one-step
+    /// transitions, `actor.n_step = 1`).
+    pub prev_action: Option<u8>,
     pub reward: f32,
     pub next_state: Latent,
     /// The episode terminated at `next_state` (crash or off-road): no bootstrap. A truncation by
@@ -41,6 +45,7 @@ impl Transition {
         Transition {
             state: [0.0; LATENT_DIM],
             action: 0,
+            prev_action: None,
             reward: 0.0,
             next_state: [0.0; LATENT_DIM],
             done: false,

@@ -36,7 +36,7 @@
 //! | 516    | 1    | action          | u8, < num_actions  |
 //! | 517    | 1    | done            | u8, 0 or 1         |
 //! | 518    | 1    | bootstrap_steps | u8, ≥ 1            |
-//! | 519    | 1    | reserved        | must be 0          |
+//! | 519    | 1    | prev_action     | u8, 0 = none, k + 1 = action k (< num_actions) |
 //! | 520    | 4    | actor           | u32                |
 //! | 524    | 4    | step            | u32                |
 //! | 528    | 8    | episode         | u64                |
@@ -58,7 +58,11 @@ use crate::transition::{LATENT_DIM, SampledTransition, Transition};
 /// The four bytes every message starts with.
 pub const MAGIC: [u8; 4] = *b"LDRV";
 /// The wire version this build writes and accepts.
-pub const WIRE_VERSION: u16 = 1;
+///
+/// Version 2: byte 519 of a transition record, reserved (0) in version 1, holds the previous
+/// action; 0 still means none, so the replay service's files of version-1 records read as
+/// transitions without one.
+pub const WIRE_VERSION: u16 = 2;
 /// Size of the message header.
 pub const HEADER_BYTES: usize = 24;
 /// Size of one encoded [`Transition`].
@@ -384,8 +388,8 @@ pub enum WireError {
     /// not 0, `bootstrap_steps` 0).
     #[error("bad {field} value {value} in item {index}")]
     BadFlag {
-        /// The field (`header.reserved`, `done`, `bootstrap_steps`, `transition.reserved`,
-        /// `weights.reserved`).
+        /// The field (`header.reserved`, `done`, `bootstrap_steps`, `prev_action` (above
+        /// `num_actions`), `weights.reserved`).
         field: &'static str,
         /// The value found.
         value: u8,
@@ -584,7 +588,7 @@ fn write_transition(t: &Transition, out: &mut Vec<u8>) {
     out.push(t.action);
     out.push(u8::from(t.done));
     out.push(t.bootstrap_steps);
-    out.push(0);
+    out.push(t.prev_action.map_or(0, |a| a + 1));
     out.extend_from_slice(&t.actor.to_le_bytes());
     out.extend_from_slice(&t.step.to_le_bytes());
     out.extend_from_slice(&t.episode.to_le_bytes());
@@ -954,10 +958,11 @@ fn read_transition(
     if bootstrap_steps == 0 {
         return Err(flag("bootstrap_steps", 0, index));
     }
-    let reserved = r.u8()?;
-    if reserved != 0 {
-        return Err(flag("transition.reserved", reserved, index));
-    }
+    let prev_action = match r.u8()? {
+        0 => None,
+        value if value - 1 < limits.num_actions => Some(value - 1),
+        value => return Err(flag("prev_action", value, index)),
+    };
     let actor = r.u32()?;
     let step = r.u32()?;
     let episode = r.u64()?;
@@ -965,6 +970,7 @@ fn read_transition(
     Ok(Transition {
         state,
         action,
+        prev_action,
         reward,
         next_state,
         done,
@@ -1138,7 +1144,7 @@ mod tests {
             latent(),
             latent(),
             finite_f32(),
-            0u8..3,
+            (0u8..3, prop::option::of(0u8..3)),
             any::<bool>(),
             1u8..=u8::MAX,
             any::<u32>(),
@@ -1151,7 +1157,7 @@ mod tests {
                     state,
                     next_state,
                     reward,
-                    action,
+                    (action, prev_action),
                     done,
                     bootstrap_steps,
                     actor,
@@ -1161,6 +1167,7 @@ mod tests {
                 )| Transition {
                     state,
                     action,
+                    prev_action,
                     reward,
                     next_state,
                     done,
@@ -1556,7 +1563,8 @@ mod tests {
             let (field, offset, value) = match which {
                 0 => ("done", 517, value),
                 1 => ("bootstrap_steps", 518, 0),
-                _ => ("transition.reserved", 519, value),
+                // 0 (none) to 3 (action 2) are the default 3 actions' previous actions.
+                _ => ("prev_action", 519, value.max(4)),
             };
             let (kind, mut bytes, record) = if sampled_kind {
                 let items = batch
@@ -1637,6 +1645,7 @@ mod tests {
         t.next_state[0] = 3.0;
         t.reward = -0.5;
         t.action = 2;
+        t.prev_action = Some(1);
         t.done = true;
         t.bootstrap_steps = 3;
         t.actor = 0x0102_0304;
@@ -1646,7 +1655,7 @@ mod tests {
         let bytes = encode_transitions(0xAABB_CCDD, 0x0011_2233_4455_6677, &[t.clone()]);
         assert_eq!(bytes.len(), HEADER_BYTES + 4 + TRANSITION_BYTES);
         assert_eq!(&bytes[0..4], b"LDRV");
-        assert_eq!(&bytes[4..6], &[1, 0]);
+        assert_eq!(&bytes[4..6], &[2, 0]);
         assert_eq!(bytes[6], 1);
         assert_eq!(bytes[7], 0);
         assert_eq!(&bytes[8..12], &[0xDD, 0xCC, 0xBB, 0xAA]);
@@ -1661,7 +1670,7 @@ mod tests {
         assert_eq!(&r[252..256], &2.0f32.to_le_bytes());
         assert_eq!(&r[256..260], &3.0f32.to_le_bytes());
         assert_eq!(&r[512..516], &(-0.5f32).to_le_bytes());
-        assert_eq!(&r[516..520], &[2, 1, 3, 0]);
+        assert_eq!(&r[516..520], &[2, 1, 3, 2]);
         assert_eq!(&r[520..524], &[0x04, 0x03, 0x02, 0x01]);
         assert_eq!(&r[524..528], &[0x08, 0x07, 0x06, 0x05]);
         assert_eq!(&r[528..536], &0x1112_1314_1516_1718u64.to_le_bytes());
@@ -1679,6 +1688,33 @@ mod tests {
             read_transition_record(&r[..543], 3),
             Err(WireError::LengthMismatch { .. })
         ));
+    }
+
+    /// Byte 519: 0 is no previous action (as version 1's reserved byte, so the replay
+    /// service's older files read), `k + 1` is action `k`, and it must name an action.
+    #[test]
+    fn the_previous_action_byte_names_an_action_or_none() {
+        let mut t = Transition::zeroed();
+        let mut record = Vec::new();
+        put_transition(&mut record, &t);
+        assert_eq!(record[519], 0);
+        assert_eq!(
+            read_transition_record(&record, 3).unwrap().prev_action,
+            None
+        );
+        t.prev_action = Some(2);
+        record.clear();
+        put_transition(&mut record, &t);
+        assert_eq!(record[519], 3);
+        assert_eq!(read_transition_record(&record, 3).unwrap(), t);
+        assert_eq!(
+            read_transition_record(&record, 2).unwrap_err(),
+            WireError::BadFlag {
+                field: "prev_action",
+                value: 3,
+                index: 0
+            }
+        );
     }
 
     #[test]

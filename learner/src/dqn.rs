@@ -12,7 +12,7 @@ use burn::prelude::*;
 use burn::tensor::Bytes;
 use latentdrive_common::Rng;
 use latentdrive_common::config::{Config, ConfigError, LearnerConfig};
-use latentdrive_common::transition::{LATENT_DIM, SampledTransition, Transition};
+use latentdrive_common::transition::{SampledTransition, Transition};
 use latentdrive_policy::folder::{WEIGHTS_FILE, write_atomic};
 use latentdrive_policy::qnet::{MAX_ACTIONS, NetShape, QNetError, QNetwork, QPolicy};
 use serde::{Deserialize, Serialize};
@@ -55,9 +55,11 @@ impl DqnConfig {
         self.shape().map(|_| ())
     }
 
-    /// The Q-network's shape: `learner.hidden` widths, one output per action.
+    /// The Q-network's shape: `learner.hidden` widths, one output per action, the previous
+    /// action in the input with `learner.previous_action`.
     pub fn shape(&self) -> Result<NetShape, DqnError> {
         NetShape::new(&self.learner.hidden, self.num_actions)
+            .map(|shape| shape.with_previous_action(self.learner.previous_action))
             .map_err(|e| DqnError::Network(e.to_string()))
     }
 }
@@ -202,6 +204,8 @@ struct BatchTensors {
 /// The learner's DQN: online and target networks, Adam and the update count.
 pub struct Dqn {
     cfg: DqnConfig,
+    /// The networks' shape (`cfg.shape()`).
+    shape: NetShape,
     /// Trained network, on the autodiff device.
     online: QNetwork,
     /// Frozen copy of `online` (plain device), refreshed every `target_update_period` updates.
@@ -217,11 +221,13 @@ impl Dqn {
         cfg.validate()?;
         let device = Device::default().autodiff();
         device.seed(cfg.learner.seed);
-        let online = QNetwork::new(&cfg.shape()?, &device);
+        let shape = cfg.shape()?;
+        let online = QNetwork::new(&shape, &device);
         let target = online.valid();
         let optimizer = adam(&cfg);
         Ok(Dqn {
             cfg,
+            shape,
             online,
             target,
             optimizer,
@@ -233,6 +239,11 @@ impl Dqn {
     /// The configuration.
     pub fn config(&self) -> &DqnConfig {
         &self.cfg
+    }
+
+    /// The networks' shape (their input width among it).
+    pub fn shape(&self) -> &NetShape {
+        &self.shape
     }
 
     /// Updates done so far.
@@ -304,9 +315,9 @@ impl Dqn {
         if batch.is_empty() {
             return Err(DqnError::Batch("empty".into()));
         }
-        let n = batch.len();
-        let mut states = Vec::with_capacity(n * LATENT_DIM);
-        let mut next_states = Vec::with_capacity(n * LATENT_DIM);
+        let (n, width) = (batch.len(), self.shape.input_width());
+        let mut states = Vec::with_capacity(n * width);
+        let mut next_states = Vec::with_capacity(n * width);
         let mut actions = Vec::with_capacity(n);
         let mut weights = Vec::with_capacity(n);
         let mut rewards = Vec::with_capacity(n);
@@ -328,8 +339,19 @@ impl Dqn {
                     item.weight
                 )));
             }
-            states.extend_from_slice(&t.state);
-            next_states.extend_from_slice(&t.next_state);
+            if t.prev_action
+                .is_some_and(|a| a as usize >= self.cfg.num_actions)
+            {
+                return Err(DqnError::Batch(format!(
+                    "item {i}: previous action {:?} of {} actions",
+                    t.prev_action, self.cfg.num_actions
+                )));
+            }
+            // One-step transitions (the configuration refuses n-step ones with the previous
+            // action): the action before `next_state` is `action`.
+            self.shape.push_input(&mut states, &t.state, t.prev_action);
+            self.shape
+                .push_input(&mut next_states, &t.next_state, Some(t.action));
             actions.push(t.action as i64);
             weights.push(item.weight);
             rewards.push(t.reward);
@@ -342,11 +364,11 @@ impl Dqn {
         let plain = self.device.clone().inner();
         let ad = &self.device;
         Ok(BatchTensors {
-            states: Tensor::from_data(TensorData::new(states, [n, LATENT_DIM]), ad),
+            states: Tensor::from_data(TensorData::new(states, [n, width]), ad),
             actions: Tensor::from_data(TensorData::new(actions, [n, 1]), ad),
             weights: Tensor::from_data(TensorData::new(weights, [n]), ad),
             rewards: Tensor::from_data(TensorData::new(rewards, [n]), &plain),
-            next_states: Tensor::from_data(TensorData::new(next_states, [n, LATENT_DIM]), &plain),
+            next_states: Tensor::from_data(TensorData::new(next_states, [n, width]), &plain),
             discounts: Tensor::from_data(TensorData::new(discounts, [n]), &plain),
         })
     }
@@ -366,20 +388,21 @@ impl Dqn {
         QPolicy::new(&self.online)
     }
 
-    /// Online Q-values of `batch` latents (row-major in and out), for diagnostics.
+    /// Online Q-values of `batch` input rows (row-major in and out; [`Dqn::shape`]'s
+    /// `push_input` builds them), for diagnostics.
     ///
     /// # Panics
     ///
-    /// If `latents.len() != batch * 64`.
+    /// If `latents.len() != batch * input_width`.
     pub fn q_values(&self, latents: &[f32], batch: usize) -> Vec<f32> {
         self.policy().q_values(latents, batch)
     }
 
-    /// Target-network Q-values of `batch` latents (row-major in and out), for diagnostics.
+    /// Target-network Q-values of `batch` input rows (row-major in and out), for diagnostics.
     ///
     /// # Panics
     ///
-    /// If `latents.len() != batch * 64`.
+    /// If `latents.len() != batch * input_width`.
     pub fn target_q_values(&self, latents: &[f32], batch: usize) -> Vec<f32> {
         QPolicy::new(&self.target).q_values(latents, batch)
     }
@@ -457,6 +480,7 @@ impl Dqn {
         })?;
         Ok(Dqn {
             cfg,
+            shape,
             online,
             target,
             optimizer,

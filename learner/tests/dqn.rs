@@ -79,6 +79,80 @@ fn one_hot(s: usize) -> [f32; 64] {
     x
 }
 
+// (b) One state, three actions, a cost for changing the action: r = 1 − ½·|a − previous| (no
+// cost at the first step), never ending. With γ = ½ keeping the action is best, V* = 2 and
+// Q*(previous p, a) = 1 − ½·|a − p| + γ·V*(a) = 2 − ½·|a − p| (all 2 at the first step).
+// The latent alone cannot tell these apart; with the previous action in the input it can.
+const SWITCH_GAMMA: f64 = 0.5;
+
+fn switching_batch() -> Vec<SampledTransition> {
+    let mut batch = Vec::new();
+    for previous in [None, Some(0u8), Some(1), Some(2)] {
+        for a in 0..3u8 {
+            let mut t = Transition::zeroed();
+            t.state = one_hot(0);
+            t.next_state = one_hot(0);
+            t.prev_action = previous;
+            t.action = a;
+            t.reward = 1.0 - 0.5 * previous.map_or(0.0, |p| (a as f32 - p as f32).abs());
+            batch.push(item(t, 1.0));
+        }
+    }
+    batch
+}
+
+fn switching_q_star(previous: Option<u8>, a: u8) -> f64 {
+    2.0 - 0.5 * previous.map_or(0.0, |p| (a as f64 - p as f64).abs())
+}
+
+/// The largest |Q − Q*| on the switching MDP after `updates` updates, and the greedy action
+/// after each previous action.
+fn train_switching(previous_action: bool, updates: usize) -> (f64, Vec<usize>) {
+    let cfg = DqnConfig {
+        num_actions: 3,
+        ..learner(LearnerConfig {
+            gamma: SWITCH_GAMMA,
+            learning_rate: 1e-3,
+            target_update_period: 100,
+            previous_action,
+            seed: 7,
+            ..LearnerConfig::default()
+        })
+    };
+    let mut dqn = Dqn::new(cfg).unwrap();
+    let batch = switching_batch();
+    for _ in 0..updates {
+        dqn.update(&batch).unwrap();
+    }
+    let previous = [None, Some(0u8), Some(1), Some(2)];
+    let mut rows = Vec::new();
+    for p in previous {
+        dqn.shape().push_input(&mut rows, &one_hot(0), p);
+    }
+    let q = dqn.q_values(&rows, previous.len());
+    let mut worst = 0.0f64;
+    for (i, p) in previous.into_iter().enumerate() {
+        for a in 0..3u8 {
+            worst = worst.max((q[i * 3 + a as usize] as f64 - switching_q_star(p, a)).abs());
+        }
+    }
+    (worst, dqn.policy().greedy(&rows, previous.len()))
+}
+
+#[test]
+fn with_the_previous_action_in_its_input_it_learns_what_changing_the_action_costs() {
+    let (worst, greedy) = train_switching(true, 4000);
+    // The smallest gap between Q* values is 0.5.
+    assert!(worst < 0.1, "max |Q − Q*| = {worst:.4}");
+    // Keep the action (at the first step any action is best; ties go to the lowest).
+    assert_eq!(greedy[1..], [0, 1, 2]);
+    // Without it the same DQN cannot: one Q-value per action for all four previous actions
+    // (its fixed point Q(a) = E[r | a] + γ·max Q: 1.5 for a = 1, 1.375 for the others).
+    let (worst, greedy) = train_switching(false, 4000);
+    assert!(worst > 0.3, "max |Q − Q*| = {worst:.4}");
+    assert!(greedy.iter().all(|&a| a == greedy[0]), "{greedy:?}");
+}
+
 #[test]
 fn converges_to_q_star_on_a_chain_mdp() {
     let cfg = DqnConfig {

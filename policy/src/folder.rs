@@ -133,6 +133,7 @@ pub fn load(path: &Path, fallback: &Config) -> Result<SavedPolicy, PolicyError> 
     let weights_path = dir.join(WEIGHTS_FILE);
     let bytes = fs::read(&weights_path).map_err(io_error(&weights_path))?;
     let policy = NetShape::new(&config.learner.hidden, config.sim.actions.len())
+        .map(|shape| shape.with_previous_action(config.learner.previous_action))
         .and_then(|shape| QPolicy::from_bytes(&bytes, &shape))
         .map_err(|source| PolicyError::Weights {
             path: weights_path,

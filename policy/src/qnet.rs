@@ -1,7 +1,11 @@
 //! The control model: an MLP from the 64-float latent to one Q-value per action, its weights
 //! files (safetensors), and [`QPolicy`], the inference-only copy that actors act with.
 //!
-//! Layers: 64 → hidden widths → `num_actions` ([`NetShape`]; the paper's hidden widths are
+//! Input: the latent, and for a network that sees the previous action (`learner.previous_action`)
+//! that action one-hot after it (all zeros at an episode's first step): 64 or 64 + `num_actions`
+//! floats a row ([`NetShape::push_input`] builds a row).
+//!
+//! Layers: input → hidden widths → `num_actions` ([`NetShape`]; the paper's hidden widths are
 //! [`HIDDEN`] = 100, 50, 25, 15, 8), ReLU between layers and none on the output. Tensors are
 //! named `layers.{i}.weight` (`[d_in, d_out]`, burn's layout) and `layers.{i}.bias`
 //! (`[d_out]`), `i` from 0, input side first.
@@ -72,12 +76,13 @@ pub struct QNetwork {
     layers: Vec<Linear>,
 }
 
-/// A network's shape: the widths of its hidden layers and the size of its action set (the
-/// input is always the [`LATENT_DIM`]-float latent).
+/// A network's shape: the widths of its hidden layers, the size of its action set, and
+/// whether its input holds the previous action after the [`LATENT_DIM`]-float latent.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct NetShape {
     hidden: Vec<usize>,
     num_actions: usize,
+    previous_action: bool,
 }
 
 impl NetShape {
@@ -95,7 +100,14 @@ impl NetShape {
         Ok(NetShape {
             hidden: hidden.to_vec(),
             num_actions,
+            previous_action: false,
         })
+    }
+
+    /// The same network seeing (or not) the previous action, one-hot, after the latent.
+    pub fn with_previous_action(mut self, previous_action: bool) -> NetShape {
+        self.previous_action = previous_action;
+        self
     }
 
     /// The paper's network for `num_actions` actions.
@@ -104,10 +116,18 @@ impl NetShape {
     }
 
     /// The shape a weights file's `layers.{i}.weight` tensors describe, for a reader that does
-    /// not know the widths beforehand (an actor takes the network the learner broadcasts). Only
-    /// the shape is read here; [`QNetwork::from_bytes`] then checks the file against it.
+    /// not know the widths beforehand (an actor takes the network the learner broadcasts): the
+    /// hidden widths, and from the first layer's input width whether it sees the previous
+    /// action. Only the shape is read here; [`QNetwork::from_bytes`] then checks the file
+    /// against it.
     pub fn of_file(bytes: &[u8], num_actions: usize) -> Result<NetShape, QNetError> {
         let file = SafeTensors::deserialize(bytes).map_err(|e| QNetError::Format(e.to_string()))?;
+        let first = "layers.0.weight";
+        let previous_action = match file.tensor(first).map(|t| t.shape().to_vec()) {
+            Ok(dims) if dims.len() == 2 && dims[0] == LATENT_DIM + num_actions => true,
+            // Anything else is checked against the latent-only shape as a whole.
+            _ => false,
+        };
         let mut hidden = Vec::new();
         while hidden.len() <= MAX_HIDDEN_LAYERS {
             let name = format!("layers.{}.weight", hidden.len() + 1);
@@ -128,7 +148,7 @@ impl NetShape {
                 }
             }
         }
-        NetShape::new(&hidden, num_actions)
+        Ok(NetShape::new(&hidden, num_actions)?.with_previous_action(previous_action))
     }
 
     /// The hidden widths, input side first.
@@ -141,9 +161,42 @@ impl NetShape {
         self.num_actions
     }
 
+    /// Whether the input holds the previous action after the latent.
+    pub fn previous_action(&self) -> bool {
+        self.previous_action
+    }
+
+    /// Floats per input row: the latent's, plus `num_actions` with the previous action.
+    pub fn input_width(&self) -> usize {
+        LATENT_DIM
+            + if self.previous_action {
+                self.num_actions
+            } else {
+                0
+            }
+    }
+
+    /// Appends one input row to `out`: `latent`, then, for a network that sees the previous
+    /// action, `previous` one-hot (all zeros for `None`, an episode's first step).
+    ///
+    /// # Panics
+    ///
+    /// If `latent` is not [`LATENT_DIM`] floats or `previous` is not an action.
+    pub fn push_input(&self, out: &mut Vec<f32>, latent: &[f32], previous: Option<u8>) {
+        assert_eq!(latent.len(), LATENT_DIM, "a latent is {LATENT_DIM} floats");
+        out.extend_from_slice(latent);
+        if self.previous_action {
+            let at = out.len();
+            out.resize(at + self.num_actions, 0.0);
+            if let Some(a) = previous {
+                out[at + a as usize] = 1.0;
+            }
+        }
+    }
+
     /// `(d_in, d_out)` of each layer, input side first.
     fn layer_dims(&self) -> Vec<(usize, usize)> {
-        let mut widths = vec![LATENT_DIM];
+        let mut widths = vec![self.input_width()];
         widths.extend(&self.hidden);
         widths.push(self.num_actions);
         widths.windows(2).map(|w| (w[0], w[1])).collect()
@@ -187,7 +240,7 @@ impl QNetwork {
         QNetwork { layers }
     }
 
-    /// Q-values `[batch, num_actions]` of latents `[batch, 64]`.
+    /// Q-values `[batch, num_actions]` of inputs `[batch, input_width]` ([`NetShape::push_input`]).
     pub fn forward(&self, latents: Tensor<2>) -> Tensor<2> {
         let last = self.layers.len() - 1;
         let mut x = latents;
@@ -207,15 +260,19 @@ impl QNetwork {
             .iter()
             .map(|l| l.weight.val().dims()[1])
             .collect();
+        let num_actions = dims[dims.len() - 1];
+        let input = self.layers[0].weight.val().dims()[0];
         NetShape {
             hidden: dims[..dims.len() - 1].to_vec(),
-            num_actions: dims[dims.len() - 1],
+            num_actions,
+            previous_action: input == LATENT_DIM + num_actions,
         }
     }
 
-    /// The layer widths, e.g. `mlp 64-100-50-25-15-8-3 relu`.
+    /// The layer widths, e.g. `mlp 64-100-50-25-15-8-3 relu` (`mlp 67-…` with the previous
+    /// action).
     pub fn architecture(&self) -> String {
-        let mut widths = vec![LATENT_DIM];
+        let mut widths = vec![self.layers[0].weight.val().dims()[0]];
         widths.extend(self.layers.iter().map(|l| l.weight.val().dims()[1]));
         let widths: Vec<String> = widths.iter().map(usize::to_string).collect();
         format!("mlp {} relu", widths.join("-"))
@@ -333,7 +390,7 @@ pub fn argmax(values: &[f32]) -> usize {
 pub struct QPolicy {
     /// `(d_in, d_out, weight [d_in × d_out] row-major, bias [d_out])` per layer, input first.
     layers: Vec<(usize, usize, Vec<f32>, Vec<f32>)>,
-    num_actions: usize,
+    shape: NetShape,
     /// The two activation buffers of the forward pass.
     scratch: Mutex<[Vec<f32>; 2]>,
 }
@@ -342,7 +399,7 @@ impl Clone for QPolicy {
     fn clone(&self) -> Self {
         QPolicy {
             layers: self.layers.clone(),
-            num_actions: self.num_actions,
+            shape: self.shape.clone(),
             scratch: Mutex::default(),
         }
     }
@@ -366,7 +423,7 @@ impl QPolicy {
             .collect();
         QPolicy {
             layers,
-            num_actions: net.num_actions(),
+            shape: net.shape(),
             scratch: Mutex::default(),
         }
     }
@@ -386,26 +443,33 @@ impl QPolicy {
 
     /// Size of the action set.
     pub fn num_actions(&self) -> usize {
-        self.num_actions
+        self.shape.num_actions
     }
 
-    /// Q-values of `batch` latents given row-major (`batch × 64` floats), returned row-major
-    /// (`batch × num_actions`).
+    /// The network's shape (its input width: [`NetShape::input_width`]).
+    pub fn shape(&self) -> &NetShape {
+        &self.shape
+    }
+
+    /// Q-values of `batch` inputs given row-major (`batch × input_width` floats: the latents,
+    /// with the previous action if the network sees it, [`NetShape::push_input`]), returned
+    /// row-major (`batch × num_actions`).
     ///
     /// # Panics
     ///
-    /// If `latents.len() != batch * 64`.
+    /// If `latents.len() != batch * input_width`.
     pub fn q_values(&self, latents: &[f32], batch: usize) -> Vec<f32> {
-        let mut out = Vec::with_capacity(batch * self.num_actions);
+        let mut out = Vec::with_capacity(batch * self.shape.num_actions);
         self.forward(latents, batch, |q| out.extend_from_slice(q));
         out
     }
 
-    /// The greedy action of each latent (argmax of its Q-values; ties go to the lowest index).
+    /// The greedy action of each input row (argmax of its Q-values; ties go to the lowest
+    /// index).
     ///
     /// # Panics
     ///
-    /// If `latents.len() != batch * 64`.
+    /// If `latents.len() != batch * input_width`.
     pub fn greedy(&self, latents: &[f32], batch: usize) -> Vec<usize> {
         let mut out = Vec::with_capacity(batch);
         self.greedy_into(latents, batch, &mut out);
@@ -416,19 +480,52 @@ impl QPolicy {
     /// the batch's size).
     pub fn greedy_into(&self, latents: &[f32], batch: usize, out: &mut Vec<usize>) {
         out.clear();
-        let k = self.num_actions;
+        let k = self.shape.num_actions;
         self.forward(latents, batch, |q| {
             out.extend(q.chunks_exact(k).map(argmax))
         });
+    }
+
+    /// The greedy action of each latent (`latents`: row-major, [`LATENT_DIM`] floats each) after
+    /// its previous action (`previous`, one per latent, `None` at an episode's first step), for
+    /// a network that sees it; a latent-only network ignores `previous`. `inputs` holds the
+    /// rows ([`NetShape::push_input`]); `out` is cleared first. No allocation once the buffers
+    /// have the batch's size.
+    ///
+    /// # Panics
+    ///
+    /// If `latents.len() != previous.len() * 64` or a previous action is not an action.
+    pub fn greedy_after_into(
+        &self,
+        latents: &[f32],
+        previous: &[Option<u8>],
+        inputs: &mut Vec<f32>,
+        out: &mut Vec<usize>,
+    ) {
+        let batch = previous.len();
+        if !self.shape.previous_action {
+            return self.greedy_into(latents, batch, out);
+        }
+        assert_eq!(
+            latents.len(),
+            batch * LATENT_DIM,
+            "one latent per previous action"
+        );
+        inputs.clear();
+        for (latent, before) in latents.chunks_exact(LATENT_DIM).zip(previous) {
+            self.shape.push_input(inputs, latent, *before);
+        }
+        self.greedy_into(inputs, batch, out);
     }
 
     /// The forward pass; `take` sees the Q-values (`batch × num_actions`, row-major).
     fn forward(&self, latents: &[f32], batch: usize, take: impl FnOnce(&[f32])) {
         assert_eq!(
             latents.len(),
-            batch * LATENT_DIM,
-            "q_values: {} floats for a batch of {batch} latents",
-            latents.len()
+            batch * self.shape.input_width(),
+            "q_values: {} floats for a batch of {batch} rows of {}",
+            latents.len(),
+            self.shape.input_width()
         );
         let mut guard = self.scratch.lock().unwrap_or_else(|p| p.into_inner());
         let [a, b] = &mut *guard;
@@ -480,6 +577,7 @@ mod tests {
             NetShape::paper(5).unwrap(),
             NetShape::new(&[256, 256], 7).unwrap(),
             NetShape::new(&[], 3).unwrap(),
+            NetShape::paper(5).unwrap().with_previous_action(true),
         ] {
             let net = QNetwork::new(&shape, &Device::default());
             let names: Vec<String> = net
@@ -512,6 +610,8 @@ mod tests {
             NetShape::paper(3).unwrap(),
             NetShape::new(&[256, 128], 5).unwrap(),
             NetShape::new(&[], 2).unwrap(),
+            NetShape::paper(5).unwrap().with_previous_action(true),
+            NetShape::new(&[], 2).unwrap().with_previous_action(true),
         ] {
             let bytes = QNetwork::new(&shape, &Device::default()).to_bytes();
             assert_eq!(
@@ -526,5 +626,39 @@ mod tests {
         assert!(QPolicy::from_any_bytes(&bytes, 5).is_err());
         assert!(QPolicy::from_bytes(&bytes, &NetShape::new(&[256], 3).unwrap()).is_err());
         assert!(NetShape::of_file(b"not a file", 3).is_err());
+        // A network without the previous action is not one with it, nor the other way round.
+        let seeing = NetShape::paper(3).unwrap().with_previous_action(true);
+        assert!(QPolicy::from_bytes(&bytes, &seeing).is_err());
+        let bytes = QNetwork::new(&seeing, &Device::default()).to_bytes();
+        assert!(QPolicy::from_bytes(&bytes, &NetShape::paper(3).unwrap()).is_err());
+        assert!(QPolicy::from_any_bytes(&bytes, 5).is_err());
+    }
+
+    #[test]
+    fn an_input_row_is_the_latent_then_the_previous_action_one_hot() {
+        let latent: Vec<f32> = (0..LATENT_DIM).map(|i| i as f32).collect();
+        let plain = NetShape::paper(3).unwrap();
+        let seeing = plain.clone().with_previous_action(true);
+        assert_eq!((plain.input_width(), seeing.input_width()), (64, 67));
+        let mut row = Vec::new();
+        plain.push_input(&mut row, &latent, Some(2));
+        assert_eq!(row, latent);
+        for (previous, tail) in [
+            (None, [0.0, 0.0, 0.0]),
+            (Some(0), [1.0, 0.0, 0.0]),
+            (Some(2), [0.0, 0.0, 1.0]),
+        ] {
+            row.clear();
+            seeing.push_input(&mut row, &latent, previous);
+            assert_eq!(&row[..LATENT_DIM], latent.as_slice());
+            assert_eq!(&row[LATENT_DIM..], &tail);
+        }
+        // The one-hot reaches the Q-values: a network that sees it answers differently.
+        let policy = QPolicy::new(&QNetwork::new(&seeing, &Device::default()));
+        let mut rows = Vec::new();
+        seeing.push_input(&mut rows, &latent, None);
+        seeing.push_input(&mut rows, &latent, Some(1));
+        let q = policy.q_values(&rows, 2);
+        assert_ne!(q[..3], q[3..]);
     }
 }

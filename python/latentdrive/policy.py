@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _latentdrive
+from .env import LATENT as LATENT_WIDTH
 from .env import LatentDriveEnv
 
 WEIGHTS_FILE = "online.safetensors"
@@ -144,11 +145,28 @@ class Policy:
         """The steering values of its action set."""
         return list(self.config["sim"]["actions"])
 
-    def act(self, obs) -> int | np.ndarray:
-        """The greedy action of a latent (``[64]``: an int) or of a batch (``[n, 64]``)."""
+    @property
+    def sees_previous_action(self) -> bool:
+        """Whether its network also takes the previous action (``learner.previous_action``):
+        the latent, then the previous action one-hot."""
+        return self.network[0].in_features == LATENT_WIDTH + len(self.actions)
+
+    def act(self, obs, previous=None) -> int | np.ndarray:
+        """The greedy action of a latent (``[64]``: an int) or of a batch (``[n, 64]``).
+        A network that sees the previous action gets ``previous`` (an action index, or one per
+        row; ``None`` at an episode's first step) one-hot after each latent; other networks
+        ignore it."""
         import torch
 
-        x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        obs = np.asarray(obs, dtype=np.float32)
+        if self.sees_previous_action:
+            rows = np.atleast_2d(obs)
+            before = np.zeros((rows.shape[0], len(self.actions)), dtype=np.float32)
+            if previous is not None:
+                before[np.arange(rows.shape[0]), np.atleast_1d(previous)] = 1.0
+            rows = np.concatenate([rows, before], axis=1)
+            obs = rows[0] if obs.ndim == 1 else rows
+        x = torch.as_tensor(obs)
         with torch.no_grad():
             q = self.network(x.unsqueeze(0) if x.ndim == 1 else x)
         a = q.argmax(dim=1).numpy()

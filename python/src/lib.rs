@@ -7,7 +7,6 @@
 //! PyTorch loader (`latentdrive.policy`).
 
 use latentdrive_common::config::Config;
-use latentdrive_common::transition::LATENT_DIM;
 use latentdrive_perception::LatentEncoder;
 use latentdrive_policy::folder;
 use latentdrive_sim::{Gpu, Scenario, StepInfo, VecEnv};
@@ -163,15 +162,18 @@ impl Sim {
 }
 
 /// The Q-values the Rust policy of the folder `policy` gives `latents` (little-endian float32
-/// bytes, `batch × 64`): `batch × actions` floats, row-major, as little-endian float32 bytes.
+/// bytes, `batch × 64`, with the previous action one-hot after each latent for a network that
+/// sees it): `batch × actions` floats, row-major, as little-endian float32 bytes.
 /// The reference that the package's PyTorch loader is tested against.
 #[pyfunction]
 fn q_values<'py>(py: Python<'py>, policy: &str, latents: &[u8]) -> PyResult<Bound<'py, PyBytes>> {
     let saved = folder::load(Path::new(policy), &Config::default()).map_err(value_error)?;
-    let row = 4 * LATENT_DIM;
+    // 64 floats a row, or 64 + actions for a network that also sees the previous action.
+    let width = saved.policy.shape().input_width();
+    let row = 4 * width;
     if latents.is_empty() || !latents.len().is_multiple_of(row) {
         return Err(value_error(format!(
-            "latents must be a whole number of rows of {LATENT_DIM} float32, not {} bytes",
+            "latents must be a whole number of rows of {width} float32, not {} bytes",
             latents.len()
         )));
     }
