@@ -100,3 +100,54 @@ def test_greedy_evaluation_reproduces_latentdrive_eval(name, track, weather, epi
     for key in ("mean_return", "own_lane_fraction", "mean_abs_dsteer"):
         assert ours[key] == pytest.approx(theirs[key], rel=1e-6, abs=1e-9), (key, ours, theirs)
     assert [row[0] for row in ours["per_episode"]] == list(range(EVAL_SEED, EVAL_SEED + episodes))
+
+
+def _write_safetensors(path, tensors: dict, architecture: str) -> None:
+    """A safetensors file of float32 tensors (the format: header length, JSON header, data)."""
+    header, body = {"__metadata__": {"architecture": architecture}}, b""
+    for name, value in tensors.items():
+        data = np.ascontiguousarray(value, dtype="<f4").tobytes()
+        header[name] = {
+            "dtype": "F32",
+            "shape": list(value.shape),
+            "data_offsets": [len(body), len(body) + len(data)],
+        }
+        body += data
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)
+    path.write_bytes(len(text).to_bytes(8, "little") + text + body)
+
+
+def test_a_network_that_sees_the_previous_action_gets_it_one_hot(tmp_path):
+    # One layer, 64 + 3 inputs to 3 actions: zero but for an identity from the one-hot of the
+    # previous action (it repeats it), and a small pull of latent[0] toward action 2.
+    weight = np.zeros((67, 3), np.float32)
+    weight[64 + np.arange(3), np.arange(3)] = 1.0
+    weight[0, 2] = 0.1
+    _write_safetensors(
+        tmp_path / "online.safetensors",
+        {"layers.0.weight": weight, "layers.0.bias": np.zeros(3, np.float32)},
+        "mlp 67-3 relu",
+    )
+    (tmp_path / "config.toml").write_text(
+        '[sim]\nactions = [-0.4, 0.0, 0.4]\n[actor]\nencoder = "models/encoder-default"\n'
+        "[learner]\nhidden = []\nprevious_action = true\n"
+    )
+    policy = load_policy(str(tmp_path))
+    assert policy.sees_previous_action
+    latent = np.zeros(64, np.float32)
+    assert [policy.act(latent, previous=k) for k in range(3)] == [0, 1, 2]
+    # No previous action (an episode's first step): all zeros, ties go to the first action.
+    assert policy.act(latent) == 0
+    assert list(policy.act(np.zeros((3, 64)), previous=[2, 0, 1])) == [2, 0, 1]
+    # The Rust policy takes the same rows: the latent, then the previous action one-hot.
+    rows = np.random.default_rng(1).normal(0, 2, (4, 64))
+    rows = np.concatenate([rows, np.eye(3)[[0, 1, 2, 0]]], axis=1).astype("<f4")
+    rust = np.frombuffer(_latentdrive.q_values(str(tmp_path), rows.tobytes()), "<f4")
+    import torch
+
+    with torch.no_grad():
+        q = policy.network(torch.from_numpy(rows)).numpy()
+    np.testing.assert_allclose(q, rust.reshape(4, 3), rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="rows of 67"):
+        _latentdrive.q_values(str(tmp_path), np.zeros(64, "<f4").tobytes())
