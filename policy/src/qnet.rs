@@ -123,10 +123,10 @@ impl NetShape {
     pub fn of_file(bytes: &[u8], num_actions: usize) -> Result<NetShape, QNetError> {
         let file = SafeTensors::deserialize(bytes).map_err(|e| QNetError::Format(e.to_string()))?;
         let first = "layers.0.weight";
+        // A first layer of any other shape is checked as a latent-only one, as a whole.
         let previous_action = match file.tensor(first).map(|t| t.shape().to_vec()) {
-            Ok(dims) if dims.len() == 2 && dims[0] == LATENT_DIM + num_actions => true,
-            // Anything else is checked against the latent-only shape as a whole.
-            _ => false,
+            Ok(dims) => dims.len() == 2 && input_sees_previous_action(dims[0], num_actions),
+            Err(_) => false,
         };
         let mut hidden = Vec::new();
         while hidden.len() <= MAX_HIDDEN_LAYERS {
@@ -213,6 +213,11 @@ impl NetShape {
     }
 }
 
+/// Whether a first layer `input` floats wide reads the previous action after the latent.
+fn input_sees_previous_action(input: usize, num_actions: usize) -> bool {
+    input == LATENT_DIM + num_actions
+}
+
 /// A parameter with a fixed id. burn keys optimizer state by parameter id and ids are random
 /// by default; fixed ids let a network rebuilt from a checkpoint pick up its saved Adam moments.
 fn with_id<const D: usize>(param: Param<Tensor<D>>, id: u64) -> Param<Tensor<D>> {
@@ -265,7 +270,7 @@ impl QNetwork {
         NetShape {
             hidden: dims[..dims.len() - 1].to_vec(),
             num_actions,
-            previous_action: input == LATENT_DIM + num_actions,
+            previous_action: input_sees_previous_action(input, num_actions),
         }
     }
 
