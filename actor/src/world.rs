@@ -4,14 +4,21 @@
 //! The environments may run in two lanes (`actor.lanes`): the second lane's cameras render while
 //! the first lane's frames are encoded. Every environment's frame, latent and step are what one
 //! lane gives; only the order in which the work is done changes.
+//!
+//! With `actor.augment_dark` or `actor.augment_streaks`, the encoder sees changed copies of the
+//! training frames (perception's low-light and streak augmentations), each env drawing from its
+//! own random stream: the frames the envs show stay as rendered, and lanes and restarts still
+//! change nothing.
 
 use crate::agent::{Agent, Ended};
+use latentdrive_common::Rng;
 use latentdrive_common::config::Config;
 use latentdrive_common::net::Clock;
 use latentdrive_common::status::ActorTimes;
 use latentdrive_common::transition::{LATENT_DIM, Latent};
 use latentdrive_perception::LatentEncoder;
-use latentdrive_sim::{Episode, Gpu, Scenario, SimError, StepInfo, VecEnv};
+use latentdrive_perception::augment::Extra;
+use latentdrive_sim::{Episode, Gpu, RGB_BYTES, Scenario, SimError, StepInfo, VecEnv};
 use std::sync::Arc;
 
 /// The environments and the encoder: actions in, step reports and latents out, through buffers
@@ -25,6 +32,55 @@ pub struct World {
     /// Each lane's latents, flat.
     flat: [Vec<f32>; 2],
     rgb: Vec<u8>,
+    /// What the encoder's frames go through first, when the config asks for changes.
+    changes: Option<FrameChanges>,
+}
+
+/// The training frames' changes before they are encoded: each env's own random stream and
+/// a changed copy of each lane's frames.
+struct FrameChanges {
+    extra: Extra,
+    rngs: Vec<Rng>,
+    frames: [Vec<u8>; 2],
+}
+
+/// Stream of the frame changes' generators (an env's is seeded by its first scenario's seed,
+/// which is distinct across actors and envs).
+const CHANGES_STREAM: u64 = 0xF4A3_0000;
+
+impl FrameChanges {
+    fn of(cfg: &Config, scenarios: &[Scenario]) -> Option<FrameChanges> {
+        let extra = Extra {
+            dark: cfg.actor.augment_dark,
+            streaks: cfg.actor.augment_streaks,
+        };
+        (extra != Extra::default()).then(|| FrameChanges {
+            extra,
+            rngs: scenarios
+                .iter()
+                .map(|s| Rng::stream(s.seed, CHANGES_STREAM))
+                .collect(),
+            frames: [Vec::new(), Vec::new()],
+        })
+    }
+}
+
+/// What the encoder sees of `rgb`, the frames of `envs` in order: `rgb` itself without
+/// changes, else a changed copy in buffer `slot`.
+fn seen<'a>(
+    changes: &'a mut Option<FrameChanges>,
+    rgb: &'a [u8],
+    envs: impl Iterator<Item = usize>,
+    slot: usize,
+) -> &'a [u8] {
+    let Some(c) = changes else { return rgb };
+    let copy = &mut c.frames[slot];
+    copy.clear();
+    copy.extend_from_slice(rgb);
+    for (frame, env) in copy.chunks_exact_mut(RGB_BYTES).zip(envs) {
+        c.extra.apply(frame, &mut c.rngs[env]);
+    }
+    copy
 }
 
 impl World {
@@ -49,6 +105,7 @@ impl World {
             infos: Vec::with_capacity(n),
             flat: [Vec::new(), Vec::new()],
             rgb: Vec::new(),
+            changes: FrameChanges::of(cfg, scenarios),
         };
         world.gather_infos();
         Ok(world)
@@ -125,8 +182,12 @@ impl World {
     /// The latents of every env's current frame, into `into`.
     pub fn encode(&mut self, into: &mut Vec<Latent>) {
         into.clear();
-        for (lane, flat) in self.lanes.iter().zip(&mut self.flat) {
-            self.encoder.encode_into(lane.rgb_batch(), lane.len(), flat);
+        let mut first = 0;
+        for (slot, (lane, flat)) in self.lanes.iter().zip(&mut self.flat).enumerate() {
+            let envs = first..first + lane.len();
+            first = envs.end;
+            let rgb = seen(&mut self.changes, lane.rgb_batch(), envs, slot);
+            self.encoder.encode_into(rgb, lane.len(), flat);
             append_latents(flat, into);
         }
     }
@@ -158,14 +219,18 @@ impl World {
         a.step(first)?;
         clock.lap(&mut time.render_ms);
         let [flat_a, flat_b] = &mut self.flat;
-        let encoder = &self.encoder;
+        let (encoder, changes) = (&self.encoder, &mut self.changes);
         let (stepped, ()) = rayon::join(
             || b.step(second),
-            || encoder.encode_into(a.rgb_batch(), a.len(), flat_a),
+            || {
+                let rgb = seen(changes, a.rgb_batch(), 0..a.len(), 0);
+                encoder.encode_into(rgb, a.len(), flat_a)
+            },
         );
         stepped?;
         clock.lap(&mut time.overlap_ms);
-        encoder.encode_into(b.rgb_batch(), b.len(), flat_b);
+        let rgb = seen(changes, b.rgb_batch(), a.len()..a.len() + b.len(), 1);
+        encoder.encode_into(rgb, b.len(), flat_b);
         into.clear();
         append_latents(flat_a, into);
         append_latents(flat_b, into);
@@ -204,7 +269,8 @@ impl World {
             self.rgb.extend_from_slice(self.lanes[k].rgb(j));
         }
         let flat = &mut self.flat[0];
-        self.encoder.encode_into(&self.rgb, ended.len(), flat);
+        let rgb = seen(&mut self.changes, &self.rgb, ended.iter().map(|e| e.env), 0);
+        self.encoder.encode_into(rgb, ended.len(), flat);
         for (e, latent) in ended.iter().zip(flat.chunks_exact(LATENT_DIM)) {
             let mut l = [0f32; LATENT_DIM];
             l.copy_from_slice(latent);

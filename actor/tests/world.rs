@@ -1,6 +1,7 @@
 //! The actor's environments in two lanes (the second lane rendering while the first lane's
 //! frames are encoded) step, show and encode what one lane does: the same reports every step,
-//! the same latents, across episode ends and restarts.
+//! the same latents, across episode ends and restarts; with the training frames' changes
+//! (`actor.augment_*`) too, which reach the encoder and not the frames the envs show.
 
 use latentdrive_actor::agent::Agent;
 use latentdrive_actor::world::World;
@@ -23,7 +24,40 @@ fn world(lanes: usize, cfg: &mut Config, gpu: &std::sync::Arc<Gpu>) -> (World, A
 
 #[test]
 fn two_lanes_step_and_encode_as_one_lane() {
+    two_lanes_as_one(Config::default());
+}
+
+#[test]
+fn two_lanes_step_and_encode_as_one_lane_with_changed_frames() {
     let mut cfg = Config::default();
+    (cfg.actor.augment_dark, cfg.actor.augment_streaks) = (0.5, 0.5);
+    two_lanes_as_one(cfg);
+}
+
+#[test]
+fn changed_frames_reach_the_encoder_and_not_the_envs() {
+    let gpu = Gpu::new().unwrap();
+    let mut cfg = Config::default();
+    cfg.actor.envs = 4;
+    let (mut plain, _) = world(1, &mut cfg.clone(), &gpu);
+    let mut dark = cfg.clone();
+    dark.actor.augment_dark = 1.0;
+    let (mut darkened, _) = world(1, &mut dark, &gpu);
+    let (mut again, _) = world(1, &mut dark, &gpu);
+    let (p, d) = (plain.latents_now(), darkened.latents_now());
+    assert_eq!(d, again.latents_now(), "the changes are deterministic");
+    for i in 0..4 {
+        assert_eq!(
+            plain.rgb(i),
+            darkened.rgb(i),
+            "env {i}'s frame is as rendered"
+        );
+        let moved: f32 = p[i].iter().zip(&d[i]).map(|(a, b)| (a - b).abs()).sum();
+        assert!(moved > 0.1, "env {i}'s latent moved by only {moved}");
+    }
+}
+
+fn two_lanes_as_one(mut cfg: Config) {
     cfg.sim.track = TrackKind::RightTurn;
     cfg.actor.envs = 5; // lanes of 3 and 2
     let gpu = Gpu::new().unwrap();

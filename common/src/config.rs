@@ -850,6 +850,13 @@ pub struct ActorConfig {
     pub novelty_bonus: f64,
     /// Bits of the SimHash of the latent that novelty counts visits of.
     pub novelty_bits: usize,
+    /// Share of the training frames the actor makes dark, but for a lamp-lit patch, before it
+    /// encodes them (perception's low-light augmentation; 0: off). Evaluation never changes
+    /// frames.
+    pub augment_dark: f64,
+    /// Share of the training frames the actor crosses with bright slanted streaks (rain-like)
+    /// before it encodes them (0: off).
+    pub augment_streaks: f64,
     /// Seed of episodes and exploration; each actor mixes in its id.
     pub seed: u64,
 }
@@ -870,6 +877,8 @@ impl Default for ActorConfig {
             n_step: 1,
             novelty_bonus: 0.0,
             novelty_bits: 16,
+            augment_dark: 0.0,
+            augment_streaks: 0.0,
             seed: 3,
         }
     }
@@ -896,6 +905,8 @@ impl ActorConfig {
             ("actor.epsilon_start", self.epsilon_start),
             ("actor.epsilon_end", self.epsilon_end),
             ("actor.per_actor_epsilon_base", self.per_actor_epsilon_base),
+            ("actor.augment_dark", self.augment_dark),
+            ("actor.augment_streaks", self.augment_streaks),
         ] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(invalid(key, "must be in [0, 1]"));
@@ -1158,6 +1169,8 @@ mod tests {
             ("[learner]\nhuber_delta = -1.0\n", "learner.huber_delta"),
             ("[learner]\nthreads = 0\n", "learner.threads"),
             ("[actor]\noutbox_batches = 0\n", "actor.outbox_batches"),
+            ("[actor]\naugment_dark = -0.1\n", "actor.augment_dark"),
+            ("[actor]\naugment_streaks = 2.0\n", "actor.augment_streaks"),
             ("[eval]\nepisodes = 0\n", "eval.episodes"),
             (
                 "[perception]\naugment_dark = 1.5\n",
