@@ -1117,8 +1117,8 @@ mod tests {
     }
 
     #[test]
-    fn the_general_setting_is_the_studys_best_replay() {
-        // config/general.toml repeats the keys of the general plan's `best-replay` (a
+    fn the_general_setting_is_the_studys_general_row() {
+        // config/general.toml repeats the keys of the general plan's `prev-huber-lowlight-aug` (a
         // configuration file has no base): they may differ only in the run and the seeds.
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
         let general = Config::load(&root.join("config/general.toml")).unwrap();
@@ -1132,7 +1132,7 @@ mod tests {
         let pc = plan
             .configs
             .iter()
-            .find(|c| c.name == "best-replay")
+            .find(|c| c.name == "prev-huber-lowlight-aug")
             .unwrap();
         let mut study = run_config(&Config::default(), &plan, pc, TrainOn::Mix, 1).unwrap();
         study.run = general.run.clone();
