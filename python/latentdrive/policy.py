@@ -175,9 +175,10 @@ class Policy:
     def make_env(self, track: str | None = None, weather: str = "clear", **kwargs) -> LatentDriveEnv:
         """The environment it drives: its ``[sim]`` configuration (actions, reward, step limit)
         and encoder, on ``track`` (default: the one it was trained on) in ``weather`` alone
-        (not the training's weather mix), as ``latentdrive eval`` sets it."""
+        (not the training's mix of track families and weathers), as ``latentdrive eval`` sets
+        it."""
         sim = {k: v for k, v in self.config["sim"].items() if k not in ("track", "weather")}
-        sim["weathers"] = []
+        sim["tracks"], sim["weathers"] = [], []
         sim.update(kwargs.pop("sim", {}))
         return LatentDriveEnv(
             track=track or self.config["sim"]["track"],
@@ -230,8 +231,10 @@ def evaluate(
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
         steps, lane, dsteer, ret, last_steer, done = 0, 0, 0.0, 0.0, 0.0, False
+        previous = None  # the previous action, for a network that sees it
         while not done:
-            obs, reward, terminated, truncated, info = env.step(policy.act(obs))
+            previous = policy.act(obs, previous=previous)
+            obs, reward, terminated, truncated, info = env.step(previous)
             ret += reward
             lane += info["own_lane"]
             dsteer += abs(info["steer"] - last_steer) if steps else 0.0

@@ -33,13 +33,20 @@ def latentdrive_binary() -> str:
 def test_the_torch_network_gives_the_rust_q_values(name):
     folder = os.path.join(MODELS, name)
     policy = load_policy(folder)
-    latents = np.random.default_rng(3).normal(0, 2, (256, 64)).astype(np.float32)
-    rust = np.frombuffer(_latentdrive.q_values(folder, latents.astype("<f4").tobytes()), "<f4")
+    rng = np.random.default_rng(3)
+    latents = rng.normal(0, 2, (256, 64)).astype(np.float32)
+    # A network that sees the previous action takes it one-hot after each latent.
+    previous = rng.integers(0, len(policy.actions), 256) if policy.sees_previous_action else None
+    rows = latents
+    if previous is not None:
+        rows = np.concatenate([latents, np.eye(len(policy.actions))[previous]], axis=1)
+    rows = rows.astype(np.float32)
+    rust = np.frombuffer(_latentdrive.q_values(folder, rows.astype("<f4").tobytes()), "<f4")
     rust = rust.reshape(256, len(policy.actions))
     import torch
 
     with torch.no_grad():
-        q = policy.network(torch.from_numpy(latents)).numpy()
+        q = policy.network(torch.from_numpy(rows)).numpy()
     # The same network to float rounding (the sums run in another order: a few 1e-5 of the
     # values' scale where terms cancel).
     np.testing.assert_allclose(q, rust, rtol=0, atol=1e-4 * np.abs(rust).max())
@@ -47,8 +54,9 @@ def test_the_torch_network_gives_the_rust_q_values(name):
     top2 = np.sort(rust, axis=1)[:, -2:]
     clear = top2[:, 1] - top2[:, 0] > 1e-3 * np.abs(rust).max()
     assert clear.sum() > 200
-    assert (policy.act(latents)[clear] == rust.argmax(axis=1)[clear]).all()
-    assert policy.act(latents[0]) == int(q[0].argmax())
+    assert (policy.act(latents, previous=previous)[clear] == rust.argmax(axis=1)[clear]).all()
+    first = None if previous is None else int(previous[0])
+    assert policy.act(latents[0], previous=first) == int(q[0].argmax())
 
 
 def test_a_bad_weights_file_is_a_python_error(tmp_path):
@@ -88,7 +96,12 @@ def cli_eval(policy: str, track: str, weather: str, episodes: int) -> dict:
 
 @pytest.mark.parametrize(
     "name, track, weather, episodes",
-    [("policy-best-right-turn", "right-turn", "clear", 4), ("policy-best-left-turn", "left-turn", "sunset", 2)],
+    [
+        ("policy-best-right-turn", "right-turn", "clear", 4),
+        ("policy-best-left-turn", "left-turn", "sunset", 2),
+        # It sees the previous action: the Python loop must hand it over as the Rust one does.
+        ("policy-general", "town", "night", 2),
+    ],
 )
 def test_greedy_evaluation_reproduces_latentdrive_eval(name, track, weather, episodes):
     folder = os.path.join(MODELS, name)
