@@ -40,8 +40,8 @@ def test_the_torch_network_gives_the_rust_q_values(name):
     rows = latents
     if previous is not None:
         rows = np.concatenate([latents, np.eye(len(policy.actions))[previous]], axis=1)
-    rows = rows.astype(np.float32)
-    rust = np.frombuffer(_latentdrive.q_values(folder, rows.astype("<f4").tobytes()), "<f4")
+    rows = rows.astype("<f4")
+    rust = np.frombuffer(_latentdrive.q_values(folder, rows.tobytes()), "<f4")
     rust = rust.reshape(256, len(policy.actions))
     import torch
 
