@@ -1535,8 +1535,11 @@ mod tests {
         ) {
             let index = pick.index(batch.transitions.len());
             let action = num_actions.saturating_add(excess);
+            // Every other field in range for `num_actions` (as small as 1): the action at
+            // `index` is the only fault.
             for t in &mut batch.transitions {
                 t.action = 0;
+                t.prev_action = t.prev_action.map(|_| 0);
             }
             batch.transitions[index].action = action;
             let limits = Limits { num_actions, ..Limits::default() };
