@@ -20,15 +20,7 @@ export LATENTDRIVE_BIN="$CARGO_TARGET_DIR/release/latentdrive"
 [ -x "$LATENTDRIVE_BIN" ] || cargo build --release --locked --bin latentdrive
 # maturin builds the package alone; its dependencies must carry the features the workspace
 # build gave them, or the whole tree compiles a second time (python/Cargo.toml says how).
-tree() { cargo tree --locked -e normal,build -f '{p} [{f}]' --prefix none "$@" | sort -u; }
-differ="$(comm -23 <(tree -p latentdrive-python --features extension-module) \
-  <(tree --workspace -e dev) | grep -v -e '(\*)$' -e '^latentdrive-python ' -e '^pyo3' || true)"
-if [ -n "$differ" ]; then
-  echo "python: these dependencies get other features in the package's build than in the" >&2
-  echo "workspace's, so maturin would compile them again; unify them in python/Cargo.toml:" >&2
-  echo "$differ" >&2
-  exit 1
-fi
+scripts/same-features.sh latentdrive-python extension-module
 echo "== python: building the package (maturin)"
 "$venv/bin/python" -m pip install -q --no-build-isolation ./python
 echo "== python: pytest"

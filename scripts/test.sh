@@ -17,10 +17,24 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
   XDG_RUNTIME_DIR="$(mktemp -d)"
   export XDG_RUNTIME_DIR
 fi
+# Each phase says when it starts and how long the last one took, so that a CI log shows where
+# the minutes go.
+t0=$(date +%s); tp=$t0
+phase() {
+  local now; now=$(date +%s)
+  echo "== $1 (at $(( now - t0 )) s; the previous phase took $(( now - tp )) s)"
+  tp=$now
+}
+# maturin (scripts/test-python.sh) and docker/build.sh build one package alone: it must reuse this
+# build's crates, not compile them again.
+phase "same features alone as in the workspace (scripts/same-features.sh)"
+scripts/same-features.sh latentdrive
+scripts/same-features.sh latentdrive-python extension-module
+phase "cargo test"
 cargo test --release --locked --workspace --all-targets "$@"
 
 # The Python package (python/): built with maturin into a virtual environment, then pytest.
-echo "== python package (scripts/test-python.sh)"
+phase "python package (scripts/test-python.sh)"
 scripts/test-python.sh
 
 # Every decoder under AFL++ for 10 s (installs cargo-afl the first time, a few minutes);
@@ -28,14 +42,14 @@ scripts/test-python.sh
 if [ "${LATENTDRIVE_SKIP_FUZZ:-0}" = 1 ]; then
   echo "test: fuzz run skipped (LATENTDRIVE_SKIP_FUZZ=1)"
 else
-  echo "== fuzz run (scripts/fuzz.sh --seconds 10)"
+  phase "fuzz run (scripts/fuzz.sh --seconds 10)"
   scripts/fuzz.sh --seconds 10
 fi
 
 if [ "${LATENTDRIVE_SKIP_DOCKER:-0}" = 1 ]; then
   echo "test: compose test skipped (LATENTDRIVE_SKIP_DOCKER=1)"
 elif docker info >/dev/null 2>&1; then
-  echo "== compose system test (docker/test.sh)"
+  phase "compose system test (docker/test.sh)"
   docker/test.sh
 elif [ "${LATENTDRIVE_REQUIRE_DOCKER:-0}" = 1 ]; then
   echo "test: no Docker engine, and LATENTDRIVE_REQUIRE_DOCKER=1" >&2
@@ -43,3 +57,4 @@ elif [ "${LATENTDRIVE_REQUIRE_DOCKER:-0}" = 1 ]; then
 else
   echo "test: no Docker engine here: compose test skipped"
 fi
+phase "done"
