@@ -15,10 +15,15 @@ package="${1:?usage: scripts/same-features.sh PACKAGE [FEATURE...]}"
 shift
 features=()
 [ $# -eq 0 ] || features=(--features "$*")
-tree() { cargo tree --quiet --locked -f '{p} [{f}]' --prefix none "$@" | sort -u; }
-alone() { tree -p "$package" "${features[@]}" "$@"; }
-differ="$( { comm -23 <(alone -e normal,no-proc-macro) <(tree --workspace -e normal,dev,no-proc-macro)
-  comm -23 <(alone -e normal,build) <(tree --workspace -e normal,build,dev); } \
+tmp="$(mktemp -d)"
+trap 'rm -rf "$tmp"' EXIT
+# Each tree goes to a file first, so that a failing `cargo tree` stops the check.
+tree() { local out="$1"; shift; cargo tree --quiet --locked -f '{p} [{f}]' --prefix none "$@" >"$tmp/raw"; sort -u "$tmp/raw" >"$tmp/$out"; }
+tree alone-target -p "$package" "${features[@]}" -e normal,no-proc-macro
+tree workspace-target --workspace -e normal,dev,no-proc-macro
+tree alone-all -p "$package" "${features[@]}" -e normal,build
+tree workspace-all --workspace -e normal,build,dev
+differ="$( { comm -23 "$tmp/alone-target" "$tmp/workspace-target"; comm -23 "$tmp/alone-all" "$tmp/workspace-all"; } \
   | grep -v -e '(\*)$' -e "^$package " -e '^pyo3' | sort -u || true)"
 if [ -n "$differ" ]; then
   echo "same-features: $package built alone gives these dependencies other features than the" >&2
