@@ -6,7 +6,8 @@
 #
 #   scripts/fuzz.sh [--seconds N] [--update-corpus] [--out DIR] [TARGET...]
 #
-#   --seconds N        time per target (default 10; the test command uses 10)
+#   --seconds N        time per target (default 10; the test command uses 10); runs of 60 s or
+#                      less build the harness at AFL_OPT_LEVEL=1, longer ones at 3
 #   --update-corpus    minimize what the run found (afl-cmin) into fuzz/corpus/<target>/
 #   --out DIR          AFL++'s output folders (default: a temporary folder, removed after)
 #   TARGET...          some of: wire messages config snapshot log dataset (default: all)
@@ -27,7 +28,7 @@ while [ $# -gt 0 ]; do
     --seconds) seconds="${2:?--seconds needs a number}"; shift 2 ;;
     --update-corpus) update=1; shift ;;
     --out) out="${2:?--out needs a folder}"; shift 2 ;;
-    -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) awk 'NR > 1 && !/^#/ { exit } NR > 1' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "fuzz: unknown option $1 (see --help)" >&2; exit 2 ;;
     *) targets+=("$1"); shift ;;
   esac
@@ -44,8 +45,14 @@ if ! cargo afl --version 2>/dev/null | grep -q "$AFL_VERSION"; then
   cargo install --locked --force cargo-afl --version "$AFL_VERSION"
 fi
 
-# Instrumented code never shares the main target folder.
-export CARGO_TARGET_DIR="${LATENTDRIVE_AFL_TARGET_DIR:-$HOME/.cache/latentdrive/target-afl}"
+# Instrumented code never shares the main target folder. cargo-afl builds every crate as one
+# codegen unit at AFL_OPT_LEVEL (its default 3). A run of a minute or less per target (the test
+# command's 10 s) builds at 1: the harness built in 249 s against 788 s at 3, at about the same
+# executions per second (BENCHMARKS.md, "Fuzzing every decoder"). Set AFL_OPT_LEVEL to choose.
+if [ -z "${AFL_OPT_LEVEL:-}" ]; then
+  if [ "$seconds" -le 60 ]; then export AFL_OPT_LEVEL=1; else export AFL_OPT_LEVEL=3; fi
+fi
+export CARGO_TARGET_DIR="${LATENTDRIVE_AFL_TARGET_DIR:-$HOME/.cache/latentdrive/target-afl}-O$AFL_OPT_LEVEL"
 echo "== fuzz: building the harness (cargo afl build)"
 cargo afl build --release --locked -p latentdrive-fuzz --features afl
 harness="$CARGO_TARGET_DIR/release/latentdrive-fuzz"
