@@ -47,8 +47,9 @@ fi
 
 # Instrumented code never shares the main target folder. cargo-afl builds every crate as one
 # codegen unit at AFL_OPT_LEVEL (its default 3). A run of a minute or less per target (the test
-# command's 10 s) builds at 1: the harness built in 249 s against 788 s at 3, at about the same
-# executions per second (BENCHMARKS.md, "Fuzzing every decoder"). Set AFL_OPT_LEVEL to choose.
+# command's 10 s) builds at 1: the harness built in 249–287 s, against 788 s at 3 (that build beside
+# a training), at about the same executions per second (BENCHMARKS.md, "Fuzzing every decoder").
+# Set AFL_OPT_LEVEL to choose.
 if [ -z "${AFL_OPT_LEVEL:-}" ]; then
   if [ "$seconds" -le 60 ]; then export AFL_OPT_LEVEL=1; else export AFL_OPT_LEVEL=3; fi
 fi

@@ -2,7 +2,7 @@
 # Checks that a package built alone (maturin builds `latentdrive-python` so, docker/build.sh
 # the `latentdrive` binary) gives every dependency the features that the workspace's test build
 # (scripts/test.sh) gives it. Where one differs, that crate and every crate above it are compiled
-# a second time: 7–12 min on 2 cores. Prints the crates that differ and exits 1.
+# a second time: 7–15 min on 2 cores. Prints the crates that differ and exits 1.
 #
 #   scripts/same-features.sh PACKAGE [FEATURE...]
 #

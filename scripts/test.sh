@@ -27,7 +27,7 @@ phase() {
 }
 # maturin (scripts/test-python.sh) and docker/build.sh build one package alone: it must reuse this
 # build's crates, not compile them again.
-phase "same features alone as in the workspace (scripts/same-features.sh)"
+phase "feature check (scripts/same-features.sh)"
 scripts/same-features.sh latentdrive
 scripts/same-features.sh latentdrive-python extension-module
 phase "cargo test"
