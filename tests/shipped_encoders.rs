@@ -7,6 +7,7 @@
 mod shipped;
 
 use latentdrive_common::config::{CollectConfig, SimConfig, TrackKind, Weather};
+use latentdrive_perception::LatentEncoder;
 use latentdrive_perception::dataset::{Frame, read_dataset};
 use latentdrive_perception::encoder::device;
 use latentdrive_perception::eval::evaluate;
@@ -16,12 +17,6 @@ use latentdrive_perception::train::load_model;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
-
-/// Encoders shipped without their decoder, which `perception eval` (and so this check) cannot
-/// evaluate. `encoder-augmented`'s decoder was not kept when it was trained (2026-12-14); it
-/// stays because the shipped best policies were trained on it, and goes when they are retrained
-/// on an encoder that has its decoder (issue 23).
-const WITHOUT_DECODER: [&str; 1] = ["encoder-augmented"];
 
 /// `models/encoder-*/regression.toml`.
 #[derive(Debug, Deserialize)]
@@ -48,12 +43,6 @@ const MARGIN: f64 = 0.03;
 
 fn shipped_encoders() -> Vec<PathBuf> {
     shipped::model_folders("encoder-")
-        .into_iter()
-        .filter(|p| {
-            p.file_name()
-                .is_some_and(|n| !WITHOUT_DECODER.contains(&n.to_string_lossy().as_ref()))
-        })
-        .collect()
 }
 
 fn regression(model: &Path) -> Regression {
@@ -153,6 +142,26 @@ fn every_shipped_encoder_keeps_its_iou() {
             model.display(),
             r.min_seen_miou,
             r.min_held_out_miou
+        );
+    }
+}
+
+/// The decoder's file holds the very encoder the actors load (`encoder.safetensors`), so that
+/// what `perception eval` measures is the latent the policies see.
+#[test]
+fn every_decoder_file_holds_the_encoder_the_actors_load() {
+    let frames = &test_set()[..8];
+    let rgb: Vec<u8> = frames.iter().flat_map(|f| f.rgb.iter().copied()).collect();
+    for model in shipped_encoders() {
+        let (m, _) = load_model(&model).unwrap();
+        let from_decoder_file = LatentEncoder::from_encoder(&m.encoder).encode(&rgb, frames.len());
+        let loaded = LatentEncoder::load(&model)
+            .unwrap()
+            .encode(&rgb, frames.len());
+        assert!(
+            from_decoder_file == loaded,
+            "{}: the encoder in model.safetensors is not encoder.safetensors'",
+            model.display()
         );
     }
 }

@@ -386,6 +386,9 @@ pub struct PerceptionConfig {
     pub augment_streaks: f64,
     /// What the model reads: "rgb" (the camera) or "labels" (the label autoencoder).
     pub input: PerceptionInput,
+    /// Train the decoder alone on the encoder of `perception train --init`, which is kept bit
+    /// for bit (a decoder for a shipped encoder that lacks one).
+    pub decoder_only: bool,
 }
 
 impl Default for PerceptionConfig {
@@ -403,6 +406,7 @@ impl Default for PerceptionConfig {
             augment_dark: 0.0,
             augment_streaks: 0.0,
             input: PerceptionInput::Rgb,
+            decoder_only: false,
         }
     }
 }

@@ -141,6 +141,9 @@ pub struct FastTrain {
     step: i32,
     /// Seconds in the loss (forward and gradient), summed over steps.
     loss_seconds: f64,
+    /// The first stage trained: 0, or the decoder's first when the encoder is frozen (its
+    /// stages are then neither run nor updated; the input is the latent).
+    first: usize,
 }
 
 fn conv_linear(conv: &Conv2d) -> Linear {
@@ -242,7 +245,24 @@ impl FastTrain {
             grad_next: Vec::new(),
             step: 0,
             loss_seconds: 0.0,
+            first: 0,
         }
+    }
+
+    /// From now on trains the decoder alone: the encoder's stages keep their values, and
+    /// [`FastTrain::latent_step`] takes the latents an inference encoder computed.
+    pub fn freeze_encoder(&mut self) {
+        self.first = self
+            .stages
+            .iter()
+            .position(|s| s.linear.transposed)
+            .expect("a decoder stage");
+    }
+
+    /// Floats per image at the first trained stage's input (the latent's when frozen).
+    fn input_len(&self) -> usize {
+        let st = &self.stages[self.first];
+        st.side_in * st.side_in * st.linear.cin
     }
 
     /// Seconds per stage (and the loss, last) since the start, summed over steps.
@@ -290,15 +310,41 @@ impl FastTrain {
         weights: &[f32; NUM_CLASSES],
     ) -> f32 {
         assert_eq!(rgb.len(), batch * RGB_BYTES, "expected {batch} RGB images");
+        assert_eq!(self.first, 0, "a frozen encoder's step takes latents");
+        self.input.clear();
+        self.input
+            .extend(rgb.iter().map(|&px| px as f32 / 127.5 - 1.0));
+        self.run(labels, batch, weights)
+    }
+
+    /// [`FastTrain::loss_and_gradients`] of the decoder alone (after
+    /// [`FastTrain::freeze_encoder`]), from `batch` latents.
+    pub fn latent_loss_and_gradients(
+        &mut self,
+        latent: &[f32],
+        labels: &[u8],
+        batch: usize,
+        weights: &[f32; NUM_CLASSES],
+    ) -> f32 {
+        assert!(self.first > 0, "the encoder is not frozen");
+        assert_eq!(
+            latent.len(),
+            batch * self.input_len(),
+            "expected {batch} latents"
+        );
+        self.input.clear();
+        self.input.extend_from_slice(latent);
+        self.run(labels, batch, weights)
+    }
+
+    /// Forward from `self.input` through the trained stages, the loss, backward.
+    fn run(&mut self, labels: &[u8], batch: usize, weights: &[f32; NUM_CLASSES]) -> f32 {
         assert_eq!(
             labels.len(),
             batch * LABEL_BYTES,
             "expected {batch} label images"
         );
-        self.input.clear();
-        self.input
-            .extend(rgb.iter().map(|&px| px as f32 / 127.5 - 1.0));
-        for i in 0..self.stages.len() {
+        for i in self.first..self.stages.len() {
             let t = Instant::now();
             self.forward_stage(i, batch);
             self.kept[i].seconds.0 += t.elapsed().as_secs_f64();
@@ -307,9 +353,9 @@ impl FastTrain {
         let t = Instant::now();
         let loss = cross_entropy(&self.kept[n - 1].out, labels, weights, &mut self.grad);
         self.loss_seconds += t.elapsed().as_secs_f64();
-        for i in (0..n).rev() {
+        for i in (self.first..n).rev() {
             let t = Instant::now();
-            self.backward_stage(i, batch, i > 0);
+            self.backward_stage(i, batch, i > self.first);
             self.kept[i].seconds.1 += t.elapsed().as_secs_f64();
             std::mem::swap(&mut self.grad, &mut self.grad_next);
         }
@@ -326,9 +372,29 @@ impl FastTrain {
         lr: f64,
     ) -> f32 {
         let loss = self.loss_and_gradients(rgb, labels, batch, weights);
+        self.adam(lr);
+        loss
+    }
+
+    /// [`FastTrain::step`] of the decoder alone, from `batch` latents.
+    pub fn latent_step(
+        &mut self,
+        latent: &[f32],
+        labels: &[u8],
+        batch: usize,
+        weights: &[f32; NUM_CLASSES],
+        lr: f64,
+    ) -> f32 {
+        let loss = self.latent_loss_and_gradients(latent, labels, batch, weights);
+        self.adam(lr);
+        loss
+    }
+
+    /// Adam on the trained stages.
+    fn adam(&mut self, lr: f64) {
         self.step += 1;
         let (lr, t) = (lr as f32, self.step);
-        self.stages.par_iter_mut().for_each(|s| {
+        self.stages[self.first..].par_iter_mut().for_each(|s| {
             s.linear.weight.adam(lr, t);
             s.linear.bias.adam(lr, t);
             if let Some(n) = &mut s.norm {
@@ -336,12 +402,11 @@ impl FastTrain {
                 n.beta.adam(lr, t);
             }
         });
-        loss
     }
 
     fn forward_stage(&mut self, i: usize, batch: usize) {
         let (done, rest) = self.kept.split_at_mut(i);
-        let input = if i == 0 {
+        let input = if i == self.first {
             &self.input
         } else {
             &done[i - 1].out
@@ -422,7 +487,7 @@ impl FastTrain {
     /// gradients and, when `input_grad`, the gradient at its input into `self.grad_next`.
     fn backward_stage(&mut self, i: usize, batch: usize, input_grad: bool) {
         let kept = &self.kept[i];
-        let input = if i == 0 {
+        let input = if i == self.first {
             &self.input
         } else {
             &self.kept[i - 1].out

@@ -9,7 +9,7 @@ use crate::augment::Extra;
 use crate::dataset::{
     Dataset, DatasetError, DatasetStats, Frame, class_weights, count_classes, read_dataset,
 };
-use crate::encoder::{device, rgb_to_tensor};
+use crate::encoder::{LatentEncoder, device, rgb_to_tensor};
 use crate::eval::{SplitReport, confusion, frames_by_weather, model_input, predict};
 use crate::fast_train::FastTrain;
 use crate::model::{Autoencoder, Preset, weighted_cross_entropy};
@@ -183,6 +183,9 @@ pub struct Trainer {
     fast: FastTrain,
     /// Whether `model` lags the training path.
     stale: bool,
+    /// With `decoder_only`: the frozen encoder, on the inference path, whose latents the
+    /// decoder trains on.
+    frozen: Option<LatentEncoder>,
     /// burn's optimizer, for [`Trainer::burn_step_on`] (benchmarks) only.
     optimizer: ModuleOptimizer,
     weights: Tensor<1>,
@@ -202,6 +205,7 @@ impl Trainer {
             fast: FastTrain::new(&model),
             model,
             stale: false,
+            frozen: None,
             optimizer: AdamConfig::new().init(),
             weights: Tensor::from_data(
                 TensorData::new(class_weights.to_vec(), [NUM_CLASSES]),
@@ -227,6 +231,10 @@ impl Trainer {
     fn model_changed(&mut self) {
         self.fast = FastTrain::new(&self.model);
         self.stale = false;
+        if self.cfg.decoder_only {
+            self.fast.freeze_encoder();
+            self.frozen = Some(LatentEncoder::from_encoder(&self.model.encoder));
+        }
     }
 
     /// The frames of step `step`: a function of the seed and the step alone, so that a resumed
@@ -266,20 +274,22 @@ impl Trainer {
     /// One update on `frames` on the training path; returns the loss before it.
     pub fn step_on(&mut self, frames: &[&Frame]) -> f32 {
         let (rgb, labels) = self.batch_bytes(frames);
-        let loss = self.fast.step(
-            &rgb,
-            &labels,
-            frames.len(),
-            &self.class_weights,
-            self.cfg.learning_rate,
-        );
+        let (n, lr) = (frames.len(), self.cfg.learning_rate);
+        let loss = match &self.frozen {
+            Some(encoder) => {
+                let latent = encoder.encode(&rgb, n);
+                self.fast
+                    .latent_step(&latent, &labels, n, &self.class_weights, lr)
+            }
+            None => self.fast.step(&rgb, &labels, n, &self.class_weights, lr),
+        };
         self.stale = true;
         self.step += 1;
         loss
     }
 
     /// The same update with burn's autodiff and Adam (for benchmarks: the training path's
-    /// Adam moments start over after it).
+    /// Adam moments start over after it; the whole model, `decoder_only` or not).
     pub fn burn_step_on(&mut self, frames: &[&Frame]) -> f32 {
         let mut rng = Rng::stream(self.cfg.seed ^ 0xA06, self.step);
         let augment = self.cfg.augment.then_some((&mut rng, Extra::of(&self.cfg)));
@@ -335,15 +345,24 @@ impl Trainer {
     }
 
     /// Takes the weights of the trained model folder `dir` (same preset), keeping the fresh
-    /// optimizer and step 0.
+    /// optimizer and step 0. With `decoder_only`, the encoder alone, from `dir`'s
+    /// `encoder.safetensors` (the file the actors load; a folder without a decoder will do).
     pub fn init_from(&mut self, dir: &Path) -> Result<(), TrainError> {
         let manifest = Manifest::load(dir)?;
         self.check_preset(&manifest.preset, dir)?;
-        load_weights(
-            &mut self.model,
-            &dir.join(&manifest.model_weights),
-            Naming::Burn,
-        )?;
+        if self.cfg.decoder_only {
+            load_weights(
+                &mut self.model.encoder,
+                &dir.join(&manifest.encoder_weights),
+                Naming::PyTorch,
+            )?;
+        } else {
+            load_weights(
+                &mut self.model,
+                &dir.join(&manifest.model_weights),
+                Naming::Burn,
+            )?;
+        }
         self.model_changed();
         Ok(())
     }
@@ -364,6 +383,14 @@ impl Trainer {
                 state_path.display(),
                 state.config.input,
                 self.cfg.input
+            )));
+        }
+        if state.config.decoder_only != self.cfg.decoder_only {
+            return Err(TrainError::Invalid(format!(
+                "{}: a checkpoint with decoder_only = {}, the configuration says {}",
+                state_path.display(),
+                state.config.decoder_only,
+                self.cfg.decoder_only
             )));
         }
         load_weights(&mut self.model, &ck.join("model.safetensors"), Naming::Burn)?;
@@ -507,6 +534,11 @@ pub fn train(
         tracing::info!(step = trainer.step, "resumed from checkpoint");
         truncate_metrics(&metrics_path, trainer.step)?;
     } else {
+        if cfg.decoder_only && init.is_none() {
+            return Err(TrainError::Invalid(
+                "perception.decoder_only trains a decoder for a trained encoder: give it with --init DIR".into(),
+            ));
+        }
         if let Some(dir) = init {
             trainer.init_from(dir)?;
             tracing::info!(model = %dir.display(), "starting from a trained model's weights");

@@ -243,6 +243,75 @@ fn fine_tuning_starts_from_the_given_models_weights() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `perception.decoder_only`: a decoder trained for an encoder folder that has none (as
+/// `models/encoder-augmented` had none) learns, and leaves the encoder, weights and BatchNorm
+/// statistics, bit for bit as the actors load it.
+#[test]
+fn a_decoder_trained_alone_learns_and_leaves_the_encoder_bit_for_bit() {
+    let dir = temp_dir("decoder-only");
+    let dev = device();
+    let model = Autoencoder::seeded(Preset::Tiny.widths(), 5, &dev).valid();
+    save_weights(
+        &model.encoder,
+        &dir.join("encoder.safetensors"),
+        Naming::PyTorch,
+    )
+    .unwrap();
+    Manifest::new("tiny", Preset::Tiny.widths(), None, 0, 5)
+        .save(&dir)
+        .unwrap();
+    assert!(!dir.join("model.safetensors").exists(), "no decoder");
+    let f = frames();
+    let refs: Vec<&Frame> = f.iter().collect();
+    let cfg = PerceptionConfig {
+        preset: "tiny".into(),
+        batch_size: 4,
+        learning_rate: 2e-3,
+        augment: false,
+        decoder_only: true,
+        ..PerceptionConfig::default()
+    };
+    let mut t = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+    t.init_from(&dir).unwrap();
+    let first = t.step_on(&refs);
+    let mut last = first;
+    for _ in 0..300 {
+        last = t.step_on(&refs);
+        if last < first * 0.25 {
+            break;
+        }
+    }
+    assert!(last < first * 0.5, "loss {first} → {last}");
+
+    let trained = t.inference_model();
+    let encoder_tensors = |m: &Autoencoder| -> Vec<(String, Vec<u8>)> {
+        let mut out: Vec<(String, Vec<u8>)> =
+            ModuleSnapshot::collect(&m.encoder, None, None, false)
+                .into_iter()
+                .map(|t| (t.name.clone(), t.to_bytes().expect("tensor bytes").to_vec()))
+                .collect();
+        out.sort();
+        out
+    };
+    let (before, after) = (encoder_tensors(&model), encoder_tensors(&trained));
+    assert!(before.len() > 10, "{} tensors", before.len());
+    assert!(before == after, "the encoder changed");
+    let mut rgb = f[0].rgb.clone();
+    rgb.extend_from_slice(&f[3].rgb);
+    assert_eq!(
+        LatentEncoder::from_encoder(&trained.encoder).encode(&rgb, 2),
+        LatentEncoder::load(&dir).unwrap().encode(&rgb, 2),
+        "the latents the actors compute"
+    );
+    // The decoder did change.
+    let x = rgb_to_tensor(&rgb, 2, &dev);
+    assert_ne!(
+        trained.logits(x.clone()).into_data(),
+        model.logits(x).into_data()
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Every tensor of a model (weights and BatchNorm statistics), by name, as bytes.
 fn tensors(model: &Autoencoder) -> Vec<(String, Vec<u8>)> {
     let mut out: Vec<(String, Vec<u8>)> = ModuleSnapshot::collect(model, None, None, false)
