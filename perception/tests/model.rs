@@ -284,16 +284,7 @@ fn a_decoder_trained_alone_learns_and_leaves_the_encoder_bit_for_bit() {
     assert!(last < first * 0.5, "loss {first} → {last}");
 
     let trained = t.inference_model();
-    let encoder_tensors = |m: &Autoencoder| -> Vec<(String, Vec<u8>)> {
-        let mut out: Vec<(String, Vec<u8>)> =
-            ModuleSnapshot::collect(&m.encoder, None, None, false)
-                .into_iter()
-                .map(|t| (t.name.clone(), t.to_bytes().expect("tensor bytes").to_vec()))
-                .collect();
-        out.sort();
-        out
-    };
-    let (before, after) = (encoder_tensors(&model), encoder_tensors(&trained));
+    let (before, after) = (tensors(&model.encoder), tensors(&trained.encoder));
     assert!(before.len() > 10, "{} tensors", before.len());
     assert!(before == after, "the encoder changed");
     let mut rgb = f[0].rgb.clone();
@@ -312,8 +303,8 @@ fn a_decoder_trained_alone_learns_and_leaves_the_encoder_bit_for_bit() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// Every tensor of a model (weights and BatchNorm statistics), by name, as bytes.
-fn tensors(model: &Autoencoder) -> Vec<(String, Vec<u8>)> {
+/// Every tensor of a model or module (weights and BatchNorm statistics), by name, as bytes.
+fn tensors<M: ModuleSnapshot>(model: &M) -> Vec<(String, Vec<u8>)> {
     let mut out: Vec<(String, Vec<u8>)> = ModuleSnapshot::collect(model, None, None, false)
         .into_iter()
         .map(|t| (t.name.clone(), t.to_bytes().expect("tensor bytes").to_vec()))
