@@ -201,7 +201,7 @@ impl Trainer {
         let device = device().autodiff();
         let model = Autoencoder::seeded(preset.widths(), cfg.seed, &device);
         let class_weights: [f32; NUM_CLASSES] = std::array::from_fn(|k| weights[k] as f32);
-        Ok(Trainer {
+        let mut trainer = Trainer {
             fast: FastTrain::new(&model),
             model,
             stale: false,
@@ -215,7 +215,11 @@ impl Trainer {
             device,
             cfg: cfg.clone(),
             step: 0,
-        })
+        };
+        // With `decoder_only` the encoder is frozen from the start (until `init_from` or a
+        // checkpoint replaces it, freezing that one).
+        trainer.model_changed();
+        Ok(trainer)
     }
 
     /// The model as trained so far (the burn module).

@@ -300,7 +300,24 @@ fn a_decoder_trained_alone_learns_and_leaves_the_encoder_bit_for_bit() {
         trained.logits(x.clone()).into_data(),
         model.logits(x).into_data()
     );
+    // Its checkpoint is not resumed as a whole-model training, nor the other way round.
+    let ck = temp_dir("decoder-only-ck");
+    t.save_checkpoint(&ck).unwrap();
+    let whole = PerceptionConfig {
+        decoder_only: false,
+        ..cfg.clone()
+    };
+    let mut other = Trainer::new(&whole, loss_weights(None, &refs)).unwrap();
+    let err = other.load_checkpoint(&ck).unwrap_err().to_string();
+    assert!(err.contains("decoder_only = true"), "{err}");
+    let mut again = Trainer::new(&cfg, loss_weights(None, &refs)).unwrap();
+    assert!(again.load_checkpoint(&ck).unwrap());
+    assert!(
+        tensors(again.model()) == tensors(t.model()),
+        "resumed as saved"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(&ck).unwrap();
 }
 
 /// Every tensor of a model or module (weights and BatchNorm statistics), by name, as bytes.
