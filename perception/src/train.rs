@@ -218,7 +218,7 @@ impl Trainer {
         };
         // With `decoder_only` the encoder is frozen from the start (until `init_from` or a
         // checkpoint replaces it, freezing that one).
-        trainer.model_changed();
+        trainer.freeze_if_decoder_only();
         Ok(trainer)
     }
 
@@ -235,6 +235,12 @@ impl Trainer {
     fn model_changed(&mut self) {
         self.fast = FastTrain::new(&self.model);
         self.stale = false;
+        self.freeze_if_decoder_only();
+    }
+
+    /// With `decoder_only`: the training path trains the decoder alone, on the latents of the
+    /// encoder as it is now.
+    fn freeze_if_decoder_only(&mut self) {
         if self.cfg.decoder_only {
             self.fast.freeze_encoder();
             self.frozen = Some(LatentEncoder::from_encoder(&self.model.encoder));
