@@ -27,7 +27,12 @@ use zenoh::Wait;
 #[derive(Clone, Debug, Serialize)]
 pub struct ScaleReport {
     pub actors: usize,
+    /// The configured ratio (the flat-out mode: its upper bound).
     pub samples_per_insert: f64,
+    /// The flat-out mode's `[min, max]` (`replay.samples_per_insert_bounds`; empty: off).
+    pub samples_per_insert_bounds: Vec<f64>,
+    /// Samples per insert the replay table counted over the measurement.
+    pub samples_per_insert_held: f64,
     /// Transitions each actor offered per second.
     pub offered_per_actor: f64,
     pub offered_transitions_per_sec: f64,
@@ -50,6 +55,19 @@ pub struct ScaleReport {
     pub learner_rss_mb: f64,
     /// `learner`, `replay` or `none`: which role ran out first.
     pub saturated: String,
+    /// With `--stop-learner S`: transitions that entered the table while the learner was
+    /// stopped, and the actors' share of that time spent paused.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub learner_stopped: Option<StoppedLearner>,
+}
+
+/// What a stopped learner let in (`--stop-learner`).
+#[derive(Clone, Debug, Serialize)]
+pub struct StoppedLearner {
+    pub seconds: f64,
+    /// Transitions that entered the table (held-back batches do not count).
+    pub inserted_transitions: u64,
+    pub paused_fraction: f64,
 }
 
 /// Seconds of CPU time (user + system) and resident bytes of a process, from /proc.
@@ -217,7 +235,7 @@ pub(crate) struct Stack {
     pub fanout: Fanout,
     pub actors: Vec<Synthetic>,
     dir: PathBuf,
-    _router: zenoh::Session,
+    router: zenoh::Session,
 }
 
 impl Stack {
@@ -255,7 +273,7 @@ impl Stack {
             fanout,
             actors,
             dir,
-            _router: session,
+            router: session,
         })
     }
 
@@ -283,7 +301,10 @@ impl Drop for Stack {
 /// Runs the bench.
 pub fn run(base: &Config, args: ScaleBenchArgs) -> Result<()> {
     let mut stack = Stack::start(base, "scale", args.samples_per_insert, args.actors)?;
-    let report = drive(&mut stack, &args)?;
+    let mut report = drive(&mut stack, &args)?;
+    if args.stop_learner > 0.0 {
+        report.learner_stopped = Some(stop_learner(&mut stack, args.stop_learner, args.rate)?);
+    }
     drop(stack);
     if args.json {
         crate::outln!("{}", serde_json::to_string(&report)?)?;
@@ -452,6 +473,8 @@ fn drive(stack: &mut Stack, args: &ScaleBenchArgs) -> Result<ScaleReport> {
     };
     let updates = (l1.updates - l0.updates) as f64;
     let accepted = (r1.env_steps - r0.env_steps) as f64 / dt;
+    let held = (r1.table.samples - r0.table.samples) as f64
+        / (r1.table.inserts - r0.table.inserts).max(1) as f64;
     let saturated = if learner_cores > 0.85 {
         "learner"
     } else if replay_cores > 0.85 {
@@ -461,7 +484,9 @@ fn drive(stack: &mut Stack, args: &ScaleBenchArgs) -> Result<ScaleReport> {
     };
     Ok(ScaleReport {
         actors: args.actors,
-        samples_per_insert: cfg.replay.samples_per_insert,
+        samples_per_insert: cfg.replay.max_samples_per_insert(),
+        samples_per_insert_bounds: cfg.replay.samples_per_insert_bounds.clone(),
+        samples_per_insert_held: held,
         offered_per_actor: args.rate,
         offered_transitions_per_sec: args.rate * args.actors as f64,
         accepted_transitions_per_sec: accepted,
@@ -477,5 +502,68 @@ fn drive(stack: &mut Stack, args: &ScaleBenchArgs) -> Result<ScaleReport> {
         learner_cores,
         learner_rss_mb,
         saturated: saturated.into(),
+        learner_stopped: None,
     })
+}
+
+/// Stops the learner (SIGSTOP) for `seconds` while the actors go on offering `rate` transitions
+/// per second each, then lets it go on (SIGCONT); counts what entered the replay table
+/// meanwhile, from the replay service's answers to status queries just after the stop and at
+/// the end (a published status may be a second old).
+fn stop_learner(stack: &mut Stack, seconds: f64, rate: f64) -> Result<StoppedLearner> {
+    let keys = Keys::new(&stack.cfg.run.name).context("run name")?;
+    let inserts = |session: &zenoh::Session| -> Result<u64> {
+        let key = keys.status(latentdrive_common::keys::Role::Replay, "0");
+        let replies = session
+            .get(&key)
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
+        let reply = replies
+            .recv_timeout(Duration::from_secs(6))
+            .ok()
+            .flatten()
+            .with_context(|| format!("no answer on {key} within 5 s"))?;
+        let sample = reply
+            .into_result()
+            .map_err(|e| anyhow::anyhow!("{key}: {e:?}"))?;
+        match RoleStatus::parse(&sample.payload().to_bytes()) {
+            Ok(RoleStatus::Replay(r)) => Ok(r.table.inserts),
+            other => anyhow::bail!("{key}: not a replay status: {other:?}"),
+        }
+    };
+    let Stack {
+        cfg,
+        roles,
+        watch,
+        actors,
+        router: session,
+        ..
+    } = stack;
+    let learner = roles.0[1].id().to_string();
+    let signal = |sig: &str| -> Result<()> {
+        let ok = Command::new("kill")
+            .args([sig, &learner])
+            .status()
+            .with_context(|| format!("kill {sig}"))?
+            .success();
+        anyhow::ensure!(ok, "kill {sig} {learner} failed");
+        Ok(())
+    };
+    signal("-STOP")?;
+    let outcome = (|| {
+        let before = inserts(session)?;
+        let mut pacer = Pacer::new(cfg, rate, actors.len());
+        while pacer.elapsed() < Duration::from_secs_f64(seconds) {
+            pacer.tick(actors, watch)?;
+        }
+        let after = inserts(session)?;
+        Ok(StoppedLearner {
+            seconds,
+            inserted_transitions: after - before,
+            paused_fraction: pacer.paused.as_secs_f64() / seconds,
+        })
+    })();
+    signal("-CONT")?;
+    outcome
 }

@@ -319,6 +319,12 @@ pub struct ScaleBenchArgs {
     /// Seconds measured.
     #[arg(long, default_value_t = 10.0)]
     pub seconds: f64,
+    /// After the measurement, stop the learner (SIGSTOP) for this many seconds while the actors
+    /// go on offering, and report what the replay service let in meanwhile (0: skip). With
+    /// `replay.samples_per_insert_bounds` at most two `rate_tolerance`s (and the batches in
+    /// flight) should get in.
+    #[arg(long, default_value_t = 0.0)]
+    pub stop_learner: f64,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,

@@ -610,7 +610,12 @@ pub struct ReplayConfig {
     /// Sampled transitions per inserted one: 512 keeps the paper's pace of one update of 512
     /// per environment step (all actors together). 0 switches the rate limiter off.
     pub samples_per_insert: f64,
-    /// How many inserts the learner may lead or lag that pace by.
+    /// The flat-out mode, `[min, max]` (empty: off): instead of holding `samples_per_insert`,
+    /// the learner samples as fast as it can and the actors insert as fast as they can while
+    /// the samples per insert stay between `min` and `max` over a window of `rate_tolerance`
+    /// inserts; `samples_per_insert` is then unused.
+    pub samples_per_insert_bounds: Vec<f64>,
+    /// How many inserts the learner may lead or lag that pace by (the bounds' window).
     pub rate_tolerance: f64,
     /// Prioritized replay (sum tree) instead of uniform sampling.
     pub prioritized: bool,
@@ -635,6 +640,7 @@ impl Default for ReplayConfig {
             capacity: 7500,
             min_size: 1000,
             samples_per_insert: 512.0,
+            samples_per_insert_bounds: Vec::new(),
             rate_tolerance: 2000.0,
             prioritized: false,
             alpha: 0.6,
@@ -643,6 +649,25 @@ impl Default for ReplayConfig {
             priority_epsilon: 1e-6,
             snapshot_every_s: 10.0,
             seed: 11,
+        }
+    }
+}
+
+impl ReplayConfig {
+    /// The most samples per insert the rate limiter allows: `samples_per_insert`, or the upper
+    /// bound in the flat-out mode (0: off).
+    pub fn max_samples_per_insert(&self) -> f64 {
+        match self.samples_per_insert_bounds[..] {
+            [_, max] => max,
+            _ => self.samples_per_insert,
+        }
+    }
+
+    /// The flat-out mode's `(min, max)`, when it is on.
+    pub fn flat_out(&self) -> Option<(f64, f64)> {
+        match self.samples_per_insert_bounds[..] {
+            [min, max] => Some((min, max)),
+            _ => None,
         }
     }
 }
@@ -673,6 +698,17 @@ impl ReplayConfig {
                 "replay.samples_per_insert",
                 "must be 0 (off) or positive",
             ));
+        }
+        match self.samples_per_insert_bounds[..] {
+            [] => {}
+            [min, max] if min >= 0.0 && min <= max && max > 0.0 && max.is_finite() => {}
+            _ => {
+                return Err(invalid(
+                    "replay.samples_per_insert_bounds",
+                    "must be empty (off) or [min, max] with 0 <= min <= max and max > 0, \
+                     e.g. [32.0, 512.0]",
+                ));
+            }
         }
         if !(self.rate_tolerance >= 1.0 && self.rate_tolerance.is_finite()) {
             return Err(invalid("replay.rate_tolerance", "must be at least 1"));
@@ -1044,7 +1080,7 @@ impl Config {
         }
         // The limiter's window is two tolerances wide; it must hold one published batch of
         // inserts and one sampled batch, or inserts and samples block each other for good.
-        let spi = replay.samples_per_insert;
+        let spi = replay.max_samples_per_insert();
         let window = 2.0 * spi * replay.rate_tolerance;
         let needed = spi * self.actor.publish_batch as f64 + learner.batch_size as f64;
         if spi > 0.0 && window < needed {
@@ -1192,6 +1228,43 @@ mod tests {
             let err = Config::from_toml(text).unwrap_err();
             assert!(err.to_string().contains(key), "{text}: {err}");
         }
+    }
+    #[test]
+    fn flat_out_bounds_are_checked_and_their_window_uses_the_upper_bound() {
+        let cfg = Config::from_toml("[replay]\nsamples_per_insert_bounds = [8.0, 512.0]\n")
+            .expect("the compose setting");
+        assert_eq!(cfg.replay.flat_out(), Some((8.0, 512.0)));
+        assert_eq!(cfg.replay.max_samples_per_insert(), 512.0);
+        assert_eq!(Config::default().replay.flat_out(), None);
+        for bad in [
+            "[8.0]",
+            "[512.0, 8.0]",
+            "[-1.0, 8.0]",
+            "[0.0, 0.0]",
+            "[1.0, 2.0, 3.0]",
+        ] {
+            let err = Config::from_toml(&format!("[replay]\nsamples_per_insert_bounds = {bad}\n"))
+                .unwrap_err();
+            assert!(
+                err.to_string().contains("replay.samples_per_insert_bounds"),
+                "{bad}: {err}"
+            );
+        }
+        // The window is checked against the upper bound, as for a fixed ratio of 512: 33
+        // inserts hold one published batch of 64 and one learner batch; 32 do not.
+        let window = |t: u32| {
+            Config::from_toml(&format!(
+                "[replay]\nsamples_per_insert = 1.0\nsamples_per_insert_bounds = [8.0, 512.0]\n\
+                 rate_tolerance = {t}.0\n"
+            ))
+        };
+        assert!(window(33).is_ok());
+        assert!(
+            window(32)
+                .unwrap_err()
+                .to_string()
+                .contains("replay.rate_tolerance")
+        );
     }
 
     #[test]

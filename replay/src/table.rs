@@ -12,7 +12,10 @@ use latentdrive_common::transition::{SampledTransition, Transition};
 pub use latentdrive_common::config::MAX_CAPACITY;
 
 fn rate_limiter(cfg: &ReplayConfig) -> RateLimiter {
-    RateLimiter::new(cfg.samples_per_insert, cfg.min_size, cfg.rate_tolerance)
+    match cfg.flat_out() {
+        Some((min, max)) => RateLimiter::bounds(min, max, cfg.min_size, cfg.rate_tolerance),
+        None => RateLimiter::new(cfg.samples_per_insert, cfg.min_size, cfg.rate_tolerance),
+    }
 }
 
 /// Why a sample was refused.
