@@ -1,20 +1,19 @@
-//! DQN (Mnih et al. 2015) as in the paper: an online and a target [`QNetwork`], Adam, and the
+//! DQN (Mnih et al. 2015) as in the paper: an online and a target Q-network, Adam, and the
 //! one-step (or n-step) TD loss, weighted by the importance-sampling weights of prioritized
-//! replay. [`Dqn::update`] follows CleanRL's `dqn.py` top to bottom.
+//! replay. [`Dqn::update`] follows CleanRL's `dqn.py` top to bottom; the arithmetic under it
+//! (forward, backward, clipping, Adam) is [`crate::mlp`]'s.
 //!
 //! A checkpoint folder holds `online.safetensors` (the policy crate's weights file),
-//! `target.safetensors`, `optimizer.bin` (Adam's moments) and `dqn_state.json` (update count
-//! and configuration), each written atomically (synced, renamed), the state file last: a folder
-//! with a state file is complete.
+//! `target.safetensors`, `optimizer.bin` (Adam's moments, a safetensors file) and
+//! `dqn_state.json` (update count and configuration), each written atomically (synced,
+//! renamed), the state file last: a folder with a state file is complete.
 
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::prelude::*;
-use burn::tensor::Bytes;
+use crate::mlp::{Adam, Grads, Net, Par, Pass};
 use latentdrive_common::Rng;
 use latentdrive_common::config::{Config, ConfigError, LearnerConfig};
 use latentdrive_common::transition::{SampledTransition, Transition};
 use latentdrive_policy::folder::{WEIGHTS_FILE, write_atomic};
-use latentdrive_policy::qnet::{MAX_ACTIONS, NetShape, QNetError, QNetwork, QPolicy};
+use latentdrive_policy::qnet::{MAX_ACTIONS, NetShape, QNetError, QPolicy, argmax};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -185,20 +184,52 @@ struct DqnState {
     config: serde_json::Value,
 }
 
-const STATE_FORMAT: &str = "latentdrive-dqn/2";
+/// Version 3: the learner's own Adam state in `optimizer.bin` ([`OPTIMIZER_FORMAT`]); versions
+/// 1 and 2 were written by the burn learner, whose optimizer record is not read (a resumed run
+/// starts Adam's moments afresh, with a warning).
+const STATE_FORMAT: &str = "latentdrive-dqn/3";
+/// Checkpoints of the burn learner.
+const STATE_FORMAT_2: &str = "latentdrive-dqn/2";
 /// Checkpoints of the format before the hyperparameters became the configuration's.
 const STATE_FORMAT_1: &str = "latentdrive-dqn/1";
+/// `optimizer.bin`: a safetensors file of Adam's moments (`m.layers.{i}.weight`, …, `v.…`) with
+/// this format and the step count in its metadata.
+const OPTIMIZER_FORMAT: &str = "latentdrive-adam/1";
 
-/// A batch as tensors: what the online network learns from (`states`, `actions`, `weights`, on
-/// the autodiff device) and what the target is computed from (`rewards`, `next_states`,
-/// `discounts` = γ^n·(1 − done), on the plain device).
-struct BatchTensors {
-    states: Tensor<2>,
-    actions: Tensor<2, Int>,
-    weights: Tensor<1>,
-    rewards: Tensor<1>,
-    next_states: Tensor<2>,
-    discounts: Tensor<1>,
+/// The buffers of one update, kept between updates so that an update allocates nothing.
+#[derive(Default)]
+struct Workspace {
+    /// Inputs (`rows × input_width`) and per-item values of the batch.
+    states: Vec<f32>,
+    next_states: Vec<f32>,
+    actions: Vec<usize>,
+    weights: Vec<f32>,
+    rewards: Vec<f32>,
+    discounts: Vec<f32>,
+    /// TD targets.
+    targets: Vec<f32>,
+    /// Each layer's output: the online network on `states` (kept for the backward pass), the
+    /// target network on `next_states`, the online network on `next_states` (Double DQN).
+    online: Vec<Vec<f32>>,
+    target: Vec<Vec<f32>>,
+    greedy: Vec<Vec<f32>>,
+    /// Gradients with respect to a layer's output, and their scratch.
+    d_out: Vec<f32>,
+    d_hidden: Vec<f32>,
+    grads: Option<Grads>,
+}
+
+impl Workspace {
+    fn for_net(net: &Net) -> Workspace {
+        let layers = net.layers.len();
+        Workspace {
+            online: vec![Vec::new(); layers],
+            target: vec![Vec::new(); layers],
+            greedy: vec![Vec::new(); layers],
+            grads: Some(Grads::zeros(net)),
+            ..Workspace::default()
+        }
+    }
 }
 
 /// The learner's DQN: online and target networks, Adam and the update count.
@@ -206,34 +237,44 @@ pub struct Dqn {
     cfg: DqnConfig,
     /// The networks' shape (`cfg.shape()`).
     shape: NetShape,
-    /// Trained network, on the autodiff device.
-    online: QNetwork,
-    /// Frozen copy of `online` (plain device), refreshed every `target_update_period` updates.
-    target: QNetwork,
-    optimizer: ModuleOptimizer,
-    device: Device,
+    /// The trained network.
+    online: Net,
+    /// Frozen copy of `online`, refreshed every `target_update_period` updates.
+    target: Net,
+    adam: Adam,
     updates: u64,
+    par: Par,
+    work: Workspace,
 }
 
 impl Dqn {
     /// A fresh DQN: online weights drawn with `cfg.learner.seed`, the target a copy of them.
     pub fn new(cfg: DqnConfig) -> Result<Dqn, DqnError> {
         cfg.validate()?;
-        let device = Device::default().autodiff();
-        device.seed(cfg.learner.seed);
         let shape = cfg.shape()?;
-        let online = QNetwork::new(&shape, &device);
-        let target = online.valid();
-        let optimizer = adam(&cfg);
-        Ok(Dqn {
+        let online = Net::init(&shape, cfg.learner.seed);
+        let adam = Adam::new(&online);
+        Ok(Dqn::assemble(cfg, shape, online.clone(), online, adam, 0))
+    }
+
+    fn assemble(
+        cfg: DqnConfig,
+        shape: NetShape,
+        online: Net,
+        target: Net,
+        adam: Adam,
+        updates: u64,
+    ) -> Dqn {
+        Dqn {
+            par: Par(cfg.learner.threads),
+            work: Workspace::for_net(&online),
             cfg,
             shape,
             online,
             target,
-            optimizer,
-            device,
-            updates: 0,
-        })
+            adam,
+            updates,
+        }
     }
 
     /// The configuration.
@@ -254,31 +295,70 @@ impl Dqn {
     /// One Adam step on the TD loss of `batch`; refreshes the target network when the update
     /// count reaches a multiple of `target_update_period`.
     pub fn update(&mut self, batch: &[SampledTransition]) -> Result<UpdateStats, DqnError> {
-        let b = self.tensors(batch)?;
+        let mut w = std::mem::take(&mut self.work);
+        let result = self.update_with(batch, &mut w);
+        self.work = w;
+        result
+    }
+
+    fn update_with(
+        &mut self,
+        batch: &[SampledTransition],
+        w: &mut Workspace,
+    ) -> Result<UpdateStats, DqnError> {
+        let n = self.fill(batch, w)?;
 
         // TD targets, without gradient: y = r + γ^n · (1 − done) · max_a' Q_target(s', a').
-        let td_target = self.td_target(&b).autodiff();
+        self.td_target(n, w);
 
-        // Q(s, a) of the online network and the weighted loss.
-        let old_val = self
-            .online
-            .forward(b.states)
-            .gather(1, b.actions)
-            .squeeze_dim::<1>(1);
-        let td = td_target - old_val.clone();
-        let per_item = if self.cfg.learner.huber {
-            huber(td.clone(), self.cfg.learner.huber_delta)
-        } else {
-            td.clone().square().mul_scalar(0.5)
+        // Q(s, a) of the online network, the TD errors and the weighted loss.
+        self.online.forward(&w.states, n, &mut w.online, self.par);
+        let q_all = w.online.last().expect("a network has layers");
+        let k = self.cfg.num_actions;
+        let (huber, delta) = (self.cfg.learner.huber, self.cfg.learner.huber_delta as f32);
+        let mut stats = UpdateStats {
+            loss: 0.0,
+            mean_q: 0.0,
+            max_q: f32::NEG_INFINITY,
+            td_errors: Vec::with_capacity(n),
         };
-        let loss = (per_item * b.weights).mean();
-        let stats = stats(&loss, old_val, td);
+        let (mut loss, mut q_sum) = (0.0f64, 0.0f64);
+        // dLoss/dQ: zero but at each item's action.
+        w.d_out.clear();
+        w.d_out.resize(n * k, 0.0);
+        for i in 0..n {
+            let a = w.actions[i];
+            let q = q_all[i * k + a];
+            let td = w.targets[i] - q;
+            let (per_item, slope) = if huber && td.abs() > delta {
+                (delta * (td.abs() - 0.5 * delta), delta * td.signum())
+            } else {
+                (0.5 * td * td, td)
+            };
+            loss += (per_item * w.weights[i]) as f64;
+            q_sum += q as f64;
+            stats.max_q = stats.max_q.max(q);
+            stats.td_errors.push(td.abs());
+            w.d_out[i * k + a] = -slope * w.weights[i] / n as f32;
+        }
+        stats.loss = (loss / n as f64) as f32;
+        stats.mean_q = (q_sum / n as f64) as f32;
 
         // Optimize the model.
-        let grads = GradientsParams::from_grads(loss.backward(), &self.online);
-        self.online =
-            self.optimizer
-                .step(self.cfg.learner.learning_rate, self.online.clone(), grads);
+        let mut grads = w.grads.take().expect("the workspace holds gradients");
+        let pass = Pass {
+            x: &w.states,
+            rows: n,
+            outs: &w.online,
+        };
+        self.online
+            .backward(pass, &mut w.d_out, &mut w.d_hidden, &mut grads, self.par);
+        if self.cfg.learner.max_grad_norm > 0.0 {
+            grads.clip_each(self.cfg.learner.max_grad_norm as f32);
+        }
+        let lr = self.cfg.learner.learning_rate as f32;
+        self.adam.step(&mut self.online, &grads, lr);
+        w.grads = Some(grads);
 
         // Update the target network.
         self.updates += 1;
@@ -286,42 +366,57 @@ impl Dqn {
             .updates
             .is_multiple_of(self.cfg.learner.target_update_period)
         {
-            self.target = self.online.valid();
+            self.target.copy_from(&self.online);
         }
         Ok(stats)
     }
 
-    /// `y = r + discount · V_target(s')`, V being the target network's max over actions, or with
-    /// Double DQN its value of the online network's greedy action.
-    fn td_target(&self, b: &BatchTensors) -> Tensor<1> {
-        let target_q = self.target.forward(b.next_states.clone());
-        let next_value = if self.cfg.learner.double_dqn {
-            let greedy = self.online.valid().forward(b.next_states.clone()).argmax(1);
-            target_q.gather(1, greedy)
-        } else {
-            target_q.max_dim(1)
-        };
-        b.rewards.clone() + b.discounts.clone() * next_value.squeeze_dim::<1>(1)
+    /// `y = r + discount · V_target(s')` into `w.targets`, V being the target network's max
+    /// over actions, or with Double DQN its value of the online network's greedy action.
+    fn td_target(&self, n: usize, w: &mut Workspace) {
+        let k = self.cfg.num_actions;
+        self.target
+            .forward(&w.next_states, n, &mut w.target, self.par);
+        if self.cfg.learner.double_dqn {
+            self.online
+                .forward(&w.next_states, n, &mut w.greedy, self.par);
+        }
+        let target_q = w.target.last().expect("a network has layers");
+        let greedy_q = w.greedy.last().filter(|_| self.cfg.learner.double_dqn);
+        w.targets.clear();
+        for i in 0..n {
+            let tq = &target_q[i * k..(i + 1) * k];
+            let next = match greedy_q {
+                Some(g) => tq[argmax(&g[i * k..(i + 1) * k])],
+                None => tq.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+            };
+            w.targets.push(w.rewards[i] + w.discounts[i] * next);
+        }
     }
 
     /// The TD targets `y_i` that [`update`](Self::update) would regress `batch` onto now.
     pub fn td_targets(&self, batch: &[SampledTransition]) -> Result<Vec<f32>, DqnError> {
-        let b = self.tensors(batch)?;
-        Ok(to_vec(self.td_target(&b)))
+        let mut w = Workspace::for_net(&self.online);
+        let n = self.fill(batch, &mut w)?;
+        self.td_target(n, &mut w);
+        Ok(w.targets)
     }
 
-    /// Checks a batch and turns it into tensors.
-    fn tensors(&self, batch: &[SampledTransition]) -> Result<BatchTensors, DqnError> {
+    /// Checks a batch and writes its inputs and values into `w`; returns its size.
+    fn fill(&self, batch: &[SampledTransition], w: &mut Workspace) -> Result<usize, DqnError> {
         if batch.is_empty() {
             return Err(DqnError::Batch("empty".into()));
         }
-        let (n, width) = (batch.len(), self.shape.input_width());
-        let mut states = Vec::with_capacity(n * width);
-        let mut next_states = Vec::with_capacity(n * width);
-        let mut actions = Vec::with_capacity(n);
-        let mut weights = Vec::with_capacity(n);
-        let mut rewards = Vec::with_capacity(n);
-        let mut discounts = Vec::with_capacity(n);
+        for buf in [
+            &mut w.states,
+            &mut w.next_states,
+            &mut w.weights,
+            &mut w.rewards,
+            &mut w.discounts,
+        ] {
+            buf.clear();
+        }
+        w.actions.clear();
         for (i, item) in batch.iter().enumerate() {
             let t = &item.transition;
             if t.action as usize >= self.cfg.num_actions {
@@ -349,43 +444,40 @@ impl Dqn {
             }
             // One-step transitions (the configuration refuses n-step ones with the previous
             // action): the action before `next_state` is `action`.
-            self.shape.push_input(&mut states, &t.state, t.prev_action);
             self.shape
-                .push_input(&mut next_states, &t.next_state, Some(t.action));
-            actions.push(t.action as i64);
-            weights.push(item.weight);
-            rewards.push(t.reward);
-            discounts.push(if t.done {
+                .push_input(&mut w.states, &t.state, t.prev_action);
+            self.shape
+                .push_input(&mut w.next_states, &t.next_state, Some(t.action));
+            w.actions.push(t.action as usize);
+            w.weights.push(item.weight);
+            w.rewards.push(t.reward);
+            w.discounts.push(if t.done {
                 0.0
             } else {
                 self.cfg.learner.gamma.powi(t.bootstrap_steps as i32) as f32
             });
         }
-        let plain = self.device.clone().inner();
-        let ad = &self.device;
-        Ok(BatchTensors {
-            states: Tensor::from_data(TensorData::new(states, [n, width]), ad),
-            actions: Tensor::from_data(TensorData::new(actions, [n, 1]), ad),
-            weights: Tensor::from_data(TensorData::new(weights, [n]), ad),
-            rewards: Tensor::from_data(TensorData::new(rewards, [n]), &plain),
-            next_states: Tensor::from_data(TensorData::new(next_states, [n, width]), &plain),
-            discounts: Tensor::from_data(TensorData::new(discounts, [n]), &plain),
-        })
+        Ok(batch.len())
     }
 
     /// The online weights as a safetensors file, for weight broadcasts.
     pub fn online_bytes(&self) -> Vec<u8> {
-        self.online.to_bytes()
+        self.policy_of(&self.online).to_bytes()
     }
 
     /// The target weights as a safetensors file.
     pub fn target_bytes(&self) -> Vec<u8> {
-        self.target.to_bytes()
+        self.policy_of(&self.target).to_bytes()
     }
 
     /// An inference copy of the online network.
     pub fn policy(&self) -> QPolicy {
-        QPolicy::new(&self.online)
+        self.policy_of(&self.online)
+    }
+
+    fn policy_of(&self, net: &Net) -> QPolicy {
+        net.policy(&self.shape)
+            .expect("the networks have the configuration's shape")
     }
 
     /// Online Q-values of `batch` input rows (row-major in and out; [`Dqn::shape`]'s
@@ -404,7 +496,7 @@ impl Dqn {
     ///
     /// If `latents.len() != batch * input_width`.
     pub fn target_q_values(&self, latents: &[f32], batch: usize) -> Vec<f32> {
-        QPolicy::new(&self.target).q_values(latents, batch)
+        self.policy_of(&self.target).q_values(latents, batch)
     }
 
     /// Writes a checkpoint into `dir` (created if needed).
@@ -413,14 +505,9 @@ impl Dqn {
             path: dir.to_path_buf(),
             source,
         })?;
-        write_file(&dir.join(ONLINE_FILE), &self.online.to_bytes())?;
-        write_file(&dir.join(TARGET_FILE), &self.target.to_bytes())?;
-        let optimizer_path = dir.join(OPTIMIZER_FILE);
-        let optimizer = self.optimizer.into_bytes().map_err(|e| DqnError::File {
-            path: optimizer_path.clone(),
-            reason: format!("cannot serialize the optimizer state: {e}"),
-        })?;
-        write_file(&optimizer_path, &optimizer)?;
+        write_file(&dir.join(ONLINE_FILE), &self.online_bytes())?;
+        write_file(&dir.join(TARGET_FILE), &self.target_bytes())?;
+        write_file(&dir.join(OPTIMIZER_FILE), &adam_bytes(&self.adam))?;
         // Written last: its presence says the checkpoint is complete.
         let state = serde_json::to_value(&self.cfg).and_then(|config| {
             serde_json::to_string_pretty(&DqnState {
@@ -447,7 +534,8 @@ impl Dqn {
             path: state_path.clone(),
             reason: format!("invalid state: {e}"),
         })?;
-        if state.format != STATE_FORMAT && state.format != STATE_FORMAT_1 {
+        let known = [STATE_FORMAT, STATE_FORMAT_2, STATE_FORMAT_1];
+        if !known.contains(&state.format.as_str()) {
             return Err(DqnError::File {
                 path: state_path,
                 reason: format!("format `{}`, expected `{STATE_FORMAT}`", state.format),
@@ -467,26 +555,29 @@ impl Dqn {
         if serde_json::to_value(&cfg).ok().as_ref() != Some(&state.config) {
             tracing::info!(saved = %state.config, now = ?cfg, "DQN hyperparameters changed");
         }
-        let device = Device::default().autodiff();
-        let plain = device.clone().inner();
         let shape = cfg.shape()?;
-        let online = load_net(&dir.join(ONLINE_FILE), &shape, &device)?;
-        let target = load_net(&dir.join(TARGET_FILE), &shape, &plain)?.valid();
-        let optimizer_path = dir.join(OPTIMIZER_FILE);
-        let bytes = read(&optimizer_path)?;
-        let optimizer = load_optimizer(&cfg, bytes).map_err(|reason| DqnError::File {
-            path: optimizer_path,
-            reason,
-        })?;
-        Ok(Dqn {
+        let online = load_net(&dir.join(ONLINE_FILE), &shape)?;
+        let target = load_net(&dir.join(TARGET_FILE), &shape)?;
+        let adam = if state.format == STATE_FORMAT {
+            let path = dir.join(OPTIMIZER_FILE);
+            let bytes = read(&path)?;
+            read_adam(&bytes, &online).map_err(|reason| DqnError::File { path, reason })?
+        } else {
+            tracing::warn!(
+                checkpoint = %dir.display(),
+                format = %state.format,
+                "a checkpoint of the burn learner: its weights resume, Adam's moments start afresh"
+            );
+            Adam::new(&online)
+        };
+        Ok(Dqn::assemble(
             cfg,
             shape,
             online,
             target,
-            optimizer,
-            device,
-            updates: state.updates,
-        })
+            adam,
+            state.updates,
+        ))
     }
 }
 
@@ -499,32 +590,6 @@ pub const OPTIMIZER_FILE: &str = "optimizer.bin";
 /// See [`ONLINE_FILE`].
 pub const STATE_FILE: &str = "dqn_state.json";
 
-/// Huber loss of each TD error: ½·td² where |td| ≤ δ, δ·(|td| − ½·δ) beyond.
-fn huber(td: Tensor<1>, delta: f64) -> Tensor<1> {
-    let abs = td.abs();
-    let quadratic = abs.clone().clamp_max(delta);
-    let linear = abs - quadratic.clone();
-    quadratic.square().mul_scalar(0.5) + linear.mul_scalar(delta)
-}
-
-/// The statistics of an update from its loss, Q(s, a) and TD errors.
-fn stats(loss: &Tensor<1>, q: Tensor<1>, td: Tensor<1>) -> UpdateStats {
-    let q = to_vec(q);
-    let td_errors = to_vec(td).into_iter().map(f32::abs).collect();
-    UpdateStats {
-        loss: loss.clone().into_scalar::<f32>(),
-        mean_q: q.iter().sum::<f32>() / q.len().max(1) as f32,
-        max_q: q.iter().copied().fold(f32::NEG_INFINITY, f32::max),
-        td_errors,
-    }
-}
-
-fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .try_into_vec::<f32>()
-        .expect("float tensors hold f32")
-}
-
 fn read(path: &Path) -> Result<Vec<u8>, DqnError> {
     std::fs::read(path).map_err(|source| DqnError::Io {
         path: path.to_path_buf(),
@@ -532,33 +597,94 @@ fn read(path: &Path) -> Result<Vec<u8>, DqnError> {
     })
 }
 
-fn load_net(path: &Path, shape: &NetShape, device: &Device) -> Result<QNetwork, DqnError> {
+fn load_net(path: &Path, shape: &NetShape) -> Result<Net, DqnError> {
     let bytes = read(path)?;
-    QNetwork::from_bytes(&bytes, shape, device).map_err(|e: QNetError| DqnError::File {
+    let policy = QPolicy::from_bytes(&bytes, shape).map_err(|e: QNetError| DqnError::File {
         path: path.to_path_buf(),
         reason: e.to_string(),
-    })
+    })?;
+    Ok(Net::of_policy(&policy))
 }
 
-/// The configured Adam (with gradient clipping when `max_grad_norm` is set).
-fn adam(cfg: &DqnConfig) -> ModuleOptimizer {
-    let norm = cfg.learner.max_grad_norm;
-    let clip = (norm > 0.0).then_some(burn::grad_clipping::GradientClippingConfig::Norm(
-        norm as f32,
-    ));
-    AdamConfig::new().with_grad_clipping(clip).init()
+/// Adam's moments and step count as `optimizer.bin` ([`OPTIMIZER_FORMAT`]).
+fn adam_bytes(adam: &Adam) -> Vec<u8> {
+    let mut tensors = Vec::new();
+    for (prefix, moments) in [("m", &adam.m), ("v", &adam.v)] {
+        for (i, (w, b)) in moments.layers.iter().enumerate() {
+            tensors.push((format!("{prefix}.layers.{i}.weight"), le_bytes(w)));
+            tensors.push((format!("{prefix}.layers.{i}.bias"), le_bytes(b)));
+        }
+    }
+    let views = tensors.iter().map(|(name, bytes)| {
+        let view = safetensors::tensor::TensorView::new(
+            safetensors::Dtype::F32,
+            vec![bytes.len() / 4],
+            bytes,
+        )
+        .expect("a tensor's bytes match its length");
+        (name.clone(), view)
+    });
+    let metadata = std::collections::HashMap::from([
+        ("format".to_string(), OPTIMIZER_FORMAT.to_string()),
+        ("time".to_string(), adam.time.to_string()),
+    ]);
+    safetensors::serialize(views, Some(metadata)).expect("serializing Adam's state")
 }
 
-/// Adam from its serialized state. burn panics on some malformed records (a tensor without a
-/// parameter id) rather than returning an error; that panic is turned into an error here.
-fn load_optimizer(cfg: &DqnConfig, bytes: Vec<u8>) -> Result<ModuleOptimizer, String> {
-    let fresh = adam(cfg);
-    std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
-        fresh
-            .from_bytes(Bytes::from_bytes_vec(bytes))
-            .map_err(|e| format!("invalid optimizer state: {e}"))
-    }))
-    .unwrap_or_else(|_| Err("invalid optimizer state".into()))
+/// Adam's state for `net` from `optimizer.bin`; any mismatch (another format, a missing or
+/// misshapen moment, a non-finite value) is an error.
+fn read_adam(bytes: &[u8], net: &Net) -> Result<Adam, String> {
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| format!("not an optimizer state: {e}"))?;
+    let file = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| format!("not an optimizer state: {e}"))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    if meta.get("format").map(String::as_str) != Some(OPTIMIZER_FORMAT) {
+        return Err(format!(
+            "format {:?}, expected `{OPTIMIZER_FORMAT}`",
+            meta.get("format")
+        ));
+    }
+    let time: u64 = meta
+        .get("time")
+        .and_then(|t| t.parse().ok())
+        .ok_or("no step count")?;
+    let mut adam = Adam::new(net);
+    let expected = 4 * net.layers.len();
+    if file.names().len() != expected {
+        return Err(format!(
+            "{} tensors, expected {expected}",
+            file.names().len()
+        ));
+    }
+    for (prefix, moments) in [("m", &mut adam.m), ("v", &mut adam.v)] {
+        for (i, (w, b)) in moments.layers.iter_mut().enumerate() {
+            for (part, dst) in [("weight", w), ("bias", b)] {
+                let name = format!("{prefix}.layers.{i}.{part}");
+                let view = file.tensor(&name).map_err(|e| format!("{name}: {e}"))?;
+                if view.dtype() != safetensors::Dtype::F32 || view.shape() != [dst.len()] {
+                    return Err(format!(
+                        "{name}: {:?} {:?}, expected F32 [{}]",
+                        view.dtype(),
+                        view.shape(),
+                        dst.len()
+                    ));
+                }
+                for (d, b) in dst.iter_mut().zip(view.data().chunks_exact(4)) {
+                    *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                }
+                if !dst.iter().all(|x| x.is_finite()) {
+                    return Err(format!("{name} holds a non-finite value"));
+                }
+            }
+        }
+    }
+    adam.time = time;
+    Ok(adam)
+}
+
+fn le_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
 /// Writes a file atomically (the policy crate's [`write_atomic`]: synced, renamed).
@@ -593,8 +719,7 @@ pub fn random_batch(n: usize, num_actions: usize, seed: u64) -> Vec<SampledTrans
 }
 
 /// Updates per second of a DQN at `batch` (random transitions), timed over at least `seconds`
-/// after three warm-up updates (at least one timed update). Runs on whatever rayon pool the
-/// process has: set its size before calling.
+/// after three warm-up updates (at least one timed update), on `cfg.learner.threads` threads.
 pub fn bench_updates(cfg: &DqnConfig, batch: usize, seconds: f64) -> f64 {
     let cfg = cfg.clone();
     let mut dqn = Dqn::new(cfg.clone()).expect("the default configuration is valid");

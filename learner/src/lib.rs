@@ -1,7 +1,8 @@
-//! The learner: the paper's DQN in burn (online and target networks, Adam, weight broadcasts
-//! every 256 updates, checkpoints), fed by any [`source::SampleSource`].
+//! The learner: the paper's DQN (online and target networks, Adam, weight broadcasts every 256
+//! updates, checkpoints), fed by any [`source::SampleSource`].
 //!
-//! - [`dqn`]: the update, pure (no zenoh, no files but its checkpoint folder).
+//! - [`dqn`]: the update, pure (no zenoh, no files but its checkpoint folder); its arithmetic,
+//!   written out on plain buffers, is `mlp`.
 //! - [`source`]: where batches come from; [`source::RemoteReplay`] is the replay service.
 //! - [`checkpoint`]: `<run>/learner/checkpoints`, policy folders with the DQN's state beside.
 //! - [`service`]: the process's loop and its zenoh traffic.
@@ -10,5 +11,6 @@
 
 pub mod checkpoint;
 pub mod dqn;
+mod mlp;
 pub mod service;
 pub mod source;

@@ -195,7 +195,8 @@ impl NetShape {
     }
 
     /// `(d_in, d_out)` of each layer, input side first.
-    fn layer_dims(&self) -> Vec<(usize, usize)> {
+    /// `(d_in, d_out)` of each layer, input side first.
+    pub fn layer_dims(&self) -> Vec<(usize, usize)> {
         let mut widths = vec![self.input_width()];
         widths.extend(&self.hidden);
         widths.push(self.num_actions);
@@ -277,10 +278,7 @@ impl QNetwork {
     /// The layer widths, e.g. `mlp 64-100-50-25-15-8-3 relu` (`mlp 67-…` with the previous
     /// action).
     pub fn architecture(&self) -> String {
-        let mut widths = vec![self.layers[0].weight.val().dims()[0]];
-        widths.extend(self.layers.iter().map(|l| l.weight.val().dims()[1]));
-        let widths: Vec<String> = widths.iter().map(usize::to_string).collect();
-        format!("mlp {} relu", widths.join("-"))
+        architecture(&self.shape())
     }
 
     /// Size of the action set (width of the output layer).
@@ -394,7 +392,7 @@ pub fn argmax(values: &[f32]) -> usize {
 #[derive(Debug)]
 pub struct QPolicy {
     /// `(d_in, d_out, weight [d_in × d_out] row-major, bias [d_out])` per layer, input first.
-    layers: Vec<(usize, usize, Vec<f32>, Vec<f32>)>,
+    layers: Vec<Layer>,
     shape: NetShape,
     /// The two activation buffers of the forward pass.
     scratch: Mutex<[Vec<f32>; 2]>,
@@ -444,6 +442,64 @@ impl QPolicy {
     /// widths are read from the file, [`NetShape::of_file`], then checked as a whole).
     pub fn from_any_bytes(bytes: &[u8], num_actions: usize) -> Result<QPolicy, QNetError> {
         QPolicy::from_bytes(bytes, &NetShape::of_file(bytes, num_actions)?)
+    }
+
+    /// A policy of `shape` from its layers, `(d_in, d_out, weight [d_in × d_out] row-major,
+    /// bias [d_out])` input side first, as a trainer that keeps its weights in plain memory
+    /// holds them. The dimensions must be the shape's (the values are taken as they are, as
+    /// [`QPolicy::new`] takes a network's: files are checked where they are read).
+    pub fn from_layers(shape: NetShape, layers: Vec<Layer>) -> Result<QPolicy, QNetError> {
+        let dims = shape.layer_dims();
+        if layers.len() != dims.len() {
+            return Err(QNetError::Store(format!(
+                "{} layers for a network of {}",
+                layers.len(),
+                dims.len()
+            )));
+        }
+        for (i, ((d_in, d_out, w, b), &(e_in, e_out))) in layers.iter().zip(&dims).enumerate() {
+            let found = vec![*d_in, *d_out];
+            if found != [e_in, e_out] || w.len() != e_in * e_out || b.len() != e_out {
+                return Err(QNetError::Shape {
+                    name: format!("layers.{i}.weight"),
+                    expected: vec![e_in, e_out],
+                    found,
+                });
+            }
+        }
+        Ok(QPolicy {
+            layers,
+            shape,
+            scratch: Mutex::default(),
+        })
+    }
+
+    /// The layers, `(d_in, d_out, weight [d_in × d_out] row-major, bias [d_out])`, input first.
+    pub fn layers(&self) -> &[Layer] {
+        &self.layers
+    }
+
+    /// The weights as a safetensors file: the same file [`QNetwork::to_bytes`] writes for the
+    /// same weights (tensor names, shapes, f32, the `architecture` metadata entry).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut views = Vec::with_capacity(2 * self.layers.len());
+        let bytes: Vec<(Vec<u8>, Vec<u8>)> = self
+            .layers
+            .iter()
+            .map(|(_, _, w, b)| (le_bytes(w), le_bytes(b)))
+            .collect();
+        for (i, ((d_in, d_out, _, _), (w, b))) in self.layers.iter().zip(&bytes).enumerate() {
+            views.push((
+                format!("layers.{i}.weight"),
+                f32_view(vec![*d_in, *d_out], w),
+            ));
+            views.push((format!("layers.{i}.bias"), f32_view(vec![*d_out], b)));
+        }
+        let metadata = std::collections::HashMap::from([(
+            "architecture".to_string(),
+            architecture(&self.shape),
+        )]);
+        safetensors::serialize(views, Some(metadata)).expect("serializing Q-network weights")
     }
 
     /// Size of the action set.
@@ -558,6 +614,27 @@ impl QPolicy {
     }
 }
 
+/// One layer of a [`QPolicy`]: `(d_in, d_out, weight [d_in × d_out] row-major, bias [d_out])`.
+pub type Layer = (usize, usize, Vec<f32>, Vec<f32>);
+
+/// The layer widths of a shape, e.g. `mlp 64-100-50-25-15-8-3 relu`.
+fn architecture(shape: &NetShape) -> String {
+    let dims = shape.layer_dims();
+    let mut widths = vec![dims[0].0];
+    widths.extend(dims.iter().map(|d| d.1));
+    let widths: Vec<String> = widths.iter().map(usize::to_string).collect();
+    format!("mlp {} relu", widths.join("-"))
+}
+
+fn f32_view(shape: Vec<usize>, data: &[u8]) -> safetensors::tensor::TensorView<'_> {
+    safetensors::tensor::TensorView::new(Dtype::F32, shape, data)
+        .expect("a tensor's bytes match its shape")
+}
+
+fn le_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
 fn to_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data()
         .try_into_vec::<f32>()
@@ -567,6 +644,30 @@ fn to_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_policy_writes_the_file_its_network_writes_and_is_rebuilt_from_its_layers() {
+        let device = Device::default();
+        for shape in [
+            NetShape::paper(3).unwrap(),
+            NetShape::new(&[16, 8], 5)
+                .unwrap()
+                .with_previous_action(true),
+        ] {
+            device.seed(9);
+            let net = QNetwork::new(&shape, &device);
+            let policy = QPolicy::new(&net);
+            assert!(policy.to_bytes() == net.to_bytes(), "{shape:?}");
+            let back = QPolicy::from_layers(shape.clone(), policy.layers().to_vec()).unwrap();
+            assert!(back.to_bytes() == net.to_bytes());
+            let mut wrong = policy.layers().to_vec();
+            wrong[0].2.pop();
+            assert!(QPolicy::from_layers(shape.clone(), wrong).is_err());
+            let mut narrow = policy.layers().to_vec();
+            narrow.pop();
+            assert!(QPolicy::from_layers(shape, narrow).is_err());
+        }
+    }
 
     #[test]
     fn argmax_ties_go_to_lowest_index() {
