@@ -67,6 +67,26 @@ pub enum Command {
     /// Ask a role for its status: prints its JSON and exits 0 if it answers within the timeout,
     /// 1 if not (a health check for containers and scripts).
     Status(StatusArgs),
+    /// Predict the wall-clock to 95 % training success for 1 to 64 actor processes from a
+    /// replay-ratio study and measured rates, print it and draw it (docs/scaling.md).
+    Scaling(ScalingArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ScalingArgs {
+    /// The replay-ratio study (its finished runs give the steps to 95 % at each ratio).
+    #[arg(long, default_value = "config/plans/replay-ratio.toml")]
+    pub plan: PathBuf,
+    /// The measured rates (JSON: actor env steps/s, learner updates/s, batch, the flat-out
+    /// bounds, real runs; see docs/scaling.md).
+    #[arg(long, default_value = "docs/scaling-rates.json")]
+    pub rates: PathBuf,
+    /// Where the figure goes (PNG).
+    #[arg(long, default_value = "docs/img/scaling.png")]
+    pub out: PathBuf,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

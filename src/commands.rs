@@ -61,7 +61,49 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Monitor(args) => monitor(config, args),
         Command::Router(args) => router(config, args),
         Command::Status(args) => status(config, args),
+        Command::Scaling(args) => scaling(config, args),
     }
+}
+
+fn scaling(config: Config, args: crate::cli::ScalingArgs) -> Result<()> {
+    let report = crate::scaling::run(&config, &args.plan, &args.rates, &args.out)?;
+    if args.json {
+        return crate::outln!("{}", serde_json::to_string(&report)?);
+    }
+    crate::outln!(
+        "{} (actor {:.0} env steps/s, learner {:.0} updates/s of {})",
+        report.rates.machine,
+        report.rates.actor_env_steps_per_sec,
+        report.rates.learner_updates_per_sec,
+        report.rates.batch
+    )?;
+    crate::outln!(
+        "| actors | flat out: samples/insert | env steps/s | minutes to 95 % | pace set by | fixed 512: minutes |"
+    )?;
+    crate::outln!("| --- | --- | --- | --- | --- | --- |")?;
+    for (f, p) in report.flat_out.iter().zip(&report.fixed_512) {
+        crate::outln!(
+            "| {} | {:.0}{} | {:.0} | {:.2} | {:?} | {:.2} |",
+            f.actors,
+            f.samples_per_insert,
+            if f.extrapolated {
+                " (outside the study)"
+            } else {
+                ""
+            },
+            f.env_steps_per_sec,
+            f.minutes_to_95,
+            f.bound,
+            p.minutes_to_95
+        )?;
+    }
+    if let Some(s) = report.speedup_1_to_8 {
+        crate::outln!(
+            "1 → 8 actors: {s:.2}× sooner; figure: {}",
+            args.out.display()
+        )?;
+    }
+    Ok(())
 }
 
 fn load_config(cli: &Cli) -> Result<Config> {

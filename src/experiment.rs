@@ -118,6 +118,10 @@ pub struct PlanConfig {
     /// Environment steps of this configuration's runs [default: the plan's `max_steps`].
     #[serde(default)]
     pub max_steps: Option<u64>,
+    /// Greedy episodes per evaluation of this configuration's runs [default: the plan's
+    /// `eval_episodes`]. Cells evaluated with fewer are evaluated again.
+    #[serde(default)]
+    pub eval_episodes: Option<usize>,
     /// Seeds of this configuration [default: the plan's `seeds`].
     #[serde(default)]
     pub seeds: Option<Vec<u64>>,
@@ -132,6 +136,10 @@ impl PlanConfig {
 
     fn max_steps(&self, plan: &Plan) -> u64 {
         self.max_steps.unwrap_or(plan.max_steps)
+    }
+
+    fn eval_episodes(&self, plan: &Plan) -> usize {
+        self.eval_episodes.unwrap_or(plan.eval_episodes)
     }
 }
 
@@ -328,9 +336,9 @@ pub fn run(
         let cfg = run_config(base, plan, pc, track, seed)?;
         let done = run_dir(plan, pc, track, seed).join("result.json");
         let before = finished_result(&done, cfg.run.max_steps)?;
-        let missing = before
-            .as_ref()
-            .map_or(usize::MAX, |r| missing_cells(plan, track, &cfg, r).len());
+        let missing = before.as_ref().map_or(usize::MAX, |r| {
+            missing_cells(plan, pc, track, &cfg, r).len()
+        });
         let selected = only.is_empty() || only.iter().any(|f| f.selects(pc, seed));
         let what = match missing {
             0 => Some("done before"),
@@ -444,16 +452,16 @@ fn run_one(
         .as_deref()
         .map(|l| format!("{l} "))
         .unwrap_or("  ".into());
-    let cells = missing_cells(plan, track, &cfg, &result);
+    let cells = missing_cells(plan, pc, track, &cfg, &result);
     if cells.is_empty() {
         return Ok(result);
     }
+    let episodes = pc.eval_episodes(plan);
     crate::progress!(
-        "{tag} {} / {} / seed {seed}: {} evaluations of {} episodes",
+        "{tag} {} / {} / seed {seed}: {} evaluations of {episodes} episodes",
         pc.name,
         track,
         cells.len(),
-        plan.eval_episodes
     );
     let driver = Driver::load(&cfg, Path::new(&result.checkpoint))?;
     for (et, ew) in cells {
@@ -461,17 +469,21 @@ fn run_one(
             anyhow::bail!("stopped; run the same command again to continue");
         }
         let progress = if label.is_none() {
-            driver.progress(plan.eval_episodes)
+            driver.progress(episodes)
         } else {
             Progress::hidden()
         };
-        let report = driver.evaluate(et, ew, plan.eval_episodes, None, &progress)?;
+        let report = driver.evaluate(et, ew, episodes, None, &progress)?;
         crate::progress!(
             "{prefix}eval {} / {}: success {:.0}%",
             et,
             ew,
             report.success_rate * 100.0
         );
+        // A cell evaluated before with fewer episodes gives way to this one.
+        result
+            .evals
+            .retain(|e| !(e.track == report.track && e.weather == report.weather));
         result.evals.push(report);
         // Each evaluation is kept as it finishes: a stop loses at most the one in progress.
         write_result(&done, &result)?;
@@ -555,10 +567,12 @@ fn write_result(path: &Path, result: &RunResult) -> Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
 }
 
-/// The plan's evaluation cells that `result` lacks, weather by weather (every track in clear
-/// first, in the plan's orders), so that an evaluation cut short has whole weathers.
+/// The plan's evaluation cells that `result` lacks or has with fewer episodes than `pc` asks
+/// for, weather by weather (every track in clear first, in the plan's orders), so that an
+/// evaluation cut short has whole weathers.
 fn missing_cells(
     plan: &Plan,
+    pc: &PlanConfig,
     track: TrainOn,
     cfg: &Config,
     result: &RunResult,
@@ -568,13 +582,13 @@ fn missing_cells(
         TrainOn::Track(kind) => vec![kind],
         TrainOn::Mix => mix_families(cfg),
     };
+    let episodes = pc.eval_episodes(plan);
     let mut cells = Vec::new();
     for &ew in &plan.eval_weathers {
         for &et in &eval_tracks {
-            let has = result
-                .evals
-                .iter()
-                .any(|e| e.track == et.to_string() && e.weather == ew.to_string());
+            let has = result.evals.iter().any(|e| {
+                e.track == et.to_string() && e.weather == ew.to_string() && e.episodes >= episodes
+            });
             if !has {
                 cells.push((et, ew));
             }
@@ -972,6 +986,13 @@ fn check_plan(plan: &Plan) -> Result<()> {
     anyhow::ensure!(!plan.seeds.is_empty(), "no seeds");
     anyhow::ensure!(!plan.tracks.is_empty(), "no tracks");
     anyhow::ensure!(plan.eval_episodes > 0, "eval_episodes must be at least 1");
+    for pc in &plan.configs {
+        anyhow::ensure!(
+            pc.eval_episodes != Some(0),
+            "config `{}`: eval_episodes must be at least 1",
+            pc.name
+        );
+    }
     anyhow::ensure!(plan.max_steps > 0, "max_steps must be at least 1");
     let mut seen = BTreeMap::new();
     for pc in &plan.configs {
@@ -1274,6 +1295,7 @@ tracks = ["straight", "hairpin"]
         let cell = |t: &str, w: &str| EvalReport {
             track: t.into(),
             weather: w.into(),
+            episodes: plan.eval_episodes,
             ..Default::default()
         };
         let mut result = trained(
@@ -1284,7 +1306,7 @@ tracks = ["straight", "hairpin"]
         use {TrackKind as T, Weather as W};
         // The mix's families and the held-out one, weather by weather, in the plan's order.
         assert_eq!(
-            missing_cells(&plan, TrainOn::Mix, &cfg, &result),
+            missing_cells(&plan, &plan.configs[0], TrainOn::Mix, &cfg, &result),
             [
                 (T::Hairpin, W::Clear),
                 (T::Town, W::Clear),
@@ -1296,7 +1318,22 @@ tracks = ["straight", "hairpin"]
             .iter()
             .flat_map(|t| [cell(t, "clear"), cell(t, "sunset")])
             .collect();
-        assert!(missing_cells(&plan, TrainOn::Mix, &cfg, &result).is_empty());
+        let pc = &plan.configs[0];
+        assert!(missing_cells(&plan, pc, TrainOn::Mix, &cfg, &result).is_empty());
+        // A configuration that asks for more episodes lacks every cell evaluated with fewer.
+        let more = PlanConfig {
+            eval_episodes: Some(plan.eval_episodes + 1),
+            ..pc.clone()
+        };
+        assert_eq!(
+            missing_cells(&plan, &more, TrainOn::Mix, &cfg, &result).len(),
+            6
+        );
+        result.evals[1].episodes = plan.eval_episodes + 1;
+        assert_eq!(
+            missing_cells(&plan, &more, TrainOn::Mix, &cfg, &result).len(),
+            5
+        );
     }
 
     #[test]

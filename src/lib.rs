@@ -5,6 +5,7 @@
 //! - [`train`]: the whole system on one machine; [`experiment`]: plans of runs.
 //! - [`evaluate`]: greedy evaluation of a policy folder (`eval`, `experiment`, tests).
 //! - [`colocated`]: the learner's in-process replay table, where the two crates meet.
+//! - [`scaling`]: the wall-clock to 95 % predicted against actor processes.
 //! - [`monitor`], [`bench`], [`plots`], [`progress`], [`output`], [`logging`].
 
 pub mod bench;
@@ -22,6 +23,7 @@ pub mod output;
 pub mod plots;
 pub mod progress;
 pub mod roles;
+pub mod scaling;
 pub mod train;
 
 pub use commands::run;

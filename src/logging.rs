@@ -6,11 +6,14 @@ use tracing_subscriber::EnvFilter;
 
 /// The filter without `RUST_LOG`: LatentDrive's crates (targets `latentdrive*`) at info and
 /// everything else at warn; `verbose`: LatentDrive's at debug and the libraries' at info.
+/// zenoh's admin space is held at error: it warns ("Unable to find transport for link event")
+/// when a link event arrives for a transport that gossip has already replaced, which is how
+/// `train`'s peers find each other, and says nothing a user can act on.
 pub fn default_filter(verbose: bool) -> &'static str {
     if verbose {
         "info,latentdrive=debug,wgpu_core=warn,wgpu_hal=warn,naga=warn"
     } else {
-        "warn,latentdrive=info"
+        "warn,latentdrive=info,zenoh::api::admin=error"
     }
 }
 

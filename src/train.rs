@@ -163,15 +163,26 @@ fn network(cfg: &Config) -> Result<(zenoh::Session, NetConfig, Endpoint)> {
             open_router(cfg, port)?
         }
     };
-    let mut roles = cfg.net.clone();
-    roles.mode = NetMode::Client;
-    roles.connect = vec![endpoint.clone()];
-    roles.listen = Vec::new();
+    let roles = local_roles(&cfg.net, &endpoint);
     let endpoint = Endpoint {
         text: endpoint,
         embedded: true,
     };
     Ok((session, roles, endpoint))
+}
+
+/// The network settings of roles that `train` runs on this machine around its router at
+/// `router`: peers that join through the router and listen on a loopback port of their own, so
+/// that zenoh's gossip connects them to each other directly. Their heavy traffic (a 280 kB
+/// batch per update from the replay service to the learner) then goes from one process to the
+/// other, not through the router's process; the router still joins them, and serves `monitor`
+/// and stock zenoh tools.
+pub fn local_roles(net: &NetConfig, router: &str) -> NetConfig {
+    let mut roles = net.clone();
+    roles.mode = NetMode::Peer;
+    roles.connect = vec![router.to_string()];
+    roles.listen = vec!["tcp/127.0.0.1:0".to_string()];
+    roles
 }
 
 /// Where the run's network is, for the start-up lines.

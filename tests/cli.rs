@@ -243,9 +243,12 @@ fn train_runs_end_to_end_in_one_process_and_fills_the_run_folder() {
     let saved = Config::load(&run.config()).unwrap();
     assert_eq!(saved.run.max_steps, 500);
     assert!(saved.net.connect.is_empty(), "{:?}", saved.net);
+    // The roles join through the embedded router as peers that listen on loopback, so that
+    // gossip links them directly (the replay service's batches skip the router's process).
     let roles = Config::load(&run.logs().join("roles.toml")).unwrap();
-    assert_eq!(roles.net.mode, NetMode::Client);
+    assert_eq!(roles.net.mode, NetMode::Peer);
     assert_eq!(roles.net.connect.len(), 1, "{:?}", roles.net);
+    assert_eq!(roles.net.listen, ["tcp/127.0.0.1:0"], "{:?}", roles.net);
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
