@@ -1165,6 +1165,59 @@ mod tests {
     }
 
     #[test]
+    fn the_replay_ratio_study_changes_only_the_ratio_and_the_weights_period() {
+        // Its spi-512 runs are the general study's prev-huber-lowlight-aug runs, copied: the
+        // same configuration, run for run (the seeds and the run's name and folder aside).
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let general = load_plan(&root.join("config/plans/general.toml")).unwrap();
+        let ratio = load_plan(&root.join("config/plans/replay-ratio.toml")).unwrap();
+        let base = Config::default();
+        let find = |plan: &Plan, name: &str| plan.configs.iter().find(|c| c.name == name).cloned();
+        let aug = find(&general, "prev-huber-lowlight-aug").unwrap();
+        for seed in [1, 2, 3] {
+            let mut a = run_config(&base, &general, &aug, TrainOn::Mix, seed).unwrap();
+            let b = run_config(
+                &base,
+                &ratio,
+                &find(&ratio, "spi-512").unwrap(),
+                TrainOn::Mix,
+                seed,
+            )
+            .unwrap();
+            a.run = b.run.clone();
+            assert_eq!(a, b);
+            // The copied run was trained with exactly that configuration.
+            let saved = Config::load(&root.join(&b.run.dir).join("config.toml")).unwrap();
+            assert_eq!(saved, b, "seed {seed}");
+        }
+        for (name, spi, period) in [
+            ("spi-128", 128.0, 64),
+            ("spi-32", 32.0, 16),
+            ("spi-8", 8.0, 4),
+        ] {
+            let mut c =
+                run_config(&base, &ratio, &find(&ratio, name).unwrap(), TrainOn::Mix, 1).unwrap();
+            let b = run_config(
+                &base,
+                &ratio,
+                &find(&ratio, "spi-512").unwrap(),
+                TrainOn::Mix,
+                1,
+            )
+            .unwrap();
+            assert_eq!(
+                (c.replay.samples_per_insert, c.learner.weights_period),
+                (spi, period)
+            );
+            // 256 environment steps between broadcasts in every row.
+            assert_eq!(c.learner.weights_period as f64 * 512.0 / spi, 256.0);
+            (c.replay.samples_per_insert, c.learner.weights_period) = (512.0, 256);
+            c.run = b.run.clone();
+            assert_eq!(c, b, "{name}");
+        }
+    }
+
+    #[test]
     fn curves_count_only_finished_runs() {
         let dir = std::env::temp_dir().join(format!("ld-curves-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
