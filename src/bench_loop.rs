@@ -54,6 +54,8 @@ pub struct Parts {
     pub learner_updates_per_sec: f64,
     /// The actors with a replay service that takes everything and no learner.
     pub actors_env_steps_per_sec: f64,
+    /// Cores of each process in that measurement (`replay`, `actor-0`, …).
+    pub actors_alone_cores: BTreeMap<String, f64>,
     /// The samples per insert the learner must serve at the least: `samples_per_insert`, or
     /// the flat-out mode's lower bound.
     pub samples_per_insert: f64,
@@ -165,6 +167,7 @@ fn report(args: &LoopBenchArgs, envs: usize, a: &Moment, b: &Moment) -> LoopRepo
         parts: Parts {
             learner_updates_per_sec: 0.0,
             actors_env_steps_per_sec: 0.0,
+            actors_alone_cores: BTreeMap::new(),
             samples_per_insert: 0.0,
             bound_env_steps_per_sec: 0.0,
             bound_by: String::new(),
@@ -247,7 +250,7 @@ pub fn run(config: &Config, args: LoopBenchArgs) -> Result<()> {
     let dqn = latentdrive_learner::dqn::DqnConfig::from_config(config);
     let learner_alone =
         latentdrive_learner::dqn::bench_updates(&dqn, config.learner.batch_size, 5.0);
-    let actors_alone = actors_alone(config, &args)?;
+    let (actors_alone, actors_alone_cores) = actors_alone(config, &args)?;
     let mut report = the_loop(config, &args)?;
     let spi = match config.replay.flat_out() {
         Some((min, _)) => min,
@@ -266,6 +269,7 @@ pub fn run(config: &Config, args: LoopBenchArgs) -> Result<()> {
     report.parts = Parts {
         learner_updates_per_sec: learner_alone,
         actors_env_steps_per_sec: actors_alone,
+        actors_alone_cores,
         samples_per_insert: spi,
         bound_env_steps_per_sec: bound,
         bound_by: by.into(),
@@ -321,8 +325,9 @@ fn watch(session: &zenoh::Session, cfg: &Config) -> Result<(Seen, zenoh::pubsub:
 }
 
 /// The actors' env steps/s with nothing holding them back: a replay service that takes every
-/// transition (rate limiter off) and no learner (they act on their first weights).
-fn actors_alone(config: &Config, args: &LoopBenchArgs) -> Result<f64> {
+/// transition (rate limiter off) and no learner (they act on their first weights); and each
+/// process's cores meanwhile.
+fn actors_alone(config: &Config, args: &LoopBenchArgs) -> Result<(f64, BTreeMap<String, f64>)> {
     let (mut cfg, session) = own_run(config, "actors", args)?;
     cfg.replay.samples_per_insert = 0.0;
     cfg.replay.samples_per_insert_bounds.clear();
@@ -373,8 +378,11 @@ fn actors_alone(config: &Config, args: &LoopBenchArgs) -> Result<f64> {
         }
     };
     let outcome = wait(args.warmup).and_then(|(t0, n0)| {
+        let cpu_a = cpu_by_process();
         let (t1, n1) = wait(args.warmup + args.steps)?;
-        Ok((n1 - n0) as f64 / (t1 - t0).as_secs_f64())
+        let mut used = cores(&cpu_a, &cpu_by_process(), (t1 - t0).as_secs_f64());
+        used.remove("supervisor");
+        Ok(((n1 - n0) as f64 / (t1 - t0).as_secs_f64(), used))
     });
     drop(roles);
     let _ = std::fs::remove_dir_all(&dir);

@@ -774,6 +774,9 @@ pub struct LearnerConfig {
     pub colocated_replay: bool,
     /// CPU threads of the network backend (1 measured fastest for this MLP).
     pub threads: usize,
+    /// CPU priority of the learner process as a `nice` value, 0 (normal) to 19: a flat-out
+    /// learner on a machine it shares with actors takes at 10 only what CPU they leave.
+    pub nice: u8,
     /// Seed of the weight initialization.
     pub seed: u64,
 }
@@ -796,6 +799,7 @@ impl Default for LearnerConfig {
             requests_in_flight: 4,
             colocated_replay: false,
             threads: 1,
+            nice: 0,
             seed: 5,
         }
     }
@@ -821,6 +825,9 @@ impl LearnerConfig {
         }
         if !(self.gamma > 0.0 && self.gamma <= 1.0) {
             return Err(invalid("learner.gamma", "must be in (0, 1]"));
+        }
+        if self.nice > 19 {
+            return Err(invalid("learner.nice", "must be between 0 and 19"));
         }
         if !(self.learning_rate > 0.0 && self.learning_rate < 1.0) {
             return Err(invalid("learner.learning_rate", "must be in (0, 1)"));

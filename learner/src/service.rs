@@ -112,6 +112,8 @@ pub fn run_with(
 ) -> Result<LearnerStatus, LearnerError> {
     let keys =
         Keys::new(&cfg.run.name).ok_or_else(|| LearnerError::RunName(cfg.run.name.clone()))?;
+    // Before the session's threads start, so that they inherit it.
+    lower_priority(cfg.learner.nice);
     let learner_dir = RunDir::new(&cfg.run.dir).learner();
     std::fs::create_dir_all(&learner_dir).map_err(|source| LearnerError::Io {
         path: learner_dir.clone(),
@@ -437,5 +439,26 @@ fn warn_on_divergence(watch: &mut DivergenceWatch, updates: u64, max_q: f64) {
             DIVERGENCE_MARGIN * 100.0
         ),
         None => {}
+    }
+}
+
+/// Lowers this thread's CPU priority to `nice` (threads it starts afterwards inherit it);
+/// 0 leaves it alone. A refusal is logged, never fatal.
+fn lower_priority(nice: u8) {
+    if nice == 0 {
+        return;
+    }
+    // SAFETY: plain system calls on the calling thread, with no pointers.
+    let result = unsafe {
+        let tid = libc::gettid();
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice as libc::c_int)
+    };
+    if result == 0 {
+        tracing::info!(
+            nice,
+            "the learner runs at a lower CPU priority (learner.nice)"
+        );
+    } else {
+        tracing::warn!(nice, "could not lower the learner's CPU priority");
     }
 }
