@@ -1159,6 +1159,8 @@ mod tests {
         let compose = Config::from_toml(include_str!("../../config/compose.toml")).unwrap();
         assert_eq!(compose.net.mode, NetMode::Client);
         assert_eq!(compose.net.connect, vec!["tcp/router:7447".to_string()]);
+        // The compose stack's learner runs flat out (more actors lower the ratio, to 128).
+        assert_eq!(compose.replay.flat_out(), Some((128.0, 512.0)));
         let enc = Config::from_toml(include_str!("../../config/encoder-default.toml")).unwrap();
         assert!(!enc.perception.augment);
         assert_eq!(enc.perception.train_steps, 3000);
