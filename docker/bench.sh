@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Aggregate environment steps/s (all actors together) and learner updates/s with K actors, under
-# docker compose and as plain processes on this machine, for K in 1 2 4 8 (or the arguments).
-# Both measure the same way: every status through a zenohd REST port, twice, WINDOW s apart,
-# after WARM s of warm-up; rates from the roles' own counters and timestamps.
+# Aggregate environment steps/s (all actors together), learner updates/s, the samples per insert
+# held and each role's CPU with K actors, under docker compose and as plain processes on this
+# machine, for K in 1 2 4 8 (or the arguments). Both run config/compose.toml's replay and learner
+# settings and measure the same way: every status through a zenohd REST port, twice, WINDOW s
+# apart, after WARM s of warm-up; rates from the roles' own counters and timestamps; CPU from
+# each container's cgroup (cpuacct) or each process's /proc/PID/stat over the same window.
 #
 #   docker/bench.sh [K ...]        (BENCH_WARM_S, BENCH_WINDOW_S, LATENTDRIVE_ACTOR_ENVS)
 #
@@ -25,15 +27,39 @@ cleanup() {
 }
 trap cleanup EXIT
 
-# measure MODE K REST_URL RUN: one JSON line.
+# measure MODE K REST_URL RUN [NAME=PID ...]: one JSON line. CPU: with PIDs, theirs; without,
+# every running container's.
 measure() {
-  python3 - "$1" "$2" "$3" "$4" "$window" <<'PY'
-import json, sys, time, urllib.request
+  python3 - "$1" "$2" "$3" "$4" "$window" "${@:5}" <<'PY'
+import json, subprocess, sys, time, urllib.request
 mode, k, rest, run, window = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4], float(sys.argv[5])
+pids = dict(a.split("=", 1) for a in sys.argv[6:])
 def read():
     with urllib.request.urlopen(f"{rest}/latentdrive/{run}/status/**", timeout=10) as r:
         return {x["key"].split("/status/", 1)[1]: x["value"] for x in json.load(r)}
-a = read(); time.sleep(window); b = read()
+def cpu_seconds():
+    out = {}
+    if pids:
+        for name, pid in pids.items():
+            try:
+                f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+                out[name] = (int(f[11]) + int(f[12])) / 100.0
+            except OSError:
+                pass
+        return out
+    ps = subprocess.run(["docker", "ps", "--no-trunc", "--format", "{{.ID}} {{.Names}}"],
+                        capture_output=True, text=True).stdout.split("\n")
+    for line in filter(None, ps):
+        cid, name = line.split(" ", 1)
+        try:
+            out[name] = int(open(f"/sys/fs/cgroup/cpuacct/docker/{cid}/cpuacct.usage").read()) / 1e9
+        except OSError:
+            pass
+    return out
+a, ca, t0 = read(), cpu_seconds(), time.time()
+time.sleep(window)
+b, cb, t1 = read(), cpu_seconds(), time.time()
+cores = {n: round((cb[n] - ca[n]) / (t1 - t0), 3) for n in cb if n in ca}
 def rate(key, field):
     if key not in a or key not in b: return 0.0
     dt = (b[key]["t_ms"] - a[key]["t_ms"]) / 1e3
@@ -41,8 +67,13 @@ def rate(key, field):
 actors = [key for key in b if key.startswith("actor/")]
 steps = sum(rate(key, "env_steps") for key in actors)
 updates = rate("learner/0", "updates")
-print(json.dumps({"mode": mode, "actors": k, "actors_seen": len(actors), 
-                  "env_steps_per_sec": round(steps, 1), "learner_updates_per_sec": round(updates, 1)}))
+def table(s, f):
+    return s.get("replay/0", {}).get("table", {}).get(f, 0)
+inserts, samples = (table(b, "inserts") - table(a, "inserts")), (table(b, "samples") - table(a, "samples"))
+print(json.dumps({"mode": mode, "actors": k, "actors_seen": len(actors),
+                  "env_steps_per_sec": round(steps, 1), "learner_updates_per_sec": round(updates, 1),
+                  "samples_per_insert": round(samples / inserts, 1) if inserts else None,
+                  "cores": cores, "cores_total": round(sum(cores.values()), 2)}))
 PY
 }
 
@@ -66,17 +97,19 @@ dir = "$tmp/$run"
 mode = "client"
 connect = ["tcp/127.0.0.1:$zport"]
 TOML
-  pids=()
+  # compose.toml's replay and learner settings (its sections from [replay] on).
+  sed -n '/^\[replay\]/,$p' config/compose.toml >>"$tmp/config.toml"
+  pids=(); named=()
   docker/bin/zenohd --no-multicast-scouting -l "tcp/127.0.0.1:$zport" --rest-http-port "$rport" \
-    --cfg 'adminspace/enabled:true' >"$tmp/zenohd.log" 2>&1 & pids+=($!)
+    --cfg 'adminspace/enabled:true' >"$tmp/zenohd.log" 2>&1 & pids+=($!); named+=("router=$!")
   bin="$CARGO_TARGET_DIR/release/latentdrive"
-  "$bin" --config "$tmp/config.toml" replay >"$tmp/replay.log" 2>&1 & pids+=($!)
-  "$bin" --config "$tmp/config.toml" learner >"$tmp/learner.log" 2>&1 & pids+=($!)
+  "$bin" --config "$tmp/config.toml" replay >"$tmp/replay.log" 2>&1 & pids+=($!); named+=("replay=$!")
+  "$bin" --config "$tmp/config.toml" learner >"$tmp/learner.log" 2>&1 & pids+=($!); named+=("learner=$!")
   for ((i = 0; i < k; i++)); do
-    "$bin" --config "$tmp/config.toml" actor --id "$i" --actors "$k" --envs "$envs" >"$tmp/actor$i.log" 2>&1 & pids+=($!)
+    "$bin" --config "$tmp/config.toml" actor --id "$i" --actors "$k" --envs "$envs" >"$tmp/actor$i.log" 2>&1 & pids+=($!); named+=("actor-$i=$!")
   done
   sleep "$warm"
-  measure processes "$k" "http://127.0.0.1:$rport" "$run" | tee -a "$results"
+  measure processes "$k" "http://127.0.0.1:$rport" "$run" "${named[@]}" | tee -a "$results"
   for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
   wait 2>/dev/null || true
   pids=()
@@ -88,9 +121,9 @@ rows = [json.loads(l) for l in open(sys.argv[1])]
 by = {}
 for r in rows: by.setdefault(r["actors"], {})[r["mode"]] = r
 print(f"\n{sys.argv[2]} environments per actor\n")
-print("| actors | compose env steps/s | processes env steps/s | compose learner updates/s | processes learner updates/s |")
-print("| --- | --- | --- | --- | --- |")
+print("| actors | compose env steps/s | processes env steps/s | compose learner updates/s | processes learner updates/s | samples per insert (compose, processes) | cores (compose, processes) |")
+print("| --- | --- | --- | --- | --- | --- | --- |")
 for k in sorted(by):
     c, p = by[k].get("compose", {}), by[k].get("processes", {})
-    print(f"| {k} | {c.get('env_steps_per_sec', '–')} | {p.get('env_steps_per_sec', '–')} | {c.get('learner_updates_per_sec', '–')} | {p.get('learner_updates_per_sec', '–')} |")
+    print(f"| {k} | {c.get('env_steps_per_sec', '–')} | {p.get('env_steps_per_sec', '–')} | {c.get('learner_updates_per_sec', '–')} | {p.get('learner_updates_per_sec', '–')} | {c.get('samples_per_insert', '–')}, {p.get('samples_per_insert', '–')} | {c.get('cores_total', '–')}, {p.get('cores_total', '–')} |")
 PY

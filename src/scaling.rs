@@ -279,8 +279,12 @@ fn draw(report: &Report, out: &Path) -> Result<()> {
             .x_label_area_size(40)
             .y_label_area_size(60)
             .build_cartesian_2d(
-                (0.8f64..80.0).log_scale(),
-                ((y0 * 0.7).max(1e-3)..(y1 * 1.5)).log_scale(),
+                (0.8f64..80.0)
+                    .log_scale()
+                    .with_key_points(ACTORS.iter().map(|&k| k as f64).collect()),
+                ((y0 * 0.7).max(1e-3)..(y1 * 1.5))
+                    .log_scale()
+                    .with_key_points((-6..=8).map(|e| 2f64.powi(e)).collect()),
             )
             .map_err(plot_err)?;
         chart
@@ -288,7 +292,13 @@ fn draw(report: &Report, out: &Path) -> Result<()> {
             .x_desc("actor processes")
             .y_desc("minutes to 95 %")
             .x_label_formatter(&|x| format!("{x:.0}"))
-            .y_label_formatter(&|y| format!("{y:.2}"))
+            .y_label_formatter(&|y| {
+                if *y >= 1.0 {
+                    format!("{y:.0}")
+                } else {
+                    format!("{y:.2}")
+                }
+            })
             .label_style(("sans-serif", 13))
             .draw()
             .map_err(plot_err)?;
@@ -328,20 +338,27 @@ fn draw(report: &Report, out: &Path) -> Result<()> {
                     .map_err(plot_err)?;
             }
         }
-        // Labels of what sets the pace, once per change along the flat-out curve.
+        // Labels of what sets the pace, once per change along the flat-out curve, under it.
         let mut last = None;
         for p in &report.flat_out {
             if last != Some(p.bound) {
                 chart
                     .draw_series(std::iter::once(Text::new(
                         format!("from {}: {}", p.actors, p.bound.label()),
-                        (p.actors as f64 * 1.05, p.minutes_to_95 * 1.12),
+                        (p.actors as f64 * 1.04, p.minutes_to_95 * 0.93),
                         ("sans-serif", 12).into_font().color(&COLOURS[0]),
                     )))
                     .map_err(plot_err)?;
                 last = Some(p.bound);
             }
         }
+        chart
+            .draw_series(std::iter::once(Text::new(
+                "● actors set the pace   ✕ the learner sets the pace".to_string(),
+                (0.85, (y0 * 0.7).max(1e-3) * 1.05),
+                ("sans-serif", 12).into_font().color(&BLACK),
+            )))
+            .map_err(plot_err)?;
         if !real.is_empty() {
             chart
                 .draw_series(
