@@ -1060,6 +1060,7 @@ mod tests {
             mean_length: 450.0,
             track: "right-turn".into(),
             weather: "clear".into(),
+            outcomes: "11110".into(),
         };
         let result = RunResult {
             config: "a, b".into(),

@@ -172,7 +172,16 @@ fn eval_of_the_shipped_policy_prints_the_documented_json_and_records_mcap() {
     for x in [v.own_lane_fraction, v.mean_abs_dsteer, v.mean_return] {
         assert!(x.is_finite(), "{v:?}");
     }
-    assert!((0.0..=1.0).contains(&v.success_rate), "{v:?}");
+    // The shipped policy drives these two episodes as its regression record says (the first
+    // two of the 100 it was measured on: both to the end of the road).
+    let regression =
+        std::fs::read_to_string(root.join("models/policy-paper-right-turn/regression.toml"))
+            .unwrap()
+            .parse::<toml::Table>()
+            .unwrap();
+    let outcomes = regression["measured"]["outcomes"].as_str().unwrap();
+    assert_eq!(v.outcomes, outcomes[..2], "{v:?}");
+    assert_eq!(v.success_rate, 1.0, "{v:?}");
     let bytes = std::fs::read(&record).unwrap();
     assert_eq!(&bytes[..8], b"\x89MCAP0\r\n", "an MCAP file");
     assert!(bytes.len() > 100_000, "frames were recorded");

@@ -3,7 +3,10 @@
 //! larger budget, which trains the run on from its checkpoint; a plan that gains a weather
 //! evaluates only the new cells. `--report-only` rewrites the tables from what finished.
 
+use latentdrive::evaluate::Driver;
 use latentdrive::experiment::{ResultRow, RunResult};
+use latentdrive::progress::Progress;
+use latentdrive_common::config::{TrackKind, Weather};
 use latentdrive_common::messages::{EpisodeRecord, read_csv};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -95,6 +98,25 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
     // (Its state is the learner's at its last checkpoint.)
     let state = saved.state.unwrap();
     assert!(state.updates > 0 && state.env_steps > 0, "{state:?}");
+    // The table's figures are the kept policy's: evaluated again on the same cells (greedy,
+    // on the evaluation seeds, so deterministic), it gives the same episodes.
+    let driver = Driver::load(&Default::default(), &policy).unwrap();
+    for (row, eval) in table.iter().zip(&first.evals) {
+        let track: TrackKind = row.eval_track.parse().unwrap();
+        let again = driver
+            .evaluate(track, Weather::Clear, 1, None, &Progress::hidden())
+            .unwrap();
+        assert_eq!(&again, eval, "{} evaluated again", row.eval_track);
+        assert!(
+            (row.success_rate - again.success_rate).abs() < 1e-9,
+            "{row:?}"
+        );
+        // (results.csv rounds returns to two decimals.)
+        assert!(
+            (row.mean_return - again.mean_return).abs() <= 0.005 + 1e-9,
+            "{row:?}"
+        );
+    }
     let curve = episodes(&run_dir);
     // --report-only rewrites the tables and curves from the finished run, training nothing.
     let csv = std::fs::read_to_string(&csv_path).unwrap();

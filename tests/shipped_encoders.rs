@@ -37,9 +37,13 @@ struct Measured {
     date: String,
 }
 
-/// How far below its measurement a threshold sits (the evaluation is deterministic; this is
-/// room for a renderer or a library that rounds differently).
-const MARGIN: f64 = 0.03;
+/// How far below its measurement a threshold sits. The evaluation is deterministic on a
+/// machine, and every recorded figure has come out the same to four decimals on each machine
+/// CI has run on since (2026-12-22: all five exactly); this is room for a CPU whose SIMD paths
+/// (the software rasterizer's, the convolutions') round differently, which moves a handful of
+/// the 632 × 16 384 pixels. About 1.5 % of the lowest figure (0.2039): a model that loses a
+/// tenth of one class's IoU everywhere (0.1 / 13 classes = 0.008) fails.
+const MARGIN: f64 = 0.003;
 
 fn shipped_encoders() -> Vec<PathBuf> {
     shipped::model_folders("encoder-")

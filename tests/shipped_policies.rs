@@ -1,7 +1,16 @@
-//! Every shipped policy under `models/` keeps the success rate it was measured at: CI drives it
-//! greedily on fixed evaluation seeds and fails if it succeeds less often than the threshold
-//! written beside it, in its folder's `regression.toml`. A policy that drives into every wall
-//! fails the same check (tested below with random weights).
+//! Every shipped policy drives the episodes it was measured on as it did then. Its folder's
+//! `regression.toml` holds the outcome of each of the 100 greedy evaluation episodes it was
+//! measured on (`latentdrive eval … --episodes 100 --json`, field `outcomes`; episode `k` on
+//! track seed `eval.seed + k`); CI drives the first 16 again and compares them episode by
+//! episode.
+//!
+//! The evaluation is deterministic on a machine, so the check is exact but for one episode:
+//! across CPUs the camera's software rasterizer and the matrix kernels pick different SIMD
+//! paths (AVX2 or AVX-512), whose f32 rounding can flip one marginal action and with it one
+//! marginal episode's end. Two episodes that differ fail (so does, with them, a success count
+//! two below the record's). Because the comparison is episode by episode, the record's 100-episode figure is
+//! tied to the model and the world CI drives: a record of another model, another world or
+//! another evaluation seed differs in many of the first 16.
 
 mod shipped;
 
@@ -19,33 +28,28 @@ struct Regression {
     /// The cell CI evaluates.
     track: TrackKind,
     weather: Weather,
-    /// Episodes, on evaluation seeds `eval.seed`, `eval.seed + 1`, …
+    /// Episodes CI drives: the first of the measured ones.
     episodes: usize,
-    /// CI fails below this success rate; it must be [`threshold`] of `measured`.
-    min_success_rate: f64,
-    /// The measurement the threshold comes from.
     measured: Measured,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct Measured {
-    episodes: usize,
-    successes: usize,
-    /// Successes in the first `episodes` of [`Regression`] (the ones CI drives).
-    ci_successes: usize,
+    /// `1` success, `0` failure, episode by episode, as `eval --json` writes them.
+    outcomes: String,
     date: String,
+    /// The command that measured them.
+    command: String,
 }
 
-/// The success rate a check of `n` episodes may not fall below: the successes `n` episodes
-/// would give at the measured rate (smoothed by one success and one failure, so that 100 % does
-/// not leave zero margin), less 2.33 standard deviations of a binomial count (one-sided 99 %),
-/// rounded down to whole episodes.
-fn threshold(m: &Measured, n: usize) -> f64 {
-    let p = (m.successes as f64 + 1.0) / (m.episodes as f64 + 2.0);
-    let n = n as f64;
-    let count = n * p - 2.33 * (n * p * (1.0 - p)).sqrt();
-    count.floor().max(0.0) / n
+/// Episodes in which a re-run may differ from the record (see the module's comment).
+const DRIFT: usize = 1;
+
+impl Measured {
+    fn successes(&self) -> usize {
+        self.outcomes.chars().filter(|c| *c == '1').count()
+    }
 }
 
 fn shipped_policies() -> Vec<PathBuf> {
@@ -59,67 +63,72 @@ fn regression(policy: &Path) -> Regression {
     toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-fn success_rate(policy: &Path, r: &Regression) -> f64 {
+/// The outcomes of the first `r.episodes` evaluation episodes of `policy`.
+fn outcomes(policy: &Path, r: &Regression) -> String {
     Driver::load(&Config::default(), policy)
         .and_then(|d| d.evaluate(r.track, r.weather, r.episodes, None, &Progress::hidden()))
         .unwrap_or_else(|e| panic!("{}: {e:#}", policy.display()))
-        .success_rate
+        .outcomes
+}
+
+/// Episodes in which `run` differs from the record's first ones.
+fn differences(run: &str, record: &str) -> usize {
+    run.chars()
+        .zip(record.chars())
+        .filter(|(a, b)| a != b)
+        .count()
 }
 
 #[test]
-fn thresholds_follow_from_the_measurements() {
-    let m = |successes, ci| Measured {
-        episodes: 100,
-        successes,
-        ci_successes: ci,
-        date: String::new(),
-    };
-    // 100 and 99 of 100 allow two misses in 16, 91 of 100 five.
-    assert_eq!(threshold(&m(100, 16), 16), 14.0 / 16.0);
-    assert_eq!(threshold(&m(99, 16), 16), 14.0 / 16.0);
-    assert_eq!(threshold(&m(91, 14), 16), 11.0 / 16.0);
+fn every_record_is_whole() {
     let policies = shipped_policies();
     assert!(policies.len() >= 3, "{policies:?}");
     for policy in &policies {
         let r = regression(policy);
-        assert!(!r.measured.date.is_empty());
-        assert_eq!(
-            r.min_success_rate,
-            threshold(&r.measured, r.episodes),
-            "{}: the threshold is not the measurement's",
-            policy.display()
-        );
-        // The episodes CI drives passed the threshold when it was set.
-        assert!(r.measured.ci_successes as f64 / r.episodes as f64 >= r.min_success_rate);
+        let m = &r.measured;
+        assert!(!m.date.is_empty() && m.command.contains("--episodes 100"));
+        assert_eq!(m.outcomes.len(), 100, "{}", policy.display());
+        assert!(m.outcomes.chars().all(|c| c == '0' || c == '1'));
+        assert!(r.episodes >= 16 && r.episodes <= m.outcomes.len());
     }
 }
 
 #[test]
-fn every_shipped_policy_keeps_its_success_rate() {
+fn every_shipped_policy_drives_its_recorded_episodes() {
     for policy in shipped_policies() {
         let r = regression(&policy);
-        let rate = success_rate(&policy, &r);
+        let record = &r.measured.outcomes[..r.episodes];
+        let run = outcomes(&policy, &r);
+        let (now, then) = (successes(&run), successes(record));
         println!(
-            "{}: {} / {}, {} episodes: success {:.3} (threshold {:.3}, measured {}/{} on {})",
+            "{}: {} / {}: {run} ({now} of {}), recorded {record} ({then}; {} of 100 on {})",
             policy.display(),
             r.track,
             r.weather,
             r.episodes,
-            rate,
-            r.min_success_rate,
-            r.measured.ci_successes,
-            r.episodes,
+            r.measured.successes(),
             r.measured.date
         );
+        assert_eq!(run.len(), r.episodes);
         assert!(
-            rate >= r.min_success_rate,
-            "{}: success {rate} on {} / {}, below its threshold {}",
+            differences(&run, record) <= DRIFT,
+            "{}: drove {run} on {} / {}, recorded {record}",
             policy.display(),
             r.track,
-            r.weather,
-            r.min_success_rate
+            r.weather
         );
     }
+}
+
+fn successes(outcomes: &str) -> usize {
+    outcomes.chars().filter(|c| *c == '1').count()
+}
+
+#[test]
+fn the_check_tells_a_drifted_episode_from_a_regression() {
+    assert_eq!(differences("1101", "1111"), 1);
+    assert_eq!(differences("0111", "1110"), 2);
+    assert_eq!(differences("111", "111"), 0);
 }
 
 #[test]
@@ -138,10 +147,11 @@ fn a_policy_that_drives_into_walls_fails_the_check() {
     };
     folder::save(&dir, &untrained, &cfg, &state).unwrap();
     let r = regression(&shipped);
-    let rate = success_rate(&dir, &r);
+    let run = outcomes(&dir, &r);
+    let record = &r.measured.outcomes[..r.episodes];
     assert!(
-        rate < r.min_success_rate,
-        "untrained weights pass with {rate}"
+        differences(&run, record) > DRIFT,
+        "untrained weights drive {run}, recorded {record}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -33,6 +33,11 @@ pub struct EvalReport {
     pub mean_length: f64,
     pub track: String,
     pub weather: String,
+    /// Each episode's outcome in seed order (episode `k` drove track seed `eval.seed + k`):
+    /// `1` reached the end of the road, `0` did not. What the shipped policies' regression
+    /// check compares episode by episode.
+    #[serde(default)]
+    pub outcomes: String,
 }
 
 const STEP_SCHEMA: &str = r#"{"type":"object","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"steer":{"type":"number"},"reward":{"type":"number"},"l":{"type":"number"},"r":{"type":"number"},"x":{"type":"number"},"y":{"type":"number"},"yaw":{"type":"number"},"crashed":{"type":"boolean"}}}"#;
@@ -72,12 +77,19 @@ struct Totals {
     dsteer: f64,
     ret: f64,
     length: f64,
+    /// Success of episode `k` (the episodes of a wave finish in any order).
+    outcomes: Vec<Option<bool>>,
 }
 
 impl Totals {
-    fn add(&mut self, tally: &EpisodeTally, last: &StepInfo, cfg: &Config) {
+    fn add(&mut self, episode: usize, tally: &EpisodeTally, last: &StepInfo, cfg: &Config) {
+        let success = is_success(last, &cfg.sim);
+        if self.outcomes.len() <= episode {
+            self.outcomes.resize(episode + 1, None);
+        }
+        self.outcomes[episode] = Some(success);
         self.episodes += 1;
-        self.successes += is_success(last, &cfg.sim) as usize;
+        self.successes += success as usize;
         self.crashes += last.crashed as usize;
         self.lane += tally.own_lane_fraction();
         self.dsteer += tally.mean_abs_dsteer();
@@ -97,6 +109,15 @@ impl Totals {
             mean_length: self.length / k,
             track: track.to_string(),
             weather: weather.to_string(),
+            outcomes: self
+                .outcomes
+                .iter()
+                .map(|o| match o {
+                    Some(true) => '1',
+                    Some(false) => '0',
+                    None => '-',
+                })
+                .collect(),
         }
     }
 }
@@ -138,8 +159,8 @@ pub fn evaluate(
         Lane::fill(&mut lanes, e, &scenarios, start)?;
         let mut book = Book {
             recorder: recorder.as_mut(),
-            finished: |tally: &EpisodeTally, last: &StepInfo| {
-                totals.add(tally, last, e.cfg);
+            finished: |episode: usize, tally: &EpisodeTally, last: &StepInfo| {
+                totals.add(episode, tally, last, e.cfg);
                 done.set(done.get() + limit.saturating_sub(tally.steps as u64));
             },
             stepped: |steps| {
@@ -290,7 +311,7 @@ impl Lane {
     /// Tallies (and records) the step just taken, in environment order.
     fn book<F, S>(&mut self, book: &mut Book<'_, F, S>) -> Result<(), EvalError>
     where
-        F: FnMut(&EpisodeTally, &StepInfo),
+        F: FnMut(usize, &EpisodeTally, &StepInfo),
         S: FnMut(u64),
     {
         if !std::mem::take(&mut self.stepped) {
@@ -309,7 +330,7 @@ impl Lane {
             }
             if info.done() {
                 self.active[i] = false;
-                (book.finished)(&self.tallies[i], &info);
+                (book.finished)(self.first_episode + i, &self.tallies[i], &info);
             }
         }
         Ok(())
@@ -325,7 +346,7 @@ fn drive_wave<F, S>(
     book: &mut Book<'_, F, S>,
 ) -> Result<(), EvalError>
 where
-    F: FnMut(&EpisodeTally, &StepInfo),
+    F: FnMut(usize, &EpisodeTally, &StepInfo),
     S: FnMut(u64),
 {
     lanes[0].think(e);
