@@ -204,21 +204,38 @@ fn report(
     let per_min = |f: fn(&SoakSample) -> f64| {
         slope(&measured.iter().map(|s| (s.t_s, f(s))).collect::<Vec<_>>()) * 60.0
     };
-    let replay_slope = per_min(|s| s.replay_rss_mb);
+    // Batches held back for the rate limiter are bounded memory by design (at most
+    // `MAX_HELD_TRANSITIONS`, and refused past it), not growth; an allocator keeps what the
+    // queue once took. So the replay's growth is fitted to its resident memory less the
+    // queue's high-water mark up to each sample: what the queue explains is taken out sample
+    // by sample, and the allowance stays a constant.
+    let held_mb = |batches: usize| {
+        (batches * batch * latentdrive_common::wire::TRANSITION_BYTES) as f64 / 1e6
+    };
+    let mut high_water = all[..start]
+        .iter()
+        .map(|s| s.pending_batches)
+        .max()
+        .unwrap_or(0);
+    let unexplained: Vec<(f64, f64)> = measured
+        .iter()
+        .map(|s| {
+            high_water = high_water.max(s.pending_batches);
+            (s.t_s, s.replay_rss_mb - held_mb(high_water))
+        })
+        .collect();
+    let replay_slope = slope(&unexplained) * 60.0;
     let learner_slope = per_min(|s| s.learner_rss_mb);
     let (ingest, ingest_slowest) = windows(measured, |s| s.accepted);
     let (sampled, sampled_slowest) = windows(measured, |s| s.sampled);
     let minutes = (last.t_s - first.t_s) / 60.0;
     let max_pending = all.iter().map(|s| s.pending_batches).max().unwrap_or(0);
-    // Batches held back for the rate limiter are bounded memory by design (at most
-    // `MAX_HELD_TRANSITIONS`), not growth: the replay's allowance includes the largest queue.
-    let held_mb = (max_pending * batch * latentdrive_common::wire::TRANSITION_BYTES) as f64 / 1e6;
     let mut failures = Vec::new();
-    for (role, slope, start, held) in [
-        ("replay", replay_slope, first.replay_rss_mb, held_mb),
-        ("learner", learner_slope, first.learner_rss_mb, 0.0),
+    for (role, slope, start) in [
+        ("replay", replay_slope, first.replay_rss_mb),
+        ("learner", learner_slope, first.learner_rss_mb),
     ] {
-        let allowed = (GROWTH_SHARE * start).max(GROWTH_MB) + held;
+        let allowed = (GROWTH_SHARE * start).max(GROWTH_MB);
         if slope * minutes > allowed {
             failures.push(format!(
                 "{role} memory grew {:.1} MB over {:.1} min (allowed {allowed:.1})",
@@ -366,16 +383,27 @@ mod tests {
             r.failures
         );
         assert!((r.replay_rss_mb_per_min - 60.0).abs() < 1e-9);
-        // Unless the batches held back for the limiter account for it (1 200 batches of 64
-        // transitions of 544 bytes: 41.8 MB, with the 8 MB allowance past the 40 MB grown).
+        // Unless the batches held back for the limiter grew with it (30 more batches of 64
+        // transitions of 544 bytes a second: 1.04 MB/s against 1 MB/s grown).
         let holding: Vec<SoakSample> = growing
+            .iter()
+            .map(|s| SoakSample {
+                pending_batches: 30 * s.t_s as usize,
+                ..s.clone()
+            })
+            .collect();
+        let r = report(&args, &holding, 512.0, 64).unwrap();
+        assert!(r.failures.is_empty(), "{:?}", r.failures);
+        // A queue that was already that long does not explain growth: the allowance does not
+        // grow with the queue.
+        let long_queue: Vec<SoakSample> = growing
             .iter()
             .map(|s| SoakSample {
                 pending_batches: 1200,
                 ..s.clone()
             })
             .collect();
-        let r = report(&args, &holding, 512.0, 64).unwrap();
-        assert!(r.failures.is_empty(), "{:?}", r.failures);
+        let r = report(&args, &long_queue, 512.0, 64).unwrap();
+        assert_eq!(r.failures.len(), 1, "{:?}", r.failures);
     }
 }
