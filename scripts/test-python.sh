@@ -14,10 +14,11 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 export PATH="$venv/bin:$PATH"
 "$venv/bin/python" -m pip install -q "maturin>=1.7,<2" "gymnasium>=1.0" "numpy>=1.24" "pytest>=7" "torch>=2"
-# `cargo test --workspace` (scripts/test.sh) leaves it there; a build of the binary alone would
-# resolve other features and rebuild shared crates, so it runs only when the binary is missing.
+# The binary as `cargo test --workspace` (scripts/test.sh) builds it: the same command with
+# --no-run is a no-op when that build is current and rebuilds what changed otherwise (a build
+# of the binary alone would resolve other features and rebuild shared crates).
 export LATENTDRIVE_BIN="$CARGO_TARGET_DIR/release/latentdrive"
-[ -x "$LATENTDRIVE_BIN" ] || cargo build --release --locked --bin latentdrive
+cargo test --release --locked --workspace --all-targets --no-run --quiet
 # maturin builds the package alone; its dependencies must carry the features the workspace
 # build gave them, or the whole tree compiles a second time (python/Cargo.toml says how).
 scripts/same-features.sh latentdrive-python extension-module

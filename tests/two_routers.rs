@@ -13,8 +13,9 @@
 //! the actors in B act on their last weights, hold their batches in a bounded outbox, reconnect
 //! by themselves and deliver them, with what was lost listed by sequence number.
 //!
-//! Needs root (network namespaces). Without it the test says so and passes only when
-//! LATENTDRIVE_REQUIRE_NETNS is unset; CI sets it, so CI cannot skip it.
+//! Needs root (network namespaces). Without it the test fails, unless it is skipped on purpose
+//! with LATENTDRIVE_SKIP_NETNS=1 (which `scripts/test.sh` sets, and says so, when it does not
+//! run as root; CI runs as root and sets LATENTDRIVE_REQUIRE_NETNS=1, so it cannot skip).
 
 mod support;
 
@@ -142,11 +143,14 @@ fn run_in(ns: &str, args: &[&str]) -> (bool, String) {
 #[test]
 fn actors_behind_a_second_router_feed_the_learner() {
     let Some(m) = Machines::create() else {
+        let skip = std::env::var("LATENTDRIVE_SKIP_NETNS").is_ok_and(|v| v == "1")
+            && std::env::var_os("LATENTDRIVE_REQUIRE_NETNS").is_none();
         assert!(
-            std::env::var_os("LATENTDRIVE_REQUIRE_NETNS").is_none(),
-            "cannot create network namespaces (root and iproute2 needed)"
+            skip,
+            "cannot create network namespaces (root and iproute2 needed); \
+             LATENTDRIVE_SKIP_NETNS=1 skips this test on purpose"
         );
-        eprintln!("skipped: cannot create network namespaces (needs root)");
+        eprintln!("skipped on purpose (LATENTDRIVE_SKIP_NETNS=1): no network namespaces");
         return;
     };
     let local = "tcp/127.0.0.1:7447";
