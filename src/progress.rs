@@ -36,8 +36,9 @@ impl Progress {
             let bar = ProgressBar::new(len);
             bar.set_style(
                 ProgressStyle::with_template(
-                    "{msg:>10} [{bar:40}] {pos}/{len} ({per_sec}, {eta} left)",
+                    "{msg:>10} [{bar:40}] {pos}/{len} ({rate}, {eta} left)",
                 )
+                .map(|s| s.with_key("rate", rate))
                 .unwrap_or_else(|_| ProgressStyle::default_bar())
                 .progress_chars("=> "),
             );
@@ -75,6 +76,20 @@ impl Progress {
     }
 }
 
+/// The bar's rate, in whole units per second (indicatif's own `{per_sec}` prints
+/// `667.8021/s`).
+fn rate(state: &indicatif::ProgressState, w: &mut dyn std::fmt::Write) {
+    let _ = write!(w, "{}", rate_text(state.per_sec()));
+}
+
+fn rate_text(per_sec: f64) -> String {
+    if per_sec >= 10.0 || per_sec == 0.0 {
+        format!("{per_sec:.0}/s")
+    } else {
+        format!("{per_sec:.1}/s")
+    }
+}
+
 /// `eval: 40/100 (40 %), 61 s, about 92 s left`.
 pub fn line(what: &str, done: u64, len: u64, elapsed: Duration) -> String {
     let secs = elapsed.as_secs_f64();
@@ -93,6 +108,13 @@ pub fn line(what: &str, done: u64, len: u64, elapsed: Duration) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_bar_shows_a_rate_in_whole_units() {
+        assert_eq!(rate_text(667.8021), "668/s");
+        assert_eq!(rate_text(2.345), "2.3/s");
+        assert_eq!(rate_text(0.0), "0/s");
+    }
 
     #[test]
     fn the_plain_line_says_how_far_and_how_long() {

@@ -329,6 +329,15 @@ impl View {
         })
     }
 
+    /// The environment steps the line shows: at most the run's budget (0: no budget).
+    fn shown_steps(&self) -> u64 {
+        if self.max_steps > 0 {
+            self.env_steps.min(self.max_steps)
+        } else {
+            self.env_steps
+        }
+    }
+
     fn success(&self) -> f64 {
         self.recent.iter().filter(|s| **s).count() as f64 / self.recent.len().max(1) as f64
     }
@@ -352,13 +361,15 @@ impl View {
             o.episodes.extend(fresh);
             self.line(&o.status, keys)
         };
-        self.bar.set_position(self.env_steps);
+        // The actors' last batches may pass the budget by a few steps: the line counts up to
+        // it, and the summary reports the exact count.
+        let shown = self.shown_steps();
+        self.bar.set_position(shown);
         if !self.tty && !self.quiet && self.last_line.elapsed() >= Duration::from_secs(10) {
             self.last_line = Instant::now();
             crate::progress!(
-                "{label}[{:>5.0} s] {}/{} steps {line}",
+                "{label}[{:>5.0} s] {shown}/{} steps {line}",
                 self.started.elapsed().as_secs_f64(),
-                self.env_steps,
                 self.max_steps
             );
         }
@@ -385,10 +396,10 @@ impl View {
                 }
             }
         }
-        let epsilon = eps.iter().sum::<f64>() / eps.len().max(1) as f64;
         format!(
-            "| {} episodes | ε {epsilon:.3} | success {:.0}% | {sps:.0} steps/s | {} updates ({ups:.0}/s) | loss {loss:.4}",
+            "| {} episodes | ε {} | success {:.0}% | {sps:.0} steps/s | {} updates ({ups:.0}/s) | loss {loss:.4}",
             self.episodes,
+            epsilon_shown(&eps),
             self.success() * 100.0,
             self.updates
         )
@@ -408,6 +419,15 @@ impl View {
             checkpoint,
         }
     }
+}
+
+/// The actors' mean ε to three decimals, `–` before any actor has reported (an empty sum of
+/// floats is −0.0, which printed as `-0.000`).
+fn epsilon_shown(eps: &[f64]) -> String {
+    if eps.is_empty() {
+        return "–".to_string();
+    }
+    format!("{:.3}", eps.iter().sum::<f64>() / eps.len() as f64)
 }
 
 /// Episode return and length, success rate, ε, loss: PNGs in `<run>/plots`.
@@ -476,4 +496,15 @@ fn write_plots(run: &RunDir, observed: &Mutex<Observed>) -> Result<()> {
         "Q",
         &[Series::line("mean Q", by_update(&|m| m.mean_q))],
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn epsilon_reads_as_a_dash_until_an_actor_reports() {
+        assert_eq!(epsilon_shown(&[]), "–");
+        assert_eq!(epsilon_shown(&[0.5, 0.25]), "0.375");
+    }
 }
