@@ -10,6 +10,7 @@ use crate::evaluate::{Driver, write_strip};
 use crate::progress::Progress;
 use crate::roles::RoleSpec;
 use anyhow::{Context, Result};
+use latentdrive_actor::eval::EvalReport;
 use latentdrive_common::classes::colorize;
 use latentdrive_common::config::{Config, TrackKind};
 use latentdrive_common::config::{NetMode, PerceptionInput};
@@ -19,6 +20,7 @@ use latentdrive_common::status::RoleStatus;
 use latentdrive_perception::Preset;
 use latentdrive_sim::tools::{self, pursuit_action};
 use latentdrive_sim::{Gpu, IMAGE_SIZE, Scenario, VecEnv};
+use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
@@ -83,7 +85,7 @@ fn scaling(config: Config, args: crate::cli::ScalingArgs) -> Result<()> {
     crate::outln!("| --- | --- | --- | --- | --- | --- |")?;
     for (f, p) in report.flat_out.iter().zip(&report.fixed_512) {
         crate::outln!(
-            "| {} | {:.0}{} | {:.0} | {:.2} | {:?} | {:.2} |",
+            "| {} | {:.0}{} | {:.0} | {:.2} | {} | {:.2} |",
             f.actors,
             f.samples_per_insert,
             if f.extrapolated {
@@ -93,7 +95,7 @@ fn scaling(config: Config, args: crate::cli::ScalingArgs) -> Result<()> {
             },
             f.env_steps_per_sec,
             f.minutes_to_95,
-            f.bound,
+            f.bound.short(),
             p.minutes_to_95
         )?;
     }
@@ -662,42 +664,88 @@ fn train(mut config: Config, args: TrainCmdArgs, tell: Telling) -> Result<()> {
     if let Some(ck) = &summary.checkpoint {
         crate::progress!("final checkpoint: {ck}");
         if args.eval_episodes > 0 {
-            final_evaluation(&config, ck, args.eval_episodes)?;
+            final_evaluation(&config, Path::new(ck), args.eval_episodes)?;
         }
     }
     Ok(())
 }
 
 /// `train --eval-episodes N`: N greedy episodes on the trained track, or on each family of a
-/// `sim.tracks` mix and the held-out one.
-fn final_evaluation(config: &Config, checkpoint: &str, episodes: usize) -> Result<()> {
+/// `sim.tracks` mix and the held-out one; one table at the end, written to the run folder as
+/// JSON, Markdown and a PNG grid.
+fn final_evaluation(config: &Config, checkpoint: &Path, episodes: usize) -> Result<()> {
     let tracks = if config.sim.tracks.is_empty() {
         vec![config.sim.track]
     } else {
         crate::experiment::mix_families(config)
     };
+    let weather = config.sim.weather;
+    let driver = Driver::load(config, checkpoint)
+        .with_context(|| format!("loading the final policy {}", checkpoint.display()))?;
+    crate::progress!(
+        "greedy evaluation of the final policy: {episodes} episodes on each of {} in {weather}",
+        tracks
+            .iter()
+            .map(|t| t.to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let mut reports = Vec::new();
     for track in tracks {
-        crate::progress!(
-            "greedy evaluation of the final policy: {episodes} episodes on {track} / {}",
-            config.sim.weather
-        );
-        eval(
-            config.clone(),
-            PolicyEvalArgs {
-                checkpoint: Some(checkpoint.into()),
-                world: WorldArgs {
-                    track: Some(track),
-                    weather: None,
-                },
-                episodes: Some(episodes),
-                json: false,
-                record: None,
-                strip: None,
-                strip_frames: 8,
-            },
-        )?;
+        let progress = driver.progress(episodes);
+        reports.push(driver.evaluate(track, weather, episodes, None, &progress)?);
     }
+    let run = latentdrive_common::layout::RunDir::new(&config.run.dir);
+    let table = final_table(&reports);
+    crate::outln!("{table}")?;
+    let write = |ext: &str, text: String| {
+        let path = run.final_eval(ext);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+    };
+    write("md", table)?;
+    write("json", serde_json::to_string_pretty(&reports)? + "\n")?;
+    crate::plots::Grid {
+        title: &format!("final policy: greedy success, {episodes} episodes per family"),
+        rows: reports.iter().map(|r| r.track.clone()).collect(),
+        columns: vec![format!("success, {weather}"), "own lane".into()],
+        values: reports
+            .iter()
+            .map(|r| {
+                vec![
+                    Some(r.success_rate * 100.0),
+                    Some(r.own_lane_fraction * 100.0),
+                ]
+            })
+            .collect(),
+    }
+    .write(&run.final_eval("png"))?;
+    crate::progress!(
+        "the table is in {} (and .json, .png)",
+        run.final_eval("md").display()
+    );
     Ok(())
+}
+
+/// The final evaluation as a Markdown table, one row per track family.
+fn final_table(reports: &[EvalReport]) -> String {
+    let mut out = String::from(
+        "| track | weather | episodes | success | own lane | mean \\|Δsteer\\| | return | crashes |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for r in reports {
+        out += &format!(
+            "| {} | {} | {} | {:.1} % | {:.1} % | {:.3} | {:.1} | {:.1} % |\n",
+            r.track,
+            r.weather,
+            r.episodes,
+            r.success_rate * 100.0,
+            r.own_lane_fraction * 100.0,
+            r.mean_abs_dsteer,
+            r.mean_return,
+            r.crash_rate * 100.0
+        );
+    }
+    out
 }
 
 fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {

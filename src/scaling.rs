@@ -82,6 +82,15 @@ impl Bound {
             Bound::Learner => "the learner sets the pace (ratio at its lower bound)",
         }
     }
+
+    /// The table's words: who sets the pace, and what the other does.
+    pub fn short(self) -> &'static str {
+        match self {
+            Bound::ActorsLearnerCapped => "actors (learner held at the upper ratio)",
+            Bound::ActorsLearnerFlatOut => "actors (learner flat out)",
+            Bound::Learner => "learner (actors wait at the lower ratio)",
+        }
+    }
 }
 
 /// One predicted point.

@@ -23,6 +23,10 @@ pub const EPISODES_FILE: &str = "episodes.csv";
 /// The learner's per-second metrics, one CSV row each.
 pub const METRICS_FILE: &str = "metrics.csv";
 
+/// `train --eval-episodes`'s greedy evaluation of the final policy, one row per track family:
+/// `<run>/final-eval.json`, `.md` and `.png`.
+pub const FINAL_EVAL_STEM: &str = "final-eval";
+
 /// The paths of one run folder.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct RunDir {
@@ -47,6 +51,11 @@ impl RunDir {
     /// `<run>/episodes.csv`.
     pub fn episodes(&self) -> PathBuf {
         self.root.join(EPISODES_FILE)
+    }
+
+    /// `<run>/final-eval.<ext>` (`json`, `md`, `png`).
+    pub fn final_eval(&self, ext: &str) -> PathBuf {
+        self.root.join(format!("{FINAL_EVAL_STEM}.{ext}"))
     }
 
     /// `<run>/plots`.
