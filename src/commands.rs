@@ -36,6 +36,9 @@ pub struct Telling {
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
     let config = load_config(&cli)?;
+    // A configuration names its run; without one (and without --run) the monitor and `status`
+    // look for the run live on the network.
+    let config_given = cli.config.is_some();
     let tell = Telling {
         print_config: cli.print_config,
         verbose: cli.verbose,
@@ -60,9 +63,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Scale(args)) => crate::bench_scale::run(&config, args),
         Command::Bench(BenchCommand::Soak(args)) => crate::bench_soak::run(&config, args),
         Command::Experiment(args) => experiment(config, args),
-        Command::Monitor(args) => monitor(config, args),
+        Command::Monitor(args) => monitor(config, args, config_given),
         Command::Router(args) => router(config, args),
-        Command::Status(args) => status(config, args),
+        Command::Status(args) => status(config, args, config_given),
         Command::Scaling(args) => scaling(config, args),
     }
 }
@@ -817,7 +820,8 @@ fn local_by_default(config: &mut Config) {
     }
 }
 
-fn monitor(mut config: Config, args: MonitorArgs) -> Result<()> {
+fn monitor(mut config: Config, args: MonitorArgs, config_given: bool) -> Result<()> {
+    let named = config_given || args.net.run.is_some();
     apply_net(&mut config, &args.net)?;
     local_by_default(&mut config);
     let once = args.once_after.map(std::time::Duration::from_secs_f64);
@@ -825,7 +829,7 @@ fn monitor(mut config: Config, args: MonitorArgs) -> Result<()> {
         !args.json || once.is_some(),
         "--json prints one snapshot: give --once-after S too"
     );
-    crate::monitor::run(&config, once, args.json, shutdown_flag())
+    crate::monitor::run(&config, named, once, args.json, shutdown_flag())
 }
 
 fn router(mut config: Config, args: RouterArgs) -> Result<()> {
@@ -854,9 +858,11 @@ fn router(mut config: Config, args: RouterArgs) -> Result<()> {
     Ok(())
 }
 
-fn status(mut config: Config, args: StatusArgs) -> Result<()> {
+fn status(mut config: Config, args: StatusArgs, config_given: bool) -> Result<()> {
     use latentdrive_common::keys::Keys;
+    use std::time::{Duration, Instant};
     use zenoh::Wait;
+    let named = config_given || args.net.run.is_some();
     apply_net(&mut config, &args.net)?;
     local_by_default(&mut config);
     let role = Role::from_name(&args.role)
@@ -872,40 +878,50 @@ fn status(mut config: Config, args: StatusArgs) -> Result<()> {
     } else {
         args.id.clone()
     };
-    let keys = Keys::new(&config.run.name).context("run name")?;
-    let key = keys.status(role, &id);
-    let timeout = std::time::Duration::from_secs_f64(args.timeout.max(0.1));
+    let timeout = Duration::from_secs_f64(args.timeout.max(0.1));
+    let deadline = Instant::now() + timeout;
+    let stop = shutdown_flag();
     // Unlike the roles, give up on the router after the timeout (a refused or absent router
     // is an unhealthy answer, not a wait).
-    let session = match latentdrive_common::net::open_within(&config.net, timeout) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("{e}");
-            std::process::exit(1);
-        }
+    let session = latentdrive_common::net::open_until(&config.net, Some(timeout), &stop)?;
+    let run = if named {
+        config.run.name.clone()
+    } else {
+        crate::monitor::find_run(&session, &config.net, Some(deadline), &stop)?
     };
+    let keys = Keys::new(&run).with_context(|| format!("run name `{run}`"))?;
+    let key = keys.status(role, &id);
+    let left = deadline
+        .saturating_duration_since(Instant::now())
+        .max(Duration::from_millis(100));
     let replies = session
         .get(&key)
-        .timeout(timeout)
+        .timeout(left)
         .wait()
         .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
-    let answer = replies
-        .recv_timeout(timeout + std::time::Duration::from_millis(500))
-        .ok()
-        .flatten()
-        .and_then(|r| r.into_result().ok())
-        .map(|s| s.payload().to_bytes().to_vec());
-    let _ = session.close().wait();
-    match answer {
-        Some(body) => {
-            crate::outln!("{}", String::from_utf8_lossy(&body))?;
-            Ok(())
-        }
-        None => {
-            eprintln!("no answer on {key} within {:.1} s", timeout.as_secs_f64());
-            std::process::exit(1);
+    let until = Instant::now() + left + Duration::from_millis(500);
+    let mut answer = None;
+    while answer.is_none() && Instant::now() < until {
+        anyhow::ensure!(
+            !stop.load(std::sync::atomic::Ordering::SeqCst),
+            "stopped before {key} answered"
+        );
+        match replies.recv_timeout(Duration::from_millis(100)) {
+            Ok(Some(r)) => {
+                answer = r
+                    .into_result()
+                    .ok()
+                    .map(|s| s.payload().to_bytes().to_vec());
+            }
+            Ok(None) => {}
+            Err(_) => break,
         }
     }
+    let _ = session.close().wait();
+    let body = answer
+        .with_context(|| format!("no answer on {key} within {:.1} s", timeout.as_secs_f64()))?;
+    crate::outln!("{}", String::from_utf8_lossy(&body))?;
+    Ok(())
 }
 
 #[cfg(test)]

@@ -1,8 +1,8 @@
 //! `latentdrive monitor`: a live table of a run, from the roles' JSON status messages,
 //! liveliness tokens and episode summaries — nothing a stock zenoh tool could not read too.
 
-use anyhow::Result;
-use latentdrive_common::config::Config;
+use anyhow::{Context, Result};
+use latentdrive_common::config::{Config, NetConfig};
 use latentdrive_common::keys::Keys;
 use latentdrive_common::messages::{self, EpisodeSummary};
 use latentdrive_common::net;
@@ -177,69 +177,121 @@ fn learner_line(l: &LearnerStatus) -> String {
     )
 }
 
+/// How long a `--once-after` monitor waits for its router and its run: the wait itself, but
+/// never less than a second.
+const MIN_FIND: Duration = Duration::from_secs(1);
+
+/// What the runs live on a network leave to choose: the one run, none yet (`Ok(None)`), or an
+/// error listing several.
+pub fn choose_run(runs: &BTreeSet<String>, endpoints: &str) -> Result<Option<String>> {
+    let mut it = runs.iter();
+    match (it.next(), it.next()) {
+        (None, _) => Ok(None),
+        (Some(one), None) => Ok(Some(one.clone())),
+        _ => anyhow::bail!(
+            "{} runs are live on {endpoints}: {}; pick one with --run NAME",
+            runs.len(),
+            runs.iter().cloned().collect::<Vec<_>>().join(", ")
+        ),
+    }
+}
+
+/// The run to show when none is named: the one run whose roles hold liveliness tokens on the
+/// network. Without `deadline` it waits for one until `stop`; several are an error that lists
+/// them.
+pub fn find_run(
+    session: &zenoh::Session,
+    net: &NetConfig,
+    deadline: Option<Instant>,
+    stop: &AtomicBool,
+) -> Result<String> {
+    let (_, endpoints) = net::waits_for(net);
+    let started = Instant::now();
+    let mut said = false;
+    loop {
+        let left = deadline.map_or(Duration::from_secs(1), |d| {
+            d.saturating_duration_since(Instant::now())
+        });
+        let runs = net::live_runs(
+            session,
+            left.clamp(Duration::from_millis(500), Duration::from_secs(1)),
+        )
+        .context("asking which runs are live")?;
+        if let Some(run) = choose_run(&runs, &endpoints)? {
+            tracing::info!(run, "the one run live on {endpoints}");
+            return Ok(run);
+        }
+        let waited = started.elapsed().as_secs_f64();
+        if stop.load(Ordering::SeqCst) {
+            anyhow::bail!("stopped after {waited:.0} s: no run is live on {endpoints} yet");
+        }
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            anyhow::bail!(
+                "no run is live on {endpoints} (no role holds a token under {}) within {waited:.0} s; \
+                 start one, or name it with --run NAME",
+                latentdrive_common::keys::alive_any_run()
+            );
+        }
+        if !said && deadline.is_none() {
+            eprintln!(
+                "no run is live on {endpoints} yet; waiting for one (or name it with --run NAME)"
+            );
+            said = true;
+        }
+        sleep_unless(Duration::from_millis(500), stop);
+    }
+}
+
+/// Sleeps `d`, or less once `stop` is set.
+fn sleep_unless(d: Duration, stop: &AtomicBool) {
+    let until = Instant::now() + d;
+    while !stop.load(Ordering::SeqCst) && Instant::now() < until {
+        std::thread::sleep(Duration::from_millis(20).min(until - Instant::now()));
+    }
+}
+
 /// Shows the live table until `shutdown` (or, with `once`, prints it once after `wait`: the
-/// table, or with `json` a [`Snapshot`]).
+/// table, or with `json` a [`Snapshot`]). The run is `cfg.run.name` when `named` (`--run`, a
+/// configuration), else the one live on the network ([`find_run`]). With `once` the router
+/// and the run must answer within `wait` (at least a second); without it they are waited for
+/// until `shutdown`.
 pub fn run(
     cfg: &Config,
+    named: bool,
     once: Option<Duration>,
     json: bool,
     shutdown: Arc<AtomicBool>,
 ) -> Result<()> {
-    let keys = Keys::new(&cfg.run.name).ok_or_else(|| anyhow::anyhow!("invalid run name"))?;
-    let session = net::open(&cfg.net)?;
+    let find = once.map(|w| w.max(MIN_FIND));
+    let deadline = find.map(|f| Instant::now() + f);
+    let session = net::open_until(&cfg.net, find, &shutdown)?;
+    let run_name = if named {
+        cfg.run.name.clone()
+    } else {
+        find_run(&session, &cfg.net, deadline, &shutdown)?
+    };
+    let keys =
+        Keys::new(&run_name).ok_or_else(|| anyhow::anyhow!("invalid run name `{run_name}`"))?;
     let view = Arc::new(Mutex::new(View::default()));
-    let v1 = view.clone();
-    let _status = session
-        .declare_subscriber(keys.status_all())
-        .callback(move |s| {
-            if let Ok(mut v) = v1.lock() {
-                v.take(s.key_expr().as_str(), &s.payload().to_bytes());
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let v2 = view.clone();
-    let _alive = session
-        .liveliness()
-        .declare_subscriber(keys.alive_all(None))
-        .history(true)
-        .callback(move |s| {
-            if let Ok(mut v) = v2.lock() {
-                let k = s.key_expr().as_str().to_string();
-                match s.kind() {
-                    zenoh::sample::SampleKind::Put => v.alive.insert(k),
-                    zenoh::sample::SampleKind::Delete => v.alive.remove(&k),
-                };
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let v3 = view.clone();
-    let _eps = session
-        .declare_subscriber(keys.episodes_all())
-        .callback(move |s| {
-            if let Ok(e) = messages::parse::<EpisodeSummary>(&s.payload().to_bytes())
-                && let Ok(mut v) = v3.lock()
-            {
-                v.recent.push_back(e.record.success);
-                if v.recent.len() > 100 {
-                    v.recent.pop_front();
-                }
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let _subscribers = subscribe(&session, &keys, &view)?;
     // The latest status of every role at once, without waiting for the next publication.
     if let Ok(replies) = session
         .get(keys.status_all())
         .timeout(Duration::from_secs(2))
         .wait()
     {
-        while let Ok(Some(r)) = replies.recv_timeout(Duration::from_secs(2)) {
-            if let Ok(s) = r.result()
-                && let Ok(mut v) = view.lock()
-            {
-                v.take(s.key_expr().as_str(), &s.payload().to_bytes());
+        let until = Instant::now() + Duration::from_millis(2500);
+        while !shutdown.load(Ordering::SeqCst) && Instant::now() < until {
+            match replies.recv_timeout(Duration::from_millis(100)) {
+                Ok(Some(r)) => {
+                    if let Ok(s) = r.result()
+                        && let Ok(mut v) = view.lock()
+                    {
+                        v.take(s.key_expr().as_str(), &s.payload().to_bytes());
+                    }
+                }
+                Ok(None) => {}
+                Err(_) => break,
             }
         }
     }
@@ -264,10 +316,76 @@ pub fn run(
             crate::outln!("\x1b[2J\x1b[H{table}")?;
         }
         if shutdown.load(Ordering::SeqCst) {
+            anyhow::ensure!(
+                once.is_none(),
+                "stopped before the snapshot of {}",
+                keys.prefix()
+            );
             return Ok(());
         }
-        std::thread::sleep(Duration::from_millis(500));
+        sleep_unless(Duration::from_millis(500), &shutdown);
     }
+}
+
+/// What the monitor holds on the network while it runs.
+struct Subscribers {
+    _status: zenoh::pubsub::Subscriber<()>,
+    _alive: zenoh::pubsub::Subscriber<()>,
+    _episodes: zenoh::pubsub::Subscriber<()>,
+}
+
+/// Subscribes `view` to the run's status messages, liveliness tokens and episodes.
+fn subscribe(
+    session: &zenoh::Session,
+    keys: &Keys,
+    view: &Arc<Mutex<View>>,
+) -> Result<Subscribers> {
+    let v1 = view.clone();
+    let status = session
+        .declare_subscriber(keys.status_all())
+        .callback(move |s| {
+            if let Ok(mut v) = v1.lock() {
+                v.take(s.key_expr().as_str(), &s.payload().to_bytes());
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", keys.status_all()))?;
+    let v2 = view.clone();
+    let alive = session
+        .liveliness()
+        .declare_subscriber(keys.alive_all(None))
+        .history(true)
+        .callback(move |s| {
+            if let Ok(mut v) = v2.lock() {
+                let k = s.key_expr().as_str().to_string();
+                match s.kind() {
+                    zenoh::sample::SampleKind::Put => v.alive.insert(k),
+                    zenoh::sample::SampleKind::Delete => v.alive.remove(&k),
+                };
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", keys.alive_all(None)))?;
+    let v3 = view.clone();
+    let episodes = session
+        .declare_subscriber(keys.episodes_all())
+        .callback(move |s| {
+            if let Ok(e) = messages::parse::<EpisodeSummary>(&s.payload().to_bytes())
+                && let Ok(mut v) = v3.lock()
+            {
+                v.recent.push_back(e.record.success);
+                if v.recent.len() > 100 {
+                    v.recent.pop_front();
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to {}: {e}", keys.episodes_all()))?;
+    Ok(Subscribers {
+        _status: status,
+        _alive: alive,
+        _episodes: episodes,
+    })
 }
 
 #[cfg(test)]
@@ -315,5 +433,23 @@ mod tests {
         assert!(view.status.is_empty());
         assert_eq!(view.rejected, 2);
         assert!(render(&keys, &view).contains("status messages not read: 2"));
+    }
+
+    #[test]
+    fn the_one_live_run_is_chosen_and_several_are_listed() {
+        let runs = |names: &[&str]| names.iter().map(|n| n.to_string()).collect::<BTreeSet<_>>();
+        let at = "tcp/127.0.0.1:7447";
+        assert_eq!(choose_run(&runs(&[]), at).unwrap(), None);
+        assert_eq!(
+            choose_run(&runs(&["general"]), at).unwrap().as_deref(),
+            Some("general")
+        );
+        let e = choose_run(&runs(&["general", "best"]), at)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "2 runs are live on tcp/127.0.0.1:7447: best, general; pick one with --run NAME"
+        );
     }
 }

@@ -61,6 +61,19 @@ impl fmt::Display for Role {
     }
 }
 
+/// Every run's liveliness tokens, `latentdrive/*/alive/**`: which runs are live on a network.
+pub fn alive_any_run() -> String {
+    format!("{ROOT}/*/alive/**")
+}
+
+/// The run of a liveliness key (`latentdrive/<run>/alive/…`); `None` for any other key.
+pub fn run_of_alive_key(key: &str) -> Option<&str> {
+    let mut parts = key.split('/');
+    let (root, run, kind) = (parts.next()?, parts.next()?, parts.next()?);
+    (root == ROOT && kind == "alive" && parts.next().is_some() && valid_run_name(run))
+        .then_some(run)
+}
+
 /// The key expressions of one run.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Keys {
@@ -183,5 +196,17 @@ mod tests {
         assert!(Keys::new("bad/name").is_none());
         assert!(Keys::new("").is_none());
         assert!(Keys::new("a*").is_none());
+    }
+
+    #[test]
+    fn the_run_of_a_liveliness_key() {
+        assert_eq!(alive_any_run(), "latentdrive/*/alive/**");
+        let k = Keys::new("general").unwrap();
+        let key = k.alive(Role::Actor, "0");
+        assert_eq!(run_of_alive_key(&key), Some("general"));
+        assert_eq!(run_of_alive_key("latentdrive/general/status/actor/0"), None);
+        assert_eq!(run_of_alive_key("latentdrive/general/alive"), None);
+        assert_eq!(run_of_alive_key("other/general/alive/actor/0"), None);
+        assert_eq!(run_of_alive_key("latentdrive/a*/alive/actor/0"), None);
     }
 }

@@ -5,7 +5,9 @@
 use crate::config::{NetConfig, NetMode};
 use crate::keys::{Keys, Role};
 use serde::Serialize;
-use std::sync::{Arc, Mutex};
+use std::collections::BTreeSet;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
@@ -18,6 +20,44 @@ pub enum NetError {
     Open(String),
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// [`open_until`]'s deadline passed with nobody at the endpoints.
+    #[error("no {} answered at {endpoints} within {} s", .whom, secs(.waited))]
+    NoAnswer {
+        whom: &'static str,
+        endpoints: String,
+        waited: Duration,
+    },
+    /// [`open_until`]'s stop flag (Ctrl-C, SIGTERM) was set before anybody answered.
+    #[error("stopped after {} s: no {} answered at {endpoints}", secs(.waited), .whom)]
+    Stopped {
+        whom: &'static str,
+        endpoints: String,
+        waited: Duration,
+    },
+}
+
+/// Seconds as a short number: `2`, `1.5`.
+fn secs(d: &Duration) -> String {
+    let s = d.as_secs_f64();
+    if (s - s.round()).abs() < 0.05 {
+        format!("{s:.0}")
+    } else {
+        format!("{s:.1}")
+    }
+}
+
+/// Who a session of `net` waits for, and where: `("router", "tcp/127.0.0.1:7447")`.
+pub fn waits_for(net: &NetConfig) -> (&'static str, String) {
+    let whom = match net.mode {
+        NetMode::Client => "router",
+        NetMode::Peer | NetMode::Router => "router or peer",
+    };
+    let at = if net.connect.is_empty() {
+        "any endpoint (multicast scouting)".to_string()
+    } else {
+        net.connect.join(", ")
+    };
+    (whom, at)
 }
 
 fn zerr(e: impl std::fmt::Display) -> NetError {
@@ -114,6 +154,122 @@ pub fn open_within(net: &NetConfig, timeout: Duration) -> Result<zenoh::Session,
     zenoh::open(config)
         .wait()
         .map_err(|e| NetError::Open(e.to_string()))
+}
+
+/// Opens a session configured by `net`, waiting for its router (or peers) at most `within`
+/// (without it, as long as it takes), and giving up as soon as `stop` is set (Ctrl-C, SIGTERM):
+/// zenoh's own open cannot be interrupted, so it runs on a thread of its own, which is left to
+/// end by itself (a session it opens after `stop` is closed at once).
+pub fn open_until(
+    net: &NetConfig,
+    within: Option<Duration>,
+    stop: &AtomicBool,
+) -> Result<zenoh::Session, NetError> {
+    let mut config = zenoh_config(net)?;
+    if let Some(timeout) = within {
+        for (key, value) in [
+            ("connect/timeout_ms", timeout.as_millis().max(1).to_string()),
+            ("connect/exit_on_failure", "true".to_string()),
+        ] {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| NetError::Config {
+                    key: key.into(),
+                    reason: e.to_string(),
+                })?;
+        }
+    }
+    let (whom, endpoints) = waits_for(net);
+    let connects = net.mode != NetMode::Router && !net.connect.is_empty();
+    if connects {
+        tracing::info!(
+            connect = ?net.connect,
+            within = ?within,
+            "connecting; waiting until a {whom} answers at one of these endpoints"
+        );
+    }
+    let started = Instant::now();
+    let (tx, rx) = mpsc::sync_channel(1);
+    std::thread::Builder::new()
+        .name("zenoh-open".into())
+        .spawn(move || {
+            // Nobody listens any more after `stop`: the session is dropped, and closes.
+            let _ = tx.send(zenoh::open(config).wait());
+        })
+        .map_err(|e| NetError::Open(format!("starting zenoh: {e}")))?;
+    // zenoh gives up on its own at `within`; this is in case it does not.
+    let grace = Duration::from_secs(2);
+    loop {
+        match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok(Ok(session)) => return Ok(session),
+            Ok(Err(e)) => {
+                let waited = started.elapsed();
+                // zenoh says only that it could not connect, once the timeout is over.
+                let timed_out = within.is_some_and(|t| waited + Duration::from_millis(100) >= t);
+                if connects && timed_out {
+                    tracing::debug!(error = %e, "zenoh gave up connecting");
+                    return Err(NetError::NoAnswer {
+                        whom,
+                        endpoints,
+                        waited: within.unwrap_or(waited),
+                    });
+                }
+                return Err(NetError::Open(e.to_string()));
+            }
+            Err(mpsc::RecvTimeoutError::Disconnected) => {
+                return Err(NetError::Open(
+                    "zenoh's open ended without an answer".into(),
+                ));
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+        }
+        let waited = started.elapsed();
+        if stop.load(Ordering::SeqCst) {
+            return Err(NetError::Stopped {
+                whom,
+                endpoints,
+                waited,
+            });
+        }
+        if let Some(t) = within
+            && waited > t + grace
+        {
+            return Err(NetError::NoAnswer {
+                whom,
+                endpoints,
+                waited: t,
+            });
+        }
+    }
+}
+
+/// The runs live on the network: those whose roles hold liveliness tokens
+/// (`latentdrive/*/alive/**`), as the routers answer within `timeout`.
+pub fn live_runs(
+    session: &zenoh::Session,
+    timeout: Duration,
+) -> Result<BTreeSet<String>, NetError> {
+    let replies = session
+        .liveliness()
+        .get(crate::keys::alive_any_run())
+        .timeout(timeout)
+        .wait()
+        .map_err(zerr)?;
+    let deadline = Instant::now() + timeout + Duration::from_millis(200);
+    let mut runs = BTreeSet::new();
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        // `Err`: every reply is in; `Ok(None)`: the time is up.
+        let Ok(Some(reply)) = replies.recv_timeout(left) else {
+            break;
+        };
+        if let Ok(sample) = reply.result()
+            && let Some(run) = crate::keys::run_of_alive_key(sample.key_expr().as_str())
+        {
+            runs.insert(run.to_string());
+        }
+    }
+    Ok(runs)
 }
 
 /// A free TCP port on the loopback interface (for tests and local runs: zenoh does not report
@@ -249,5 +405,45 @@ mod tests {
         assert!(s.contains("client"), "{s}");
         assert!(s.contains("tcp/127.0.0.1:7447"), "{s}");
         assert!(s.contains("2000"), "{s}");
+    }
+
+    fn client_of_nobody() -> NetConfig {
+        let port = free_loopback_port().unwrap();
+        NetConfig {
+            mode: NetMode::Client,
+            connect: vec![format!("tcp/127.0.0.1:{port}")],
+            ..NetConfig::default()
+        }
+    }
+
+    #[test]
+    fn a_bounded_open_with_nobody_there_gives_up_and_says_where_it_looked() {
+        let net = client_of_nobody();
+        let started = Instant::now();
+        let e = open_until(&net, Some(Duration::from_secs(1)), &AtomicBool::new(false))
+            .err()
+            .unwrap();
+        assert!(started.elapsed() < Duration::from_secs(4), "{e}");
+        assert_eq!(
+            e.to_string(),
+            format!("no router answered at {} within 1 s", net.connect[0])
+        );
+    }
+
+    #[test]
+    fn an_open_without_deadline_ends_when_stopped() {
+        let net = client_of_nobody();
+        let stop = Arc::new(AtomicBool::new(false));
+        let s2 = stop.clone();
+        let setter = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            s2.store(true, Ordering::SeqCst);
+        });
+        let started = Instant::now();
+        let e = open_until(&net, None, &stop).err().unwrap();
+        assert!(started.elapsed() < Duration::from_secs(2), "{e}");
+        assert!(matches!(e, NetError::Stopped { .. }), "{e}");
+        assert!(e.to_string().contains(&net.connect[0]), "{e}");
+        setter.join().unwrap();
     }
 }
