@@ -1,0 +1,85 @@
+//! `[net]`: how a process joins the zenoh network.
+
+use super::{ConfigError, invalid};
+use serde::{Deserialize, Serialize};
+
+/// Zenoh session mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NetMode {
+    Peer,
+    Client,
+    Router,
+}
+
+/// `[net]`: how a process joins the zenoh network.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetConfig {
+    /// "peer", "client" (through a router) or "router".
+    pub mode: NetMode,
+    /// Endpoints to connect to, e.g. ["tcp/10.0.0.5:7447"].
+    pub connect: Vec<String>,
+    /// Endpoints to listen on, e.g. ["tcp/0.0.0.0:7447"].
+    pub listen: Vec<String>,
+    /// UDP multicast scouting (off: explicit endpoints only; multicast does not cross docker
+    /// networks or most clouds).
+    pub multicast_scouting: bool,
+    /// Link lease, ms: a silent peer is declared dead (and its liveliness tokens dropped)
+    /// after this long.
+    pub lease_ms: u64,
+    /// Keep-alive messages per lease.
+    pub keep_alive: u32,
+    /// Zenoh user name and password for authenticated deployments (empty: none).
+    pub user: String,
+    pub password: String,
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        NetConfig {
+            mode: NetMode::Peer,
+            connect: Vec::new(),
+            listen: Vec::new(),
+            multicast_scouting: false,
+            lease_ms: 3000,
+            keep_alive: 4,
+            user: String::new(),
+            password: String::new(),
+        }
+    }
+}
+
+impl NetConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        for e in self.connect.iter().chain(&self.listen) {
+            let Some((proto, addr)) = e.split_once('/') else {
+                return Err(invalid(
+                    "net.connect",
+                    format!("`{e}` is not an endpoint like tcp/HOST:PORT"),
+                ));
+            };
+            if proto.is_empty() || addr.is_empty() {
+                return Err(invalid(
+                    "net.connect",
+                    format!("`{e}` is not an endpoint like tcp/HOST:PORT"),
+                ));
+            }
+        }
+        if self.lease_ms < 500 || self.lease_ms > 600_000 {
+            return Err(invalid("net.lease_ms", "must be between 500 and 600000"));
+        }
+        if self.keep_alive == 0 {
+            return Err(invalid("net.keep_alive", "must be at least 1"));
+        }
+        // A user without a password is allowed here (saved configurations leave the password
+        // out; it comes from LATENTDRIVE_ZENOH_PASSWORD); opening a session then asks for it.
+        if self.user.is_empty() && !self.password.is_empty() {
+            return Err(invalid(
+                "net.password",
+                "a password needs a user (net.user)",
+            ));
+        }
+        Ok(())
+    }
+}
