@@ -9,9 +9,6 @@
 //! - [`monitor`], [`bench`], [`plots`], [`progress`], [`output`], [`logging`].
 
 pub mod bench;
-pub mod bench_loop;
-pub mod bench_scale;
-pub mod bench_soak;
 pub mod cli;
 pub mod colocated;
 pub mod commands;
@@ -27,3 +24,6 @@ pub mod scaling;
 pub mod train;
 
 pub use commands::run;
+
+// The benches' paths before they moved into `bench/`.
+pub use bench::{loop_ as bench_loop, scale as bench_scale, soak as bench_soak};

@@ -1,6 +1,7 @@
-//! The structure `docs/architecture.md` describes, as tests: which crate may link which, no
-//! import cycle between the files of a crate, and no long function in the actor, the learner
-//! and `train` without a reason written beside it. They read the sources, not a build.
+//! The structure `docs/architecture.md` describes, as tests: which crate may link which (as
+//! the page's table says), no import cycle between the modules of a crate, and no long
+//! function in any crate without a reason written beside it. They read the sources, not a
+//! build.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -245,53 +246,322 @@ fn the_cycle_finder_finds_cycles() {
     );
 }
 
-/// The functions of a file's code longer than `max` lines (signature to closing brace), unless
-/// the comment lines right above say why (`// Long because …` or `/// Long because …`).
-fn long_functions(path: &Path, max: usize) -> Vec<String> {
-    let text = code(path);
-    let lines: Vec<&str> = text.lines().collect();
-    let mut out = Vec::new();
-    for (i, line) in lines.iter().enumerate() {
-        let trimmed = line.trim_start();
-        let indent = &line[..line.len() - trimmed.len()];
-        let is_fn = ["fn ", "pub fn ", "pub(crate) fn "]
-            .iter()
-            .any(|p| trimmed.starts_with(p));
-        if !is_fn || trimmed.ends_with(';') {
-            continue;
-        }
-        let close = format!("{indent}}}");
-        let Some(end) = (i + 1..lines.len()).find(|&j| lines[j] == close) else {
-            continue;
+/// `text` with every comment, string and character literal blanked (spaces; line breaks
+/// kept), so that the braces, `fn`s and `;`s left are code's. Lifetimes (`'a`) stay.
+fn blank_literals_and_comments(text: &str) -> String {
+    let c: Vec<char> = text.chars().collect();
+    let mut out = String::with_capacity(text.len());
+    let blank = |out: &mut String, from: &[char]| {
+        out.extend(from.iter().map(|&ch| if ch == '\n' { '\n' } else { ' ' }))
+    };
+    let mut i = 0;
+    while i < c.len() {
+        let rest = &c[i..];
+        let next = rest.get(1).copied();
+        // The end (exclusive) of the literal or comment starting at `i`, if one does.
+        let end = match rest[0] {
+            '/' if next == Some('/') => {
+                Some(i + rest.iter().position(|&x| x == '\n').unwrap_or(rest.len()))
+            }
+            '/' if next == Some('*') => {
+                let (mut depth, mut j) = (0usize, i);
+                loop {
+                    if j + 1 >= c.len() {
+                        break Some(c.len());
+                    }
+                    if c[j] == '/' && c[j + 1] == '*' {
+                        depth += 1;
+                        j += 2;
+                    } else if c[j] == '*' && c[j + 1] == '/' {
+                        depth -= 1;
+                        j += 2;
+                        if depth == 0 {
+                            break Some(j);
+                        }
+                    } else {
+                        j += 1;
+                    }
+                }
+            }
+            // r"…", r#"…"#, br"…" (and not an identifier ending in r or b).
+            'r' | 'b' if i == 0 || !(c[i - 1].is_alphanumeric() || c[i - 1] == '_') => {
+                let mut j = i + 1;
+                if rest[0] == 'b' && c.get(j) == Some(&'r') {
+                    j += 1;
+                }
+                let hashes = c[j..].iter().take_while(|&&x| x == '#').count();
+                if c.get(j + hashes) == Some(&'"')
+                    && (hashes > 0 || j > i + usize::from(rest[0] == 'b'))
+                {
+                    // Raw: no escapes, ends at `"` and as many `#`.
+                    let mut k = j + hashes + 1;
+                    while k < c.len()
+                        && !(c[k] == '"'
+                            && c[k + 1..]
+                                .iter()
+                                .take(hashes)
+                                .filter(|&&x| x == '#')
+                                .count()
+                                == hashes)
+                    {
+                        k += 1;
+                    }
+                    Some((k + 1 + hashes).min(c.len()))
+                } else if rest[0] == 'b' && next == Some('"') {
+                    Some(quoted_end(&c, i + 1, '"'))
+                } else if rest[0] == 'b' && next == Some('\'') {
+                    Some(quoted_end(&c, i + 1, '\''))
+                } else {
+                    None
+                }
+            }
+            '"' => Some(quoted_end(&c, i, '"')),
+            // A character literal ('x', '\n', '\''), not a lifetime ('a).
+            '\'' if next == Some('\\') || rest.get(2) == Some(&'\'') => {
+                Some(quoted_end(&c, i, '\''))
+            }
+            _ => None,
         };
-        let reason = lines[..i]
-            .iter()
-            .rev()
-            .take_while(|l| l.trim_start().starts_with("//") || l.trim_start().starts_with("#["))
-            .any(|l| l.contains("Long because"));
-        if end - i + 1 > max && !reason {
-            out.push(format!(
-                "{}:{} {} ({} lines)",
-                path.display(),
-                i + 1,
-                trimmed,
-                end - i + 1
-            ));
+        match end {
+            Some(end) => {
+                blank(&mut out, &c[i..end]);
+                i = end;
+            }
+            None => {
+                out.push(c[i]);
+                i += 1;
+            }
         }
     }
     out
 }
 
+/// The end (exclusive) of the literal opened by `quote` at `open`, escapes skipped.
+fn quoted_end(c: &[char], open: usize, quote: char) -> usize {
+    let mut j = open + 1;
+    while j < c.len() {
+        match c[j] {
+            '\\' => j += 2,
+            x if x == quote => return j + 1,
+            _ => j += 1,
+        }
+    }
+    c.len()
+}
+
+/// Whether a (blanked) line starts a function: any visibility (`pub`, `pub(crate)`,
+/// `pub(super)`, `pub(in …)`) and qualifiers (`const`, `async`, `unsafe`, `extern "…"`,
+/// `default`) in front of `fn name`.
+fn starts_fn(line: &str) -> bool {
+    let mut rest = line.trim_start();
+    loop {
+        if let Some(r) = rest.strip_prefix("pub(") {
+            match r.find(')') {
+                Some(close) => rest = r[close + 1..].trim_start(),
+                None => return false,
+            }
+            continue;
+        }
+        let word: String = rest
+            .chars()
+            .take_while(|c| c.is_alphanumeric() || *c == '_')
+            .collect();
+        match word.as_str() {
+            "pub" | "const" | "async" | "unsafe" | "default" | "extern" => {
+                rest = rest[word.len()..].trim_start();
+                // `extern "C"`: the ABI's string is blanked.
+            }
+            "fn" => {
+                let after = &rest[2..];
+                return after.starts_with(char::is_whitespace)
+                    && after
+                        .trim_start()
+                        .starts_with(|c: char| c.is_alphabetic() || c == '_');
+            }
+            _ => return false,
+        }
+    }
+}
+
+/// The functions of `text` longer than `max` lines (signature to closing brace, found by
+/// matching braces outside comments and literals): (line, signature line, length), unless the
+/// comment lines right above say why (`// Long because …` or `/// Long because …`).
+fn long_functions_in(text: &str, max: usize) -> Vec<(usize, String, usize)> {
+    let lines: Vec<&str> = text.lines().collect();
+    let code = blank_literals_and_comments(text);
+    let code_lines: Vec<&str> = code.lines().collect();
+    // Where each line starts in `code` (the blanked text keeps every character's place).
+    let mut starts = Vec::with_capacity(code_lines.len());
+    let mut at = 0;
+    for l in code.split('\n') {
+        starts.push(at);
+        at += l.len() + 1;
+    }
+    let line_of = |offset: usize| starts.partition_point(|&s| s <= offset) - 1;
+    let bytes = code.as_bytes();
+    let mut out = Vec::new();
+    for (i, line) in code_lines.iter().enumerate() {
+        if !starts_fn(line) {
+            continue;
+        }
+        // The body's opening brace, outside the parameters' parentheses and brackets; a `;`
+        // first is a declaration without a body.
+        let (mut depth, mut j, mut open) = (0i32, starts[i], None);
+        while j < bytes.len() {
+            match bytes[j] {
+                b'(' | b'[' => depth += 1,
+                b')' | b']' => depth -= 1,
+                b';' if depth == 0 => break,
+                b'{' if depth == 0 => {
+                    open = Some(j);
+                    break;
+                }
+                _ => {}
+            }
+            j += 1;
+        }
+        let Some(open) = open else { continue };
+        let mut braces = 0i32;
+        let Some(close) = (open..bytes.len()).find(|&k| {
+            match bytes[k] {
+                b'{' => braces += 1,
+                b'}' => braces -= 1,
+                _ => {}
+            }
+            braces == 0
+        }) else {
+            continue;
+        };
+        let length = line_of(close) - i + 1;
+        let reason = lines[..i]
+            .iter()
+            .rev()
+            .take_while(|l| l.trim_start().starts_with("//") || l.trim_start().starts_with("#["))
+            .any(|l| l.contains("Long because"));
+        if length > max && !reason {
+            out.push((i + 1, lines[i].trim().to_string(), length));
+        }
+    }
+    out
+}
+
+/// [`long_functions_in`] a file's code (before its unit tests), as `path:line signature (n lines)`.
+fn long_functions(path: &Path, max: usize) -> Vec<String> {
+    long_functions_in(&code(path), max)
+        .into_iter()
+        .map(|(line, signature, length)| {
+            format!("{}:{line} {signature} ({length} lines)", path.display())
+        })
+        .collect()
+}
+
+/// Every crate's sources: `src/` of each workspace member and of the binary, without the
+/// files of unit tests (`tests.rs`, or under a `tests/` folder), which are tests as the code
+/// after a `#[cfg(test)]` is.
+fn workspace_sources() -> Vec<PathBuf> {
+    let workspace: toml::Table =
+        toml::from_str(&std::fs::read_to_string(root().join("Cargo.toml")).unwrap()).unwrap();
+    let members = workspace["workspace"]["members"].as_array().unwrap();
+    let mut files = Vec::new();
+    for member in members.iter().map(|m| m.as_str().unwrap()).chain(["."]) {
+        let src = root().join(member).join("src");
+        files.extend(rust_files(&src).into_iter().filter(|f| {
+            let inside = f.strip_prefix(&src).unwrap();
+            f.file_stem().is_none_or(|s| s != "tests")
+                && !inside.components().any(|c| c.as_os_str() == "tests")
+        }));
+    }
+    files
+}
+
 #[test]
-fn the_actor_the_learner_and_train_have_no_long_functions() {
-    let mut files = rust_files(&root().join("actor/src"));
-    files.extend(rust_files(&root().join("learner/src")));
-    files.push(root().join("src/train.rs"));
-    files.push(root().join("src/roles.rs"));
+fn no_crate_has_long_functions() {
+    let files = workspace_sources();
+    for dir in [
+        "src",
+        "common",
+        "dataset",
+        "sim",
+        "perception",
+        "policy",
+        "actor",
+        "replay",
+        "learner",
+        "fuzz",
+        "python",
+    ] {
+        let crate_src = if dir == "src" {
+            root().join("src")
+        } else {
+            root().join(dir).join("src")
+        };
+        assert!(
+            files.iter().any(|f| f.starts_with(&crate_src)),
+            "{dir}: no sources in scope"
+        );
+    }
     let long: Vec<String> = files.iter().flat_map(|f| long_functions(f, 80)).collect();
     assert!(
         long.is_empty(),
         "functions over 80 lines:\n{}",
         long.join("\n")
     );
+}
+
+#[test]
+fn the_long_function_finder_finds_every_form() {
+    // A function of `n` body lines (`n + 2` in all) under `signature`.
+    let body = |signature: &str, n: usize| {
+        let mut s = format!("{signature} {{\n");
+        for k in 0..n {
+            s.push_str(&format!("    let x{k} = {k};\n"));
+        }
+        s.push_str("}\n");
+        s
+    };
+    let found = |text: &str| -> Vec<usize> {
+        long_functions_in(text, 5)
+            .into_iter()
+            .map(|f| f.2)
+            .collect()
+    };
+    for signature in [
+        "fn plain()",
+        "pub fn public()",
+        "pub(crate) fn in_crate()",
+        "pub(super) fn in_parent()",
+        "pub(in crate::a) fn in_path()",
+        "async fn waits()",
+        "const fn constant() -> u8",
+        "unsafe fn raw()",
+        "pub(crate) async fn both()",
+        "pub const unsafe fn three()",
+        "pub unsafe extern \"C\" fn abi()",
+        "    fn indented_method(&self)",
+    ] {
+        assert_eq!(found(&body(signature, 4)), [6], "{signature}");
+        assert_eq!(
+            found(&body(signature, 3)),
+            Vec::<usize>::new(),
+            "{signature}"
+        );
+    }
+    // The closing brace indented otherwise than `fn` (a macro's body, hand formatting).
+    assert_eq!(
+        found("fn odd() {\n    a();\n    b();\n    c();\n    d();\n    }\n"),
+        [6]
+    );
+    // Braces in strings, characters, raw strings and comments do not count; lifetimes are no
+    // characters.
+    let tricky = "fn tricky<'a>(x: &'a str) -> char {\n    let s = \"}}\";\n    let r = r#\"}\"#;\n    let c = '}';\n    // }\n    /* } { */\n    let e = '\\'';\n    c\n}\nfn after() {}\n";
+    assert_eq!(found(tricky), [9]);
+    // Signatures over several lines, `where` clauses, array types with `;`.
+    let wide = "pub fn wide(\n    a: [u8; 4],\n) -> u8\nwhere\n    u8: Copy,\n{\n    a[0]\n}\n";
+    assert_eq!(found(wide), [8]);
+    // Declarations without a body, and `fn` in comments or strings, are no functions.
+    let none = "trait T {\n    fn f(&self);\n}\n// fn g() {\nconst S: &str = \"\nfn h() {\n\n\n\n\n\n}\";\n";
+    assert_eq!(found(none), Vec::<usize>::new());
+    // A reason right above lets a long one be.
+    let excused = format!("// Long because it is a table.\n{}", body("fn table()", 10));
+    assert_eq!(found(&excused), Vec::<usize>::new());
 }

@@ -79,73 +79,17 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
     let dir = replay_dir(cfg);
     let mut ingest = Ingest::open(&cfg.replay, num_actions, Some(&dir))?;
     tracing::info!(size = ingest.table.len(), accepted = ingest.accepted_transitions(), dir = %dir.display(), "replay table ready");
-    let session = net::open(&cfg.net)?;
-    // Bounded: while the serving loop is behind, what does not fit is dropped and counted
-    // (`queue_full`); a dropped batch shows as missing at its actor, a dropped query is asked
-    // again by the learner.
-    let (tx, rx) = mpsc::sync_channel::<Event>(EVENT_QUEUE);
-    let overflow = Arc::new(AtomicU64::new(0));
-    let enqueue = move |tx: &mpsc::SyncSender<Event>, overflow: &AtomicU64, event| {
-        if tx.try_send(event).is_err() {
-            overflow.fetch_add(1, Ordering::Relaxed);
-        }
-    };
-    let (t1, o1) = (tx.clone(), overflow.clone());
-    let _transitions = session
-        .declare_subscriber(keys.transitions_all())
-        .callback(move |s| {
-            enqueue(
-                &t1,
-                &o1,
-                Event::Transitions(s.payload().to_bytes().into_owned()),
-            );
-        })
-        .wait()
-        .map_err(zerr)?;
-    let (t2, o2) = (tx.clone(), overflow.clone());
-    let _priorities = session
-        .declare_subscriber(keys.priorities())
-        .callback(move |s| {
-            enqueue(
-                &t2,
-                &o2,
-                Event::Priorities(s.payload().to_bytes().into_owned()),
-            );
-        })
-        .wait()
-        .map_err(zerr)?;
-    let (t3, o3) = (tx, overflow.clone());
-    let _sampler = session
-        .declare_queryable(keys.replay_sample())
-        .callback(move |q| {
-            enqueue(&t3, &o3, Event::Sample(q));
-        })
-        .wait()
-        .map_err(zerr)?;
-    let flow_pub = session
-        .declare_publisher(keys.replay_flow())
-        .wait()
-        .map_err(zerr)?;
-    let mut presence = Presence::declare(&session, &keys, Role::Replay, id)?;
-    let sample_key = keys.replay_sample();
+    let (enqueue, inbox) = queue();
+    let mut links = Links::open(cfg, &keys, id, enqueue)?;
     let limits = Limits {
         num_actions,
         ..Limits::default()
     };
-
-    let mut waiting: VecDeque<(Instant, u64, usize, zenoh::query::Query)> = VecDeque::new();
-    let (mut served, mut dropped) = (0u64, 0u64);
-    let mut sequence = 0u64;
+    let mut queries = Queries::default();
     let mut last_flow = Instant::now() - FLOW_PERIOD;
     let snapshot_every =
         Duration::try_from_secs_f64(cfg.replay.snapshot_every_s).unwrap_or(Duration::MAX);
-    let mut rate = (
-        Instant::now(),
-        ingest.table.stats().inserts,
-        ingest.table.stats().samples,
-        0.0,
-        0.0,
-    );
+    let mut rates = Rates::start(&ingest);
 
     let mut iteration = Instant::now();
     while !shutdown.load(Ordering::SeqCst) {
@@ -154,63 +98,13 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
         if stalled >= SLOW {
             tracing::warn!(
                 seconds = stalled.as_secs_f64(),
-                waiting = waiting.len(),
+                waiting = queries.waiting.len(),
                 "the serving loop stalled"
             );
         }
-        // Take every message that is there (waiting at most a few ms for the first).
-        let mut first = true;
-        loop {
-            let event = if first {
-                first = false;
-                match rx.recv_timeout(Duration::from_millis(5)) {
-                    Ok(e) => e,
-                    Err(_) => break,
-                }
-            } else {
-                match rx.try_recv() {
-                    Ok(e) => e,
-                    Err(_) => break,
-                }
-            };
-            match event {
-                Event::Transitions(bytes) => {
-                    if let Accepted::Rejected = ingest.on_transitions(&bytes)? {
-                        tracing::debug!("transition message rejected");
-                    }
-                }
-                Event::Priorities(bytes) => {
-                    ingest.on_priorities(&bytes);
-                }
-                Event::Sample(query) => {
-                    let request = query
-                        .payload()
-                        .map(|p| p.to_bytes().into_owned())
-                        .unwrap_or_default();
-                    match wire::decode(&request, &limits) {
-                        Ok((_, Message::SampleRequest(r))) => {
-                            ingest.wire.accept();
-                            waiting.push_back((
-                                Instant::now(),
-                                r.request_id,
-                                r.batch_size as usize,
-                                query,
-                            ));
-                        }
-                        Ok((h, _)) => ingest.wire.reject(&wire::WireError::WrongKind {
-                            expected: wire::Kind::SampleRequest,
-                            found: h.kind,
-                        }),
-                        Err(e) => {
-                            tracing::warn!(error = %e, "rejected a sample request");
-                            ingest.wire.reject(&e);
-                        }
-                    }
-                }
-            }
-        }
+        inbox.take(|event| handle(event, &mut ingest, &mut queries, &limits))?;
         ingest.drain_pending()?;
-        let overflowed = overflow.swap(0, Ordering::Relaxed);
+        let overflowed = inbox.overflowed();
         if overflowed > 0 {
             tracing::warn!(
                 dropped = overflowed,
@@ -218,96 +112,317 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
             );
             ingest.wire.reject_many("queue_full", overflowed);
         }
-
-        // Serve waiting queries, oldest first, as the rate limiter allows.
-        while let Some((since, request_id, n, _)) = waiting.front() {
-            if since.elapsed() > QUERY_PATIENCE {
-                waiting.pop_front();
-                dropped += 1;
-                continue;
-            }
-            let (request_id, n) = (*request_id, *n);
-            match ingest.sample(n) {
-                Ok(items) => {
-                    let Some((_, _, _, query)) = waiting.pop_front() else {
-                        break;
-                    };
-                    let bytes = wire::encode(
-                        0,
-                        sequence,
-                        &Message::SampleBatch(SampleBatch { request_id, items }),
-                    );
-                    sequence += 1;
-                    if let Err(e) = query.reply(&sample_key, bytes).wait() {
-                        tracing::debug!(error = %e, "sample reply failed");
-                    }
-                    served += 1;
-                }
-                Err(_) => break,
-            }
-        }
+        queries.serve(&mut ingest, &links.sample_key);
         // Sampling may have released held-back inserts.
         ingest.drain_pending()?;
-
         if last_flow.elapsed() >= FLOW_PERIOD {
             last_flow = Instant::now();
-            let flow = Flow {
-                v: JSON_VERSION,
-                env_steps: ingest.accepted_transitions(),
-                insert_blocked: ingest.insert_blocked(),
-                size: ingest.table.len(),
-                t_ms: unix_ms(),
-            };
-            if let Ok(body) = serde_json::to_vec(&flow) {
-                let _ = flow_pub
-                    .put(body)
-                    .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-                    .wait();
-            }
+            links.publish_flow(&ingest);
         }
         // Written on a thread of its own: this pauses only to copy the table.
         ingest.snapshot_tick(snapshot_every);
-        if rate.0.elapsed() >= Duration::from_secs(1) {
-            let s = ingest.table.stats();
-            let dt = rate.0.elapsed().as_secs_f64();
-            rate = (
-                Instant::now(),
-                s.inserts,
-                s.samples,
-                (s.inserts - rate.1) as f64 / dt,
-                (s.samples - rate.2) as f64 / dt,
-            );
-            let status = build_status(id, &ingest, served, waiting.len(), dropped, rate.3, rate.4);
-            presence.publish(&status, Duration::ZERO, true);
+        if rates.tick(&ingest) {
+            let status = build_status(id, &ingest, &queries, &rates);
+            links.presence.publish(&status, Duration::ZERO, true);
         }
     }
     ingest.snapshot()?;
-    let status = build_status(id, &ingest, served, waiting.len(), dropped, rate.3, rate.4);
-    presence.publish(&status, Duration::ZERO, true);
+    let status = build_status(id, &ingest, &queries, &rates);
+    links.presence.publish(&status, Duration::ZERO, true);
     Ok(status)
 }
 
-fn build_status(
-    id: &str,
-    ingest: &Ingest,
+/// The callbacks' end of the serving loop's queue. Bounded: while the serving loop is behind,
+/// what does not fit is dropped and counted (`queue_full`); a dropped batch shows as missing at
+/// its actor, a dropped query is asked again by the learner.
+#[derive(Clone)]
+struct Enqueue {
+    tx: mpsc::SyncSender<Event>,
+    overflow: Arc<AtomicU64>,
+}
+
+impl Enqueue {
+    /// Enqueues `event`, or counts it as dropped: a callback never waits.
+    fn send(&self, event: Event) {
+        if self.tx.try_send(event).is_err() {
+            self.overflow.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// The serving loop's end of the queue.
+struct Inbox {
+    rx: mpsc::Receiver<Event>,
+    overflow: Arc<AtomicU64>,
+}
+
+/// A queue of [`EVENT_QUEUE`] messages from the zenoh callbacks to the serving loop.
+fn queue() -> (Enqueue, Inbox) {
+    let (tx, rx) = mpsc::sync_channel::<Event>(EVENT_QUEUE);
+    let overflow = Arc::new(AtomicU64::new(0));
+    let enqueue = Enqueue {
+        tx,
+        overflow: overflow.clone(),
+    };
+    (enqueue, Inbox { rx, overflow })
+}
+
+impl Inbox {
+    /// Hands `each` every message that is there, waiting at most a few ms for the first.
+    fn take(
+        &self,
+        mut each: impl FnMut(Event) -> Result<(), ReplayError>,
+    ) -> Result<(), ReplayError> {
+        let Ok(first) = self.rx.recv_timeout(Duration::from_millis(5)) else {
+            return Ok(());
+        };
+        each(first)?;
+        while let Ok(event) = self.rx.try_recv() {
+            each(event)?;
+        }
+        Ok(())
+    }
+
+    /// Messages dropped since the last call because the queue was full.
+    fn overflowed(&self) -> u64 {
+        self.overflow.swap(0, Ordering::Relaxed)
+    }
+}
+
+/// One message from the queue, on the thread that owns the table.
+fn handle(
+    event: Event,
+    ingest: &mut Ingest,
+    queries: &mut Queries,
+    limits: &Limits,
+) -> Result<(), ReplayError> {
+    match event {
+        Event::Transitions(bytes) => {
+            if let Accepted::Rejected = ingest.on_transitions(&bytes)? {
+                tracing::debug!("transition message rejected");
+            }
+        }
+        Event::Priorities(bytes) => {
+            ingest.on_priorities(&bytes);
+        }
+        Event::Sample(query) => queries.ask(query, ingest, limits),
+    }
+    Ok(())
+}
+
+/// The service's zenoh traffic: the subscribers and the queryable that feed the serving loop's
+/// queue, the flow signal, the presence (liveliness and status).
+struct Links {
+    presence: Presence,
+    flow: zenoh::pubsub::Publisher<'static>,
+    _sampler: zenoh::query::Queryable<()>,
+    _priorities: zenoh::pubsub::Subscriber<()>,
+    _transitions: zenoh::pubsub::Subscriber<()>,
+    sample_key: String,
+    _session: zenoh::Session,
+}
+
+impl Links {
+    fn open(cfg: &Config, keys: &Keys, id: &str, enqueue: Enqueue) -> Result<Links, ReplayError> {
+        let session = net::open(&cfg.net)?;
+        let transitions = forward(
+            &session,
+            keys.transitions_all(),
+            Event::Transitions,
+            enqueue.clone(),
+        )?;
+        let priorities = forward(
+            &session,
+            keys.priorities(),
+            Event::Priorities,
+            enqueue.clone(),
+        )?;
+        let sampler = session
+            .declare_queryable(keys.replay_sample())
+            .callback(move |q| enqueue.send(Event::Sample(q)))
+            .wait()
+            .map_err(zerr)?;
+        let flow = session
+            .declare_publisher(keys.replay_flow())
+            .wait()
+            .map_err(zerr)?;
+        let presence = Presence::declare(&session, keys, Role::Replay, id)?;
+        Ok(Links {
+            presence,
+            flow,
+            _sampler: sampler,
+            _priorities: priorities,
+            _transitions: transitions,
+            sample_key: keys.replay_sample(),
+            _session: session,
+        })
+    }
+
+    /// The flow signal: accepted transitions (the actors' ε schedule), whether inserts are
+    /// held back, the table's size.
+    fn publish_flow(&self, ingest: &Ingest) {
+        let flow = Flow {
+            v: JSON_VERSION,
+            env_steps: ingest.accepted_transitions(),
+            insert_blocked: ingest.insert_blocked(),
+            size: ingest.table.len(),
+            t_ms: unix_ms(),
+        };
+        if let Ok(body) = serde_json::to_vec(&flow) {
+            let _ = self
+                .flow
+                .put(body)
+                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                .wait();
+        }
+    }
+}
+
+/// A subscriber on `key` whose callback only enqueues each message's bytes, as `wrap` makes
+/// them an [`Event`].
+fn forward(
+    session: &zenoh::Session,
+    key: String,
+    wrap: fn(Vec<u8>) -> Event,
+    enqueue: Enqueue,
+) -> Result<zenoh::pubsub::Subscriber<()>, ReplayError> {
+    session
+        .declare_subscriber(key)
+        .callback(move |s| enqueue.send(wrap(s.payload().to_bytes().into_owned())))
+        .wait()
+        .map_err(zerr)
+}
+
+/// A sample query waiting for the rate limiter.
+struct Waiting {
+    since: Instant,
+    request_id: u64,
+    batch_size: usize,
+    query: zenoh::query::Query,
+}
+
+/// The sample queries waiting, oldest first, and the count of those served and dropped.
+#[derive(Default)]
+struct Queries {
+    waiting: VecDeque<Waiting>,
     served: u64,
-    waiting: usize,
     dropped: u64,
+    /// Of the next batch sent.
+    sequence: u64,
+}
+
+impl Queries {
+    /// A sample query: queued when its request decodes, counted as rejected when not.
+    fn ask(&mut self, query: zenoh::query::Query, ingest: &mut Ingest, limits: &Limits) {
+        let request = query
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
+        match wire::decode(&request, limits) {
+            Ok((_, Message::SampleRequest(r))) => {
+                ingest.wire.accept();
+                self.waiting.push_back(Waiting {
+                    since: Instant::now(),
+                    request_id: r.request_id,
+                    batch_size: r.batch_size as usize,
+                    query,
+                });
+            }
+            Ok((h, _)) => ingest.wire.reject(&wire::WireError::WrongKind {
+                expected: wire::Kind::SampleRequest,
+                found: h.kind,
+            }),
+            Err(e) => {
+                tracing::warn!(error = %e, "rejected a sample request");
+                ingest.wire.reject(&e);
+            }
+        }
+    }
+
+    /// Serves the waiting queries, oldest first, as the rate limiter allows; one that waited
+    /// longer than [`QUERY_PATIENCE`] is dropped unanswered.
+    fn serve(&mut self, ingest: &mut Ingest, key: &str) {
+        while let Some(front) = self.waiting.front() {
+            if front.since.elapsed() > QUERY_PATIENCE {
+                self.waiting.pop_front();
+                self.dropped += 1;
+                continue;
+            }
+            let Ok(items) = ingest.sample(front.batch_size) else {
+                break;
+            };
+            let Some(asked) = self.waiting.pop_front() else {
+                break;
+            };
+            let bytes = wire::encode(
+                0,
+                self.sequence,
+                &Message::SampleBatch(SampleBatch {
+                    request_id: asked.request_id,
+                    items,
+                }),
+            );
+            self.sequence += 1;
+            if let Err(e) = asked.query.reply(key, bytes).wait() {
+                tracing::debug!(error = %e, "sample reply failed");
+            }
+            self.served += 1;
+        }
+    }
+}
+
+/// Inserts and samples per second, measured about once a second.
+struct Rates {
+    since: Instant,
+    inserts: u64,
+    samples: u64,
     inserts_per_sec: f64,
     samples_per_sec: f64,
-) -> ReplayStatus {
+}
+
+impl Rates {
+    fn start(ingest: &Ingest) -> Rates {
+        let s = ingest.table.stats();
+        Rates {
+            since: Instant::now(),
+            inserts: s.inserts,
+            samples: s.samples,
+            inserts_per_sec: 0.0,
+            samples_per_sec: 0.0,
+        }
+    }
+
+    /// Measures again when a second has passed since the last time; whether it did.
+    fn tick(&mut self, ingest: &Ingest) -> bool {
+        if self.since.elapsed() < Duration::from_secs(1) {
+            return false;
+        }
+        let s = ingest.table.stats();
+        let dt = self.since.elapsed().as_secs_f64();
+        *self = Rates {
+            since: Instant::now(),
+            inserts: s.inserts,
+            samples: s.samples,
+            inserts_per_sec: (s.inserts - self.inserts) as f64 / dt,
+            samples_per_sec: (s.samples - self.samples) as f64 / dt,
+        };
+        true
+    }
+}
+
+fn build_status(id: &str, ingest: &Ingest, queries: &Queries, rates: &Rates) -> ReplayStatus {
     ReplayStatus {
         v: JSON_VERSION,
         role: Role::Replay,
         id: id.to_string(),
         table: ingest.table.stats(),
         env_steps: ingest.accepted_transitions(),
-        inserts_per_sec,
-        samples_per_sec,
-        batches_served: served,
+        inserts_per_sec: rates.inserts_per_sec,
+        samples_per_sec: rates.samples_per_sec,
+        batches_served: queries.served,
         pending_batches: ingest.pending_batches(),
-        waiting_queries: waiting,
-        dropped_queries: dropped,
+        waiting_queries: queries.waiting.len(),
+        dropped_queries: queries.dropped,
         insert_blocked: ingest.insert_blocked(),
         actors: ingest.actors.clone(),
         rejected: ingest.wire.clone(),

@@ -181,7 +181,7 @@ fn report(args: &LoopBenchArgs, envs: usize, a: &Moment, b: &Moment) -> LoopRepo
 fn cpu_by_process() -> BTreeMap<String, f64> {
     let me = std::process::id();
     let mut out = BTreeMap::new();
-    if let Some((cpu, _)) = crate::bench_scale::usage(me) {
+    if let Some((cpu, _)) = crate::bench::scale::usage(me) {
         out.insert("supervisor".to_string(), cpu);
     }
     let Ok(dir) = std::fs::read_dir("/proc") else {
@@ -217,7 +217,7 @@ fn cpu_by_process() -> BTreeMap<String, f64> {
             .iter()
             .position(|a| a == "--id")
             .and_then(|i| args.get(i + 1));
-        if let (Some(r), Some((cpu, _))) = (role, crate::bench_scale::usage(pid)) {
+        if let (Some(r), Some((cpu, _))) = (role, crate::bench::scale::usage(pid)) {
             let name = match (args[r].as_str(), id) {
                 ("actor", Some(id)) => format!("actor-{id}"),
                 (role, _) => role.to_string(),
@@ -356,7 +356,7 @@ fn actors_alone(config: &Config, args: &LoopBenchArgs) -> Result<(f64, BTreeMap<
             .with_context(|| format!("starting the {role}"))?;
         children.push(child);
     }
-    let roles = crate::bench_scale::Roles(children);
+    let roles = crate::bench::scale::Roles(children);
     let steps = |seen: &Seen| -> Option<u64> {
         let s = seen.lock().ok()?;
         s.values().find_map(|r| match r {

@@ -1,4 +1,11 @@
-//! `latentdrive bench replay|learner|weights`: the distributed loop's parts, measured.
+//! `latentdrive bench …`: the distributed loop measured. `replay`, `learner` and `weights`:
+//! its parts, here; [`loop_`]: the whole loop as `train` runs it; [`scale`]: many light actors
+//! against one replay service and one learner; [`soak`]: the same for a long time, memory and
+//! rates watched.
+
+pub mod loop_;
+pub mod scale;
+pub mod soak;
 
 use crate::cli::{ReplayBenchArgs, WeightsBenchArgs};
 use anyhow::{Context, Result};

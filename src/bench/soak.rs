@@ -6,7 +6,7 @@
 //! ingest and sample rates in 10-second windows against their median, and reports the largest
 //! queue each role held. `--check` makes a failed verdict the exit status.
 
-use crate::bench_scale::{Pacer, Stack, usage};
+use crate::bench::scale::{Pacer, Stack, usage};
 use crate::cli::SoakBenchArgs;
 use anyhow::{Context, Result};
 use latentdrive_common::config::Config;
