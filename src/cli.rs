@@ -380,7 +380,8 @@ pub struct ReplayBenchArgs {
     /// Seconds per phase.
     #[arg(long, default_value_t = 3.0)]
     pub seconds: f64,
-    /// The table's capacity (filled by the ingest phase when it is small enough).
+    /// The table's capacity (filled by the ingest phase when it is small enough, and filled
+    /// whole for the co-located phase).
     #[arg(long, default_value_t = 7500)]
     pub capacity: usize,
     /// Snapshot the table every this many seconds (as replay.snapshot_every_s does), to see

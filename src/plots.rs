@@ -140,6 +140,7 @@ pub fn line_chart(
 }
 
 /// The chart as 720×420 RGB pixels.
+// Long because it is one chart's drawing calls in the order plotters needs them.
 fn render(title: &str, x_label: &str, y_label: &str, series: &[Series<'_>]) -> Result<Vec<u8>> {
     register_font();
     let (w, h) = (WIDTH, HEIGHT);

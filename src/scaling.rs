@@ -254,6 +254,7 @@ const COLOURS: [RGBColor; 3] = [
 
 /// The figure: minutes to 95 % against actor processes, both logarithmic; each predicted point
 /// coloured by what sets its pace, the real runs as black crosses.
+// Long because it is one figure's drawing calls in the order plotters needs them.
 fn draw(report: &Report, out: &Path) -> Result<()> {
     let (w, h) = (900u32, 560u32);
     let mut buf = vec![255u8; (w * h * 3) as usize];

@@ -124,15 +124,20 @@ fn code_without_comments(path: &Path) -> String {
         .join("\n")
 }
 
-/// The crate's modules (one per file of `src/`, lib.rs and main.rs aside) and the modules each
-/// names through `crate::` (a `use` or a path; macros, `crate::name!`, are not modules).
+/// The crate's top-level modules (a file of `src/`, or a folder of them with its `mod.rs`, as
+/// one; lib.rs and main.rs aside) and the modules each names through `crate::` (a `use` or a
+/// path; macros, `crate::name!`, are not modules).
 fn module_graph(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
     let files = rust_files(src);
-    let module = |p: &Path| p.file_stem().unwrap().to_string_lossy().into_owned();
+    let module = |p: &Path| {
+        let first = p.strip_prefix(src).unwrap().components().next().unwrap();
+        let first = Path::new(first.as_os_str());
+        first.file_stem().unwrap().to_string_lossy().into_owned()
+    };
     let names: BTreeSet<String> = files
         .iter()
         .map(|p| module(p))
-        .filter(|m| m != "lib" && m != "main" && m != "mod")
+        .filter(|m| m != "lib" && m != "main")
         .collect();
     let mut graph = BTreeMap::new();
     for file in &files {
@@ -163,7 +168,7 @@ fn module_graph(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
             }
         }
         to.retain(|m| names.contains(m) && *m != from);
-        graph.insert(from, to);
+        graph.entry(from).or_insert_with(BTreeSet::new).extend(to);
     }
     graph
 }

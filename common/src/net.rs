@@ -156,15 +156,8 @@ pub fn open_within(net: &NetConfig, timeout: Duration) -> Result<zenoh::Session,
         .map_err(|e| NetError::Open(e.to_string()))
 }
 
-/// Opens a session configured by `net`, waiting for its router (or peers) at most `within`
-/// (without it, as long as it takes), and giving up as soon as `stop` is set (Ctrl-C, SIGTERM):
-/// zenoh's own open cannot be interrupted, so it runs on a thread of its own, which is left to
-/// end by itself (a session it opens after `stop` is closed at once).
-pub fn open_until(
-    net: &NetConfig,
-    within: Option<Duration>,
-    stop: &AtomicBool,
-) -> Result<zenoh::Session, NetError> {
+/// `net`'s zenoh configuration, giving up connecting after `within` when there is one.
+fn bounded_config(net: &NetConfig, within: Option<Duration>) -> Result<zenoh::Config, NetError> {
     let mut config = zenoh_config(net)?;
     if let Some(timeout) = within {
         for (key, value) in [
@@ -179,6 +172,19 @@ pub fn open_until(
                 })?;
         }
     }
+    Ok(config)
+}
+
+/// Opens a session configured by `net`, waiting for its router (or peers) at most `within`
+/// (without it, as long as it takes), and giving up as soon as `stop` is set (Ctrl-C, SIGTERM):
+/// zenoh's own open cannot be interrupted, so it runs on a thread of its own, which is left to
+/// end by itself (a session it opens after `stop` is closed at once).
+pub fn open_until(
+    net: &NetConfig,
+    within: Option<Duration>,
+    stop: &AtomicBool,
+) -> Result<zenoh::Session, NetError> {
+    let config = bounded_config(net, within)?;
     let (whom, endpoints) = waits_for(net);
     let connects = net.mode != NetMode::Router && !net.connect.is_empty();
     if connects {

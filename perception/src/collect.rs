@@ -62,6 +62,9 @@ struct Driver {
 }
 
 /// Records `collect.episodes` episodes into `out`, calling `progress(episodes_done)`.
+// Long because one loop drives every environment in lockstep (record, reset, held random
+// actions, step), all drawing from one random stream whose order decides the dataset (CI's
+// encoder test set is recorded with it): a split would hide that order.
 pub fn collect(
     sim: &SimConfig,
     collect: &CollectConfig,

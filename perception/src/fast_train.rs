@@ -485,6 +485,8 @@ impl FastTrain {
 
     /// From `self.grad` (the loss's gradient at stage `i`'s output) to its parameters'
     /// gradients and, when `input_grad`, the gradient at its input into `self.grad_next`.
+    // Long because a stage's backward pass is one sequence of products over buffers it borrows
+    // from `self` at once (activation, convolution, bias, optional input gradient).
     fn backward_stage(&mut self, i: usize, batch: usize, input_grad: bool) {
         let kept = &self.kept[i];
         let input = if i == self.first {

@@ -513,6 +513,8 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<(), TrainError> {
 /// when `resume` is set. A fresh run (nothing resumed) starts from the weights of the trained
 /// model folder `init` when one is given (fine-tuning: step 0, a new optimizer), otherwise from
 /// a random initialization.
+// Long because it is the training loop read top to bottom, as CleanRL writes one: resume or
+// initialize, then per step the batch, the update, the logged figures and the checkpoint.
 pub fn train(
     cfg: &PerceptionConfig,
     data: &Path,

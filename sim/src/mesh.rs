@@ -400,6 +400,8 @@ fn rails(b: &mut Builder, track: &Track) {
     }
 }
 
+// Long because it is one match arm per prop kind, each laying out that prop's geometry in a
+// few builder calls; apart they would only pass the same builder and frame around.
 fn props(b: &mut Builder, track: &Track) {
     for prop in &track.props {
         let chunk = b.chunk_of(prop.s);

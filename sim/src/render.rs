@@ -242,6 +242,8 @@ pub struct Renderer {
 
 impl Renderer {
     /// A renderer for up to `layers` cameras per frame.
+    // Long because wgpu's setup is one description after another (shader, layouts, textures,
+    // buffers, pipeline), each needing the handles made before it.
     pub fn new(gpu: Arc<Gpu>, layers: usize) -> Renderer {
         let layers = layers.max(1);
         let device = &gpu.device;
@@ -426,6 +428,8 @@ impl Renderer {
 
     /// Renders `views` (view `i` into layer `i`) and reads them back: afterwards
     /// [`Renderer::rgb`] and [`Renderer::labels`] of `0..views.len()` hold the frames.
+    // Long because a frame is one command encoder: the uploads, the render pass, the copies
+    // and the read-back are recorded on it in order.
     pub fn render(&mut self, views: &[View<'_>]) -> Result<(), RenderError> {
         let n = views.len();
         if n > self.layers {

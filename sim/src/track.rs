@@ -622,6 +622,8 @@ fn footprint(pos: Point2<f32>, yaw: f32, length: f32, width: f32) -> [Point2<f32
     [pos, pos + f + n, pos + f - n, pos - f + n, pos - f - n]
 }
 
+// Long because the props are drawn from one random stream in a fixed order: every track, and
+// with it every recorded evaluation, depends on that order, which a split would hide.
 fn props(track: &Track, rng: &mut Rng) -> Vec<Prop> {
     let len = track.length();
     let sidewalk_in = ROAD_HALF_WIDTH;

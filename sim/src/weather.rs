@@ -28,6 +28,7 @@ pub struct WeatherParams {
 }
 
 impl WeatherParams {
+    // Long because it is a table: one literal per weather.
     pub fn preset(w: Weather) -> Self {
         match w {
             Weather::Clear => WeatherParams {

@@ -23,20 +23,24 @@ use std::sync::{Arc, mpsc};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
-#[derive(Serialize)]
+#[derive(Serialize, serde::Deserialize)]
 struct LearnerRun {
     threads: usize,
     updates_per_sec: f64,
 }
 
-/// DQN updates/s at batch 512 with the configuration's learner (the paper's setting by
-/// default: gradient clipping included). The thread count of the network backend is fixed per
+/// DQN updates/s at the configuration's batch (`learner.batch_size`), network and action count
+/// (the paper's setting by default: gradient clipping included). The thread count of the network backend is fixed per
 /// process, so each count runs in a child process (`LATENTDRIVE_BENCH_THREADS`).
 pub fn learner(config: &Config, json: bool) -> Result<()> {
     if let Ok(t) = std::env::var("LATENTDRIVE_BENCH_THREADS") {
         let threads: usize = t.parse().context("LATENTDRIVE_BENCH_THREADS")?;
         latentdrive_perception::encoder::set_threads(threads);
-        let ups = bench_updates(&DqnConfig::from_config(config), 512, 4.0);
+        let ups = bench_updates(
+            &DqnConfig::from_config(config),
+            config.learner.batch_size,
+            4.0,
+        );
         crate::outln!(
             "{}",
             serde_json::to_string(&LearnerRun {
@@ -60,12 +64,19 @@ pub fn learner(config: &Config, json: bool) -> Result<()> {
             "{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-        runs.push(LearnerRun {
-            threads,
-            updates_per_sec: v["updates_per_sec"].as_f64().unwrap_or(0.0),
-        });
+        let run: LearnerRun = serde_json::from_slice(&out.stdout).with_context(|| {
+            format!(
+                "the learner bench on {threads} thread(s) printed no rate: {}",
+                String::from_utf8_lossy(&out.stdout)
+            )
+        })?;
+        anyhow::ensure!(
+            run.updates_per_sec > 0.0,
+            "the learner bench on {threads} thread(s) made no update"
+        );
+        runs.push(run);
     }
+    let batch = config.learner.batch_size;
     let best = runs
         .iter()
         .max_by(|a, b| a.updates_per_sec.total_cmp(&b.updates_per_sec))
@@ -73,12 +84,12 @@ pub fn learner(config: &Config, json: bool) -> Result<()> {
     if json {
         crate::outln!(
             "{}",
-            serde_json::json!({"batch": 512, "updates_per_sec": best.updates_per_sec, "threads": best.threads, "runs": runs})
+            serde_json::json!({"batch": batch, "updates_per_sec": best.updates_per_sec, "threads": best.threads, "runs": runs})
         )?;
     } else {
         for r in &runs {
             crate::outln!(
-                "batch 512, {} thread(s): {:.0} updates/s",
+                "batch {batch}, {} thread(s): {:.0} updates/s",
                 r.threads,
                 r.updates_per_sec
             )?;
@@ -87,10 +98,12 @@ pub fn learner(config: &Config, json: bool) -> Result<()> {
     Ok(())
 }
 
-fn bench_config(name: &str) -> Result<(Config, String)> {
+/// `base` (the `--config` given, or the defaults) as a bench's own run: its name, a temporary
+/// folder, a peer on a free loopback port.
+fn bench_config(base: &Config, name: &str) -> Result<(Config, String)> {
     let port = net::free_loopback_port()?;
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut cfg = Config::default();
+    let mut cfg = base.clone();
     cfg.run.name = name.into();
     cfg.run.dir = std::env::temp_dir()
         .join(format!("latentdrive-bench-{name}-{}", std::process::id()))
@@ -120,11 +133,13 @@ pub(crate) fn transitions(actor: u32, n: usize) -> Vec<Transition> {
         .collect()
 }
 
-/// Ingest from K publishers, then batches of 512 served (remote, several requests in flight;
-/// and co-located, the same table in-process).
-pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
-    let (mut cfg, endpoint) = bench_config("bench-replay")?;
+/// Ingest from K publishers, then batches of `learner.batch_size` served (remote, several
+/// requests in flight; and co-located, the same table in-process), with the configuration's
+/// replay and learner settings but for `--capacity` and `--snapshot-every`.
+pub fn replay(config: Config, args: ReplayBenchArgs) -> Result<()> {
+    let (mut cfg, endpoint) = bench_config(&config, "bench-replay")?;
     cfg.replay.samples_per_insert = 0.0;
+    cfg.replay.samples_per_insert_bounds = Vec::new();
     cfg.replay.capacity = args.capacity;
     cfg.replay.min_size = cfg.replay.min_size.min(args.capacity);
     anyhow::ensure!(
@@ -153,14 +168,68 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     std::thread::sleep(Duration::from_secs(2));
+    let ingest = ingest_phase(&cfg, &keys, &endpoint, &args, &last_status)?;
+    let snapshots_before = newest(&last_status).snapshots.taken;
+    let sampled = sampling_phase(&cfg, &keys, &endpoint, args.seconds)?;
+    // The status of the last second of sampling, then the service stops.
+    std::thread::sleep(Duration::from_millis(1100));
+    let snapshots = newest(&last_status).snapshots;
+    stop.store(true, Ordering::SeqCst);
+    let _ = replay.join();
+    let colocated = colocated_phase(&cfg, args.seconds.min(2.0))?;
+    let _ = std::fs::remove_dir_all(&cfg.run.dir);
+    let report = serde_json::json!({
+        "ingest_transitions_per_sec": ingest.per_sec,
+        "batches_per_sec": sampled.per_sec,
+        "colocated_batches_per_sec": colocated,
+        "batch": cfg.learner.batch_size,
+        "publishers": args.publishers,
+        "transitions_sent": ingest.sent,
+        "transitions_accepted": ingest.accepted,
+        "all_accepted": ingest.accepted == ingest.sent,
+        "requests_in_flight": cfg.learner.requests_in_flight,
+        "next_batch_wait_ms_p50": sampled.wait_ms(0.5),
+        "next_batch_wait_ms_p90": sampled.wait_ms(0.9),
+        "next_batch_wait_ms_p99": sampled.wait_ms(0.99),
+        "next_batch_wait_ms_max": sampled.waits_ms.last().copied().unwrap_or(0.0),
+        "capacity": args.capacity,
+        "snapshot_every_s": args.snapshot_every,
+        "snapshots_while_sampling": snapshots.taken.saturating_sub(snapshots_before),
+        "snapshot_ms_max": snapshots.max_ms,
+        "snapshot_pause_ms_max": snapshots.pause_ms_max,
+        "snapshot_failures": snapshots.failed,
+        "snapshot_bytes": snapshots.last_bytes,
+    });
+    if args.json {
+        crate::outln!("{report}")?;
+    } else {
+        crate::outln!("{}", serde_json::to_string_pretty(&report)?)?;
+    }
+    Ok(())
+}
 
-    // Ingest.
+/// What the ingest phase measured.
+struct Ingested {
+    sent: u64,
+    accepted: u64,
+    per_sec: f64,
+}
+
+/// `--publishers` sessions publish batches of 64 transitions for `--seconds`; the rate is what
+/// the replay service's status says it accepted.
+fn ingest_phase(
+    cfg: &Config,
+    keys: &Keys,
+    endpoint: &str,
+    args: &ReplayBenchArgs,
+    last_status: &std::sync::Mutex<Option<ReplayStatus>>,
+) -> Result<Ingested> {
     let batch = 64;
     let t0 = Instant::now();
     let sent = Arc::new(AtomicU64::new(0));
     let mut pubs = Vec::new();
     for k in 0..args.publishers {
-        let session = peer(&cfg, None, Some(&endpoint))?;
+        let session = peer(cfg, None, Some(endpoint))?;
         let key = keys.transitions(k as u32);
         let sent = sent.clone();
         let seconds = args.seconds;
@@ -196,96 +265,83 @@ pub fn replay(_config: Config, args: ReplayBenchArgs) -> Result<()> {
     }
     let total = sent.load(Ordering::SeqCst);
     let deadline = Instant::now() + Duration::from_secs(60);
-    while newest(&last_status).env_steps < total && Instant::now() < deadline {
+    while newest(last_status).env_steps < total && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(20));
     }
     drop(sessions);
-    let ingest_secs = t0.elapsed().as_secs_f64() - 1.0; // status arrives up to 1 s late
-    let got = newest(&last_status).env_steps;
-    let ingest = got as f64 / ingest_secs.max(1e-3);
+    let secs = t0.elapsed().as_secs_f64() - 1.0; // status arrives up to 1 s late
+    let accepted = newest(last_status).env_steps;
+    Ok(Ingested {
+        sent: total,
+        accepted,
+        per_sec: accepted as f64 / secs.max(1e-3),
+    })
+}
 
-    // Remote sampling.
-    let snapshots_before = newest(&last_status).snapshots.taken;
-    let learner_session = peer(&cfg, None, Some(&endpoint))?;
+/// What the sampling phase measured.
+struct Sampled {
+    per_sec: f64,
+    /// The wait for each batch, sorted.
+    waits_ms: Vec<f64>,
+}
+
+impl Sampled {
+    fn wait_ms(&self, q: f64) -> f64 {
+        let i =
+            ((self.waits_ms.len() as f64 * q) as usize).min(self.waits_ms.len().saturating_sub(1));
+        self.waits_ms.get(i).copied().unwrap_or(0.0)
+    }
+}
+
+/// A learner's session samples batches from the service for `seconds`.
+fn sampling_phase(cfg: &Config, keys: &Keys, endpoint: &str, seconds: f64) -> Result<Sampled> {
+    let learner_session = peer(cfg, None, Some(endpoint))?;
     let mut remote = RemoteReplay::new(
         &learner_session,
-        &keys,
-        512,
+        keys,
+        cfg.learner.batch_size,
         cfg.learner.requests_in_flight,
         3,
     )
     .map_err(|e| anyhow::anyhow!("{e}"))?;
     let t1 = Instant::now();
     let mut served = 0u64;
-    let mut lat = Vec::new();
+    let mut waits_ms = Vec::new();
     // The wait for each batch runs from the previous batch (or the start): `next_batch` gives
     // up after a short wait and is called again, so one call's time would hide a long stall.
     let mut since = Instant::now();
-    while t1.elapsed().as_secs_f64() < args.seconds {
+    while t1.elapsed().as_secs_f64() < seconds {
         if remote
             .next_batch()
             .map_err(|e| anyhow::anyhow!("{e}"))?
             .is_some()
         {
             served += 1;
-            lat.push(since.elapsed().as_secs_f64() * 1e3);
+            waits_ms.push(since.elapsed().as_secs_f64() * 1e3);
             since = Instant::now();
         }
     }
-    let batches_per_sec = served as f64 / t1.elapsed().as_secs_f64();
-    // The status of the last second of sampling, then the service stops.
-    std::thread::sleep(Duration::from_millis(1100));
-    let snapshots = newest(&last_status).snapshots;
-    stop.store(true, Ordering::SeqCst);
-    let _ = replay.join();
+    waits_ms.sort_by(f64::total_cmp);
+    Ok(Sampled {
+        per_sec: served as f64 / t1.elapsed().as_secs_f64(),
+        waits_ms,
+    })
+}
 
-    // Co-located: the same table, sampled in this process.
-    let mut ingest_table = latentdrive_replay::ingest::Ingest::open(&cfg.replay, 3, None)?;
-    for (k, chunk) in transitions(0, 7500).chunks(64).enumerate() {
-        ingest_table.on_transitions(&wire::encode_transitions(0, k as u64, chunk))?;
+/// Batches/s sampled in-process from a table of the bench's capacity, for `seconds`.
+fn colocated_phase(cfg: &Config, seconds: f64) -> Result<f64> {
+    let mut table = latentdrive_replay::ingest::Ingest::open(&cfg.replay, 3, None)?;
+    for (k, chunk) in transitions(0, cfg.replay.capacity).chunks(64).enumerate() {
+        table.on_transitions(&wire::encode_transitions(0, k as u64, chunk))?;
     }
     let t2 = Instant::now();
     let mut local = 0u64;
-    while t2.elapsed().as_secs_f64() < args.seconds.min(2.0) {
-        if ingest_table.sample(512).is_ok() {
+    while t2.elapsed().as_secs_f64() < seconds {
+        if table.sample(cfg.learner.batch_size).is_ok() {
             local += 1;
         }
     }
-    let colocated = local as f64 / t2.elapsed().as_secs_f64();
-    let _ = std::fs::remove_dir_all(&cfg.run.dir);
-    lat.sort_by(f64::total_cmp);
-    let p = |q: f64| {
-        lat.get(((lat.len() as f64 * q) as usize).min(lat.len().saturating_sub(1)))
-            .copied()
-            .unwrap_or(0.0)
-    };
-    let report = serde_json::json!({
-        "ingest_transitions_per_sec": ingest,
-        "batches_per_sec": batches_per_sec,
-        "colocated_batches_per_sec": colocated,
-        "publishers": args.publishers,
-        "transitions_sent": total,
-        "transitions_accepted": got,
-        "all_accepted": got == total,
-        "requests_in_flight": cfg.learner.requests_in_flight,
-        "next_batch_wait_ms_p50": p(0.5),
-        "next_batch_wait_ms_p90": p(0.9),
-        "next_batch_wait_ms_p99": p(0.99),
-        "next_batch_wait_ms_max": lat.last().copied().unwrap_or(0.0),
-        "capacity": args.capacity,
-        "snapshot_every_s": args.snapshot_every,
-        "snapshots_while_sampling": snapshots.taken.saturating_sub(snapshots_before),
-        "snapshot_ms_max": snapshots.max_ms,
-        "snapshot_pause_ms_max": snapshots.pause_ms_max,
-        "snapshot_failures": snapshots.failed,
-        "snapshot_bytes": snapshots.last_bytes,
-    });
-    if args.json {
-        crate::outln!("{report}")?;
-    } else {
-        crate::outln!("{}", serde_json::to_string_pretty(&report)?)?;
-    }
-    Ok(())
+    Ok(local as f64 / t2.elapsed().as_secs_f64())
 }
 
 /// The figures of the newest status heard (zeros before the first).
@@ -305,17 +361,18 @@ fn newest(status: &std::sync::Mutex<Option<ReplayStatus>>) -> Heard {
     }
 }
 
-/// Weight broadcast latency: the learner publishes; N actors decode and build their policy;
-/// publish → applied, per broadcast and actor.
-pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
-    let (cfg, endpoint) = bench_config("bench-weights")?;
-    let keys = Keys::new(&cfg.run.name).context("run name")?;
-    let learner = peer(&cfg, Some(&endpoint), None)?;
-    let mut sent_at: std::collections::HashMap<u64, Instant> = std::collections::HashMap::new();
-    let (tx, rx) = mpsc::channel::<(u64, Instant)>();
+/// `actors` sessions that decode every weights message and build their policy from it, each
+/// sending `(version, when applied)` to `tx`.
+fn weight_listeners(
+    cfg: &Config,
+    keys: &Keys,
+    endpoint: &str,
+    actors: usize,
+    tx: &mpsc::Sender<(u64, Instant)>,
+) -> Result<Vec<(zenoh::Session, zenoh::pubsub::Subscriber<()>)>> {
     let mut subs = Vec::new();
-    for _ in 0..args.actors {
-        let s = peer(&cfg, None, Some(&endpoint))?;
+    for _ in 0..actors {
+        let s = peer(cfg, None, Some(endpoint))?;
         let tx = tx.clone();
         let limits = Limits::default();
         let sub = s
@@ -336,8 +393,22 @@ pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         subs.push((s, sub));
     }
+    Ok(subs)
+}
+
+/// Weight broadcast latency: the learner publishes; N actors decode and build their policy;
+/// publish → applied, per broadcast and actor.
+pub fn weights(config: Config, args: WeightsBenchArgs) -> Result<()> {
+    let (cfg, endpoint) = bench_config(&config, "bench-weights")?;
+    let keys = Keys::new(&cfg.run.name).context("run name")?;
+    let learner = peer(&cfg, Some(&endpoint), None)?;
+    let mut sent_at: std::collections::HashMap<u64, Instant> = std::collections::HashMap::new();
+    let (tx, rx) = mpsc::channel::<(u64, Instant)>();
+    let _actors = weight_listeners(&cfg, &keys, &endpoint, args.actors, &tx)?;
     std::thread::sleep(Duration::from_secs(2));
-    let dqn = Dqn::new(DqnConfig::default())?;
+    let dqn_cfg = DqnConfig::from_config(&cfg);
+    let num_actions = u8::try_from(dqn_cfg.num_actions).context("sim.actions")?;
+    let dqn = Dqn::new(dqn_cfg)?;
     let publisher = learner
         .declare_publisher(keys.weights())
         .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -360,7 +431,7 @@ pub fn weights(_config: Config, args: WeightsBenchArgs) -> Result<()> {
             &Message::Weights(WeightsMsg {
                 version: v,
                 updates: v * 256,
-                num_actions: 3,
+                num_actions,
                 safetensors: payload.clone(),
             }),
         );

@@ -188,6 +188,7 @@ fn windows(samples: &[SoakSample], counter: fn(&SoakSample) -> u64) -> (f64, f64
     (median, if median > 0.0 { slowest / median } else { 0.0 })
 }
 
+// Long because it is one report: every figure of the soak, its JSON and its printed lines.
 fn report(
     args: &SoakBenchArgs,
     all: &[SoakSample],
