@@ -8,7 +8,7 @@
 
 use crate::novelty::Novelty;
 use crate::nstep::NStep;
-use latentdrive_common::config::{Config, SimConfig};
+use latentdrive_common::config::{Config, SimConfig, TRAINING_SEEDS_START};
 use latentdrive_common::messages::{EpisodeRecord, EpisodeSummary, JSON_VERSION};
 use latentdrive_common::transition::{LATENT_DIM, Latent, Transition};
 use latentdrive_common::{Rng, sequence, wire};
@@ -88,14 +88,26 @@ pub fn epsilon_greedy(
     }
 }
 
-/// The episode seed of actor `actor`'s `k`-th episode in env `env`: disjoint across actors
-/// and envs, and below the evaluation seeds.
+/// The track seed of actor `actor`'s `k`-th episode in env `env`, at or above
+/// [`TRAINING_SEEDS_START`] (evaluation seeds lie below). Distinct for every actor id below
+/// 2²⁰, env below 2¹¹ and episode below 2³² of one `base`: the three are packed into 63 bits
+/// and mixed by a bijection of 63-bit numbers keyed by `base`.
 pub fn episode_seed(base: u64, actor: u32, env: usize, k: u64) -> u64 {
-    let mut r = Rng::stream(base, ((actor as u64) << 32) | env as u64);
-    for _ in 0..k % 4096 {
-        r.next_u64();
-    }
-    (r.next_u64() ^ k.wrapping_mul(0x9E37_79B9)) % 500_000
+    let packed =
+        ((actor as u64 & 0xF_FFFF) << 43) | ((env as u64 & 0x7FF) << 32) | (k & 0xFFFF_FFFF);
+    TRAINING_SEEDS_START | mix63(packed ^ (mix63(base & LOW63) ^ 0x2545_F491_4F6C_DD1D) & LOW63)
+}
+
+const LOW63: u64 = TRAINING_SEEDS_START - 1;
+
+/// A bijection of `[0, 2⁶³)` that mixes every bit into every other (xor-shifts and odd
+/// multipliers modulo 2⁶³, SplitMix64's constants).
+fn mix63(mut x: u64) -> u64 {
+    x ^= x >> 31;
+    x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9) & LOW63;
+    x ^= x >> 29;
+    x = x.wrapping_mul(0x94D0_49BB_1331_11EB) & LOW63;
+    x ^ (x >> 32)
 }
 
 /// A globally distinct episode id: actor, env and the env's episode counter.
@@ -539,19 +551,33 @@ mod tests {
     }
 
     #[test]
-    fn episode_seeds_are_distinct_and_below_evaluation_seeds() {
+    fn episode_seeds_are_distinct_and_above_evaluation_seeds() {
+        use latentdrive_common::config::EVAL_SEEDS_END;
         let mut seen = std::collections::HashSet::new();
-        for actor in 0..4 {
-            for env in 0..8 {
-                for k in 0..50 {
+        for actor in [0, 1, 2, 3, 1000, (1 << 20) - 1] {
+            for env in [0, 1, 2, 7, 2047] {
+                for k in (0..200).chain([4095, 4096, 1 << 31, u32::MAX as u64]) {
                     let s = episode_seed(3, actor, env, k);
-                    assert!(s < 500_000);
+                    assert!(s >= TRAINING_SEEDS_START && s > EVAL_SEEDS_END);
                     seen.insert(s);
                 }
             }
         }
-        assert!(seen.len() > 1550, "{}", seen.len());
+        assert_eq!(seen.len(), 6 * 5 * 204, "every seed distinct");
         assert_eq!(episode_seed(3, 1, 2, 7), episode_seed(3, 1, 2, 7));
+        // Another base, other tracks.
+        let other: std::collections::HashSet<u64> =
+            (0..200).map(|k| episode_seed(4, 0, 0, k)).collect();
+        assert!(other.iter().all(|s| !seen.contains(s)));
+    }
+
+    #[test]
+    fn the_seed_mixer_is_a_bijection_of_63_bits() {
+        // Invertible steps only: distinct inputs stay distinct, outputs stay below 2⁶³.
+        let xs: Vec<u64> = (0..10_000u64).chain([LOW63, LOW63 - 1, 1 << 62]).collect();
+        let ys: std::collections::HashSet<u64> = xs.iter().map(|&x| mix63(x)).collect();
+        assert_eq!(ys.len(), xs.len());
+        assert!(ys.iter().all(|&y| y <= LOW63));
     }
 
     #[test]

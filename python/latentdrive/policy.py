@@ -31,8 +31,9 @@ WEIGHTS_FILE = "online.safetensors"
 CONFIG_FILE = "config.toml"
 STATE_FILE = "learner_state.json"
 CHECKPOINTS = os.path.join("learner", "checkpoints")
-# `latentdrive eval`'s first evaluation seed (`eval.seed` in config/default.toml).
-EVAL_SEED = 1_000_000
+# `latentdrive eval`'s first evaluation seed (`eval.seed` in config/default.toml), from the
+# Rust side, where it is defined.
+EVAL_SEED = _latentdrive.EVAL_SEED
 _ARCHITECTURE = re.compile(r"^mlp ((?:\d+-)+\d+) relu$")
 
 

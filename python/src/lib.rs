@@ -208,6 +208,11 @@ fn _latentdrive(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Sim>()?;
     // The repository this module was built from: where the shipped models are.
     m.add("REPOSITORY", concat!(env!("CARGO_MANIFEST_DIR"), "/.."))?;
+    // `latentdrive eval`'s first evaluation seed (`eval.seed`'s default).
+    m.add(
+        "EVAL_SEED",
+        latentdrive_common::config::EvalConfig::default().seed,
+    )?;
     m.add_function(wrap_pyfunction!(tracks, m)?)?;
     m.add_function(wrap_pyfunction!(weathers, m)?)?;
     m.add_function(wrap_pyfunction!(q_values, m)?)?;

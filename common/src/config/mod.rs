@@ -15,7 +15,7 @@ mod sim;
 
 pub use actor::ActorConfig;
 pub use collect::CollectConfig;
-pub use eval::EvalConfig;
+pub use eval::{EVAL_SEEDS_END, EvalConfig, TRAINING_SEEDS_START};
 pub use learner::{LearnerConfig, MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH};
 pub use net::{NetConfig, NetMode};
 pub use perception::{PerceptionConfig, PerceptionInput};
@@ -252,6 +252,8 @@ mod tests {
             ("[actor]\naugment_dark = -0.1\n", "actor.augment_dark"),
             ("[actor]\naugment_streaks = 2.0\n", "actor.augment_streaks"),
             ("[eval]\nepisodes = 0\n", "eval.episodes"),
+            // Seeds from 2^62 on would run into the training seeds (from 2^63).
+            ("[eval]\nseed = 4611686018427387904\n", "eval.seed"),
             (
                 "[perception]\naugment_dark = 1.5\n",
                 "perception.augment_dark",
