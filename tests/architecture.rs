@@ -75,6 +75,31 @@ fn role_crates_meet_only_in_shared_crates() {
         links("python"),
         ["common", "dataset", "perception", "policy", "sim"]
     );
+    // docs/architecture.md's table says the same, row by row.
+    let page = std::fs::read_to_string(root().join("docs/architecture.md")).unwrap();
+    let mut rows = 0;
+    for line in page.lines() {
+        let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+        // `| `crate` | what | links |`: the first cell names a crate in backquotes.
+        let (Some(name), Some(linked)) = (cells.get(1), cells.get(cells.len().saturating_sub(2)))
+        else {
+            continue;
+        };
+        let Some(name) = name.strip_prefix('`').and_then(|n| n.split('`').next()) else {
+            continue;
+        };
+        if cells.len() != 5 || !graph.contains_key(name) || linked.starts_with("all but") {
+            continue;
+        }
+        let mut said: Vec<String> = match *linked {
+            "—" => vec![],
+            l => l.split(',').map(|c| c.trim().to_string()).collect(),
+        };
+        said.sort();
+        assert_eq!(said, links(name), "docs/architecture.md's row of `{name}`");
+        rows += 1;
+    }
+    assert_eq!(rows, 10, "a row for every crate but the binary");
     // The binary wires them all.
     assert_eq!(
         links("latentdrive"),

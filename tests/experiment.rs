@@ -106,7 +106,32 @@ fn the_smoke_plan_runs_end_to_end_and_writes_a_well_formed_table() {
         let again = driver
             .evaluate(track, Weather::Clear, 1, None, &Progress::hidden())
             .unwrap();
-        assert_eq!(&again, eval, "{} evaluated again", row.eval_track);
+        // The same episodes to the last outcome; the means to float rounding (the lanes'
+        // episodes may be summed in another order).
+        assert_eq!(
+            (
+                &again.outcomes,
+                again.episodes,
+                &again.track,
+                &again.weather
+            ),
+            (&eval.outcomes, eval.episodes, &eval.track, &eval.weather),
+            "{} evaluated again",
+            row.eval_track
+        );
+        for (a, b) in [
+            (again.success_rate, eval.success_rate),
+            (again.own_lane_fraction, eval.own_lane_fraction),
+            (again.mean_abs_dsteer, eval.mean_abs_dsteer),
+            (again.mean_return, eval.mean_return),
+            (again.crash_rate, eval.crash_rate),
+            (again.mean_length, eval.mean_length),
+        ] {
+            assert!(
+                (a - b).abs() <= 1e-9 * b.abs().max(1.0),
+                "{again:?} against {eval:?}"
+            );
+        }
         assert!(
             (row.success_rate - again.success_rate).abs() < 1e-9,
             "{row:?}"

@@ -109,13 +109,15 @@ fn the_flat_out_limiter_holds_its_bounds_with_one_and_many_actors_and_a_stopped_
         "four actors: not all accepted: {four}"
     );
 
-    // Sixteen actors offering 8 000/s against a lower bound of 32: the learner would need
-    // 500 updates/s, more than it makes here, so the actors wait and the ratio holds at 32.
-    // Then the learner stops for 5 s: at most two tolerances get in (and what the batches in
-    // flight pay for: the learner's 4 sample requests, 512 / 32 inserts each).
+    // Sixteen actors offering 8 000/s against a lower bound of 128 (the compose stack's): the
+    // learner would need 2 000 updates of 512/s, about twice what the fastest machine measured
+    // makes alone (1 132, BENCHMARKS.md; at a lower bound of 32 it needed 500, which a fast
+    // machine's learner made, and then nobody waited), so the actors wait and the ratio holds at
+    // 128. Then the learner stops for 5 s: at most two tolerances get in (and what the batches
+    // in flight pay for: the learner's 4 sample requests, 512 / 128 inserts each).
     let many = scale(
         &dir,
-        [32.0, 512.0],
+        [128.0, 512.0],
         &[
             &common[..],
             &[
@@ -132,7 +134,7 @@ fn the_flat_out_limiter_holds_its_bounds_with_one_and_many_actors_and_a_stopped_
     );
     let held = f(&many, "samples_per_insert_held");
     assert!(
-        held >= 32.0 - slack(&many, 32.0, 10.0),
+        held >= 128.0 - slack(&many, 128.0, 10.0),
         "sixteen actors: {many}"
     );
     assert!(
@@ -144,7 +146,7 @@ fn the_flat_out_limiter_holds_its_bounds_with_one_and_many_actors_and_a_stopped_
         .as_u64()
         .expect("inserted_transitions");
     assert!(
-        inserted as f64 <= 2.0 * TOLERANCE + 4.0 * 512.0 / 32.0,
+        inserted as f64 <= 2.0 * TOLERANCE + 4.0 * 512.0 / 128.0,
         "a stopped learner let {inserted} transitions in: {many}"
     );
     assert!(stopped["paused_fraction"].as_f64().unwrap() > 0.5, "{many}");

@@ -13,7 +13,7 @@ use latentdrive_common::Rng;
 use latentdrive_common::config::{Config, ConfigError, LearnerConfig};
 use latentdrive_common::transition::{SampledTransition, Transition};
 use latentdrive_policy::folder::{WEIGHTS_FILE, write_atomic};
-use latentdrive_policy::qnet::{MAX_ACTIONS, NetShape, QNetError, QPolicy, argmax};
+use latentdrive_policy::qnet::{MAX_ACTIONS, MIN_ACTIONS, NetShape, QNetError, QPolicy, argmax};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -47,7 +47,7 @@ impl DqnConfig {
 
     /// The configuration's own checks of `[learner]`, and the action count the network allows.
     pub fn validate(&self) -> Result<(), DqnError> {
-        if !(1..=MAX_ACTIONS).contains(&self.num_actions) {
+        if !(MIN_ACTIONS..=MAX_ACTIONS).contains(&self.num_actions) {
             return Err(DqnError::Actions(self.num_actions));
         }
         self.learner.validate().map_err(DqnError::Config)?;
@@ -70,7 +70,7 @@ pub enum DqnError {
     #[error(transparent)]
     Config(ConfigError),
     /// The action count is outside what the network allows.
-    #[error("invalid action count {0} (expected 1..={MAX_ACTIONS})")]
+    #[error("invalid action count {0} (expected {MIN_ACTIONS}..={MAX_ACTIONS})")]
     Actions(usize),
     /// The network's shape is not one the Q-network allows.
     #[error("invalid Q-network: {0}")]
@@ -705,7 +705,7 @@ pub fn random_batch(n: usize, num_actions: usize, seed: u64) -> Vec<SampledTrans
             for x in t.state.iter_mut().chain(t.next_state.iter_mut()) {
                 *x = rng.range(-1.0, 1.0) as f32;
             }
-            t.action = rng.below(num_actions.clamp(1, MAX_ACTIONS) as u64) as u8;
+            t.action = rng.below(num_actions.clamp(MIN_ACTIONS, MAX_ACTIONS) as u64) as u8;
             t.reward = rng.range(-1.0, 1.0) as f32;
             t.done = rng.chance(0.05);
             SampledTransition {

@@ -489,11 +489,11 @@ mod tests {
     #[test]
     fn adam_takes_its_first_step_of_the_learning_rate_against_the_gradient() {
         // At t = 1 the bias-corrected step is lr · g / (|g| + ε): lr · sign(g) for |g| ≫ ε.
-        let mut net = Net::init(&NetShape::new(&[2], 1).unwrap(), 1);
+        let mut net = Net::init(&NetShape::new(&[2], 2).unwrap(), 1);
         let before = net.clone();
         let mut g = Grads::zeros(&net);
         g.layers[0].0 = vec![2.0; g.layers[0].0.len()];
-        g.layers[1].1 = vec![-0.5];
+        g.layers[1].1 = vec![-0.5, 0.0];
         let mut adam = Adam::new(&net);
         adam.step(&mut net, &g, 0.01);
         assert_eq!(adam.time, 1);

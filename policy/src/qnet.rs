@@ -23,16 +23,15 @@ use std::sync::Mutex;
 /// The paper's widths of the hidden layers, input side first.
 pub const HIDDEN: [usize; 5] = [100, 50, 25, 15, 8];
 
-/// Largest action set: actions travel as `u8` indices.
-pub const MAX_ACTIONS: usize = 256;
-
-pub use latentdrive_common::config::{MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH};
+pub use latentdrive_common::config::{
+    MAX_ACTIONS, MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH, MIN_ACTIONS,
+};
 
 /// Why a weights buffer was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum QNetError {
-    /// The requested action count is outside `1..=MAX_ACTIONS`.
-    #[error("invalid action count {0} (expected 1..={MAX_ACTIONS})")]
+    /// The requested action count is outside `MIN_ACTIONS..=MAX_ACTIONS`.
+    #[error("invalid action count {0} (expected {MIN_ACTIONS}..={MAX_ACTIONS})")]
     ActionCount(usize),
     /// The hidden widths are not 0..=MAX_HIDDEN_LAYERS widths of 1..=MAX_HIDDEN_WIDTH.
     #[error(
@@ -86,10 +85,10 @@ pub struct NetShape {
 }
 
 impl NetShape {
-    /// A shape, checked: `1..=MAX_ACTIONS` actions, at most [`MAX_HIDDEN_LAYERS`] hidden
+    /// A shape, checked: `MIN_ACTIONS..=MAX_ACTIONS` actions (as `sim.actions`), at most [`MAX_HIDDEN_LAYERS`] hidden
     /// layers of `1..=MAX_HIDDEN_WIDTH` units.
     pub fn new(hidden: &[usize], num_actions: usize) -> Result<NetShape, QNetError> {
-        if !(1..=MAX_ACTIONS).contains(&num_actions) {
+        if !(MIN_ACTIONS..=MAX_ACTIONS).contains(&num_actions) {
             return Err(QNetError::ActionCount(num_actions));
         }
         if hidden.len() > MAX_HIDDEN_LAYERS
@@ -703,6 +702,7 @@ mod tests {
     #[test]
     fn shapes_are_checked() {
         assert!(NetShape::new(&[100], 0).is_err());
+        assert!(NetShape::new(&[100], MIN_ACTIONS - 1).is_err());
         assert!(NetShape::new(&[100], MAX_ACTIONS + 1).is_err());
         assert!(NetShape::new(&[0], 3).is_err());
         assert!(NetShape::new(&[MAX_HIDDEN_WIDTH + 1], 3).is_err());

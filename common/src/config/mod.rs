@@ -21,7 +21,7 @@ pub use net::{NetConfig, NetMode};
 pub use perception::{PerceptionConfig, PerceptionInput};
 pub use replay::{MAX_CAPACITY, ReplayConfig};
 pub use run::{RunConfig, valid_run_name};
-pub use sim::{RewardKind, SimConfig, TrackKind, Weather};
+pub use sim::{MAX_ACTIONS, MIN_ACTIONS, RewardKind, SimConfig, TrackKind, Weather};
 
 use serde::{Deserialize, Serialize};
 use std::path::Path;

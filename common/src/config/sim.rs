@@ -6,6 +6,12 @@ use std::fmt;
 use std::str::FromStr;
 
 /// The track layouts the simulator can generate from a seed.
+/// Fewest actions a driver chooses between (one would be no choice).
+pub const MIN_ACTIONS: usize = 2;
+/// Most actions: an action travels as a `u8` index, and the weights message counts them in a
+/// `u8`.
+pub const MAX_ACTIONS: usize = 255;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum TrackKind {
@@ -245,7 +251,7 @@ impl SimConfig {
                 format!("{} is not in (0, 80) degrees", self.max_steer_deg),
             ));
         }
-        if self.actions.len() < 2 || self.actions.len() > 255 {
+        if !(MIN_ACTIONS..=MAX_ACTIONS).contains(&self.actions.len()) {
             return Err(invalid("sim.actions", "needs between 2 and 255 values"));
         }
         if let Some(a) = self.actions.iter().find(|a| !(-1.0..=1.0).contains(*a)) {
