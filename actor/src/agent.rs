@@ -553,12 +553,13 @@ mod tests {
     #[test]
     fn episode_seeds_are_distinct_and_above_evaluation_seeds() {
         use latentdrive_common::config::EVAL_SEEDS_END;
+        const { assert!(EVAL_SEEDS_END < TRAINING_SEEDS_START) };
         let mut seen = std::collections::HashSet::new();
         for actor in [0, 1, 2, 3, 1000, (1 << 20) - 1] {
             for env in [0, 1, 2, 7, 2047] {
                 for k in (0..200).chain([4095, 4096, 1 << 31, u32::MAX as u64]) {
                     let s = episode_seed(3, actor, env, k);
-                    assert!(s >= TRAINING_SEEDS_START && s > EVAL_SEEDS_END);
+                    assert!(s >= TRAINING_SEEDS_START, "{s}");
                     seen.insert(s);
                 }
             }
