@@ -143,6 +143,18 @@ pub fn read_csv<T: for<'de> Deserialize<'de>>(text: &str) -> Result<Vec<T>, Json
         .map_err(JsonError::Csv)
 }
 
+/// `rows` as a CSV file with a header of their field names (the inverse of [`read_csv`]).
+pub fn write_csv<T: Serialize>(rows: &[T]) -> Result<String, JsonError> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    for row in rows {
+        w.serialize(row).map_err(JsonError::Csv)?;
+    }
+    let bytes = w
+        .into_inner()
+        .map_err(|e| JsonError::Csv(csv::Error::from(e.into_error())))?;
+    Ok(String::from_utf8_lossy(&bytes).into_owned())
+}
+
 /// The rows of a CSV file of `T` that read, by column names, and how many did not (a row
 /// being written while the file is read, say).
 pub fn read_csv_lossy<T: for<'de> Deserialize<'de>>(text: &str) -> (Vec<T>, usize) {

@@ -40,13 +40,10 @@ pub(super) fn mean_std(xs: &[f64]) -> (f64, f64) {
     (m, v.sqrt())
 }
 
-/// A CSV field, quoted when it holds a comma, a quote or a line break (RFC 4180).
-pub(super) fn csv_field(s: &str) -> String {
-    if s.contains([',', '"', '\n', '\r']) {
-        format!("\"{}\"", s.replace('"', "\"\""))
-    } else {
-        s.to_string()
-    }
+/// `x` rounded to `places` decimals, as results.csv shows it.
+fn rounded(x: f64, places: i32) -> f64 {
+    let k = 10f64.powi(places);
+    (x * k).round() / k
 }
 
 /// One row of `results.csv`: one run's evaluation on one track and weather.
@@ -73,38 +70,42 @@ pub struct ResultRow {
     pub seconds_to_95: Option<f64>,
 }
 
+impl ResultRow {
+    /// Run `r`'s evaluation `e`, rounded as the table shows it (fractions to 4 decimals,
+    /// returns to 2, seconds to whole ones).
+    fn of(r: &RunResult, e: &EvalReport) -> ResultRow {
+        ResultRow {
+            config: r.config.clone(),
+            train_track: r.track.clone(),
+            seed: r.seed,
+            eval_track: e.track.clone(),
+            eval_weather: e.weather.clone(),
+            episodes: e.episodes,
+            success_rate: rounded(e.success_rate, 4),
+            own_lane_fraction: rounded(e.own_lane_fraction, 4),
+            mean_abs_dsteer: rounded(e.mean_abs_dsteer, 4),
+            mean_return: rounded(e.mean_return, 2),
+            crash_rate: rounded(e.crash_rate, 4),
+            train_seconds: rounded(r.seconds, 0),
+            env_steps: r.env_steps,
+            steps_to_90: r.steps_to_90,
+            seconds_to_90: r.seconds_to_90.map(|s| rounded(s, 0)),
+            steps_to_95: r.steps_to_95,
+            seconds_to_95: r.seconds_to_95.map(|s| rounded(s, 0)),
+        }
+    }
+}
+
 /// `results.csv` (one row per run and evaluation, [`ResultRow`]) and `results.md` (means ±
 /// sample standard deviation over seeds).
 pub fn write_tables(plan: &Plan, results: &[RunResult]) -> Result<()> {
     let dir = Path::new(&plan.dir);
     std::fs::create_dir_all(dir)?;
-    let mut csv = String::from(
-        "config,train_track,seed,eval_track,eval_weather,episodes,success_rate,own_lane_fraction,mean_abs_dsteer,mean_return,crash_rate,train_seconds,env_steps,steps_to_90,seconds_to_90,steps_to_95,seconds_to_95\n",
-    );
-    for r in results {
-        for e in &r.evals {
-            csv.push_str(&format!(
-                "{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.2},{:.4},{:.0},{},{},{},{},{}\n",
-                csv_field(&r.config),
-                r.track,
-                r.seed,
-                e.track,
-                e.weather,
-                e.episodes,
-                e.success_rate,
-                e.own_lane_fraction,
-                e.mean_abs_dsteer,
-                e.mean_return,
-                e.crash_rate,
-                r.seconds,
-                r.env_steps,
-                r.steps_to_90.map_or(String::new(), |s| s.to_string()),
-                r.seconds_to_90.map_or(String::new(), |s| format!("{s:.0}")),
-                r.steps_to_95.map_or(String::new(), |s| s.to_string()),
-                r.seconds_to_95.map_or(String::new(), |s| format!("{s:.0}"))
-            ));
-        }
-    }
+    let rows: Vec<ResultRow> = results
+        .iter()
+        .flat_map(|r| r.evals.iter().map(move |e| ResultRow::of(r, e)))
+        .collect();
+    let csv = latentdrive_common::messages::write_csv(&rows)?;
     std::fs::write(dir.join("results.csv"), csv)?;
     let mut groups: BTreeMap<GroupKey, Vec<(&RunResult, &EvalReport)>> = BTreeMap::new();
     for r in results {

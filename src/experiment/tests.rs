@@ -68,14 +68,10 @@ fn results_csv_reads_back_as_its_rows() {
         ("a, b", 3, 0.8)
     );
     assert_eq!((r.steps_to_90, r.seconds_to_90), (None, Some(30.0)));
+    // The header names ResultRow's fields; a configuration name with a comma is quoted.
+    assert!(text.starts_with("config,train_track,seed,eval_track,eval_weather,episodes,"));
+    assert!(text.contains("\"a, b\",right-turn,3,"), "{text}");
     std::fs::remove_dir_all(&dir).unwrap();
-}
-
-#[test]
-fn csv_fields_with_commas_are_quoted() {
-    assert_eq!(csv_field("paper"), "paper");
-    assert_eq!(csv_field("a, b"), "\"a, b\"");
-    assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
 }
 
 #[test]
