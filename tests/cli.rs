@@ -217,7 +217,7 @@ fn train_runs_end_to_end_in_one_process_and_fills_the_run_folder() {
         .current_dir(root)
         .arg("--config")
         .arg(&cfg)
-        .args(["train", "--in-process"])
+        .args(["train", "--in-process", "--eval-episodes", "1"])
         .output()
         .unwrap();
     assert!(
@@ -226,6 +226,24 @@ fn train_runs_end_to_end_in_one_process_and_fills_the_run_folder() {
         String::from_utf8_lossy(&output.stderr)
     );
     let run = RunDir::new(dir.join("run"));
+    // The final evaluation: one table, printed and kept in the run folder with its figure.
+    let finals: Vec<EvalReport> =
+        serde_json::from_str(&std::fs::read_to_string(run.final_eval("json")).unwrap()).unwrap();
+    assert_eq!(finals.len(), 1, "{finals:?}");
+    assert_eq!(
+        (
+            finals[0].track.as_str(),
+            finals[0].episodes,
+            finals[0].outcomes.len()
+        ),
+        ("right-turn", 1, 1)
+    );
+    let table = std::fs::read_to_string(run.final_eval("md")).unwrap();
+    assert!(
+        String::from_utf8_lossy(&output.stdout).contains(table.trim()),
+        "{table}"
+    );
+    assert!(run.final_eval("png").exists());
     let episodes: Vec<EpisodeRecord> =
         read_csv(&std::fs::read_to_string(run.episodes()).unwrap()).unwrap();
     assert!(!episodes.is_empty(), "episodes were recorded");
