@@ -10,8 +10,10 @@ dpkg -s mesa-vulkan-drivers >/dev/null 2>&1 || need_pkgs+=(mesa-vulkan-drivers)
 # The system tests: network namespaces (ip), and REST checks of the compose stack (curl).
 command -v ip >/dev/null 2>&1 || need_pkgs+=(iproute2)
 command -v curl >/dev/null 2>&1 || need_pkgs+=(curl)
-# The compose test reads the router's JSON answers with python3.
+# The compose test reads the router's JSON answers with python3; the Python package's tests
+# run in a virtual environment (python3 -m venv, which Debian ships apart).
 command -v python3 >/dev/null 2>&1 || need_pkgs+=(python3)
+dpkg -s python3-venv >/dev/null 2>&1 || need_pkgs+=(python3-venv)
 
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   echo "setup: installing ${need_pkgs[*]}"

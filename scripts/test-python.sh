@@ -8,9 +8,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/latentdrive/target}"
 venv="${LATENTDRIVE_VENV:-$HOME/.cache/latentdrive/venv}"
-if [ ! -x "$venv/bin/python" ]; then
+# A venv without pip (its creation cut short) is made again.
+if ! "$venv/bin/python" -m pip --version >/dev/null 2>&1; then
   echo "python: creating $venv"
-  python3 -m venv "$venv"
+  python3 -m venv --clear "$venv"
 fi
 export PATH="$venv/bin:$PATH"
 "$venv/bin/python" -m pip install -q "maturin>=1.7,<2" "gymnasium>=1.0" "numpy>=1.24" "pytest>=7" "torch>=2"

@@ -13,8 +13,7 @@ use std::io::Read;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use support::free_port;
-use zenoh::Wait;
+use support::{free_port, router_session as router};
 
 /// The binary, with none of the environment that would name a run or a configuration.
 fn bin(args: &[&str]) -> Command {
@@ -134,17 +133,6 @@ impl Drop for Running {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
-}
-
-/// A zenoh router on `endpoint` in this test process.
-fn router(endpoint: &str) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", r#""router""#).unwrap();
-    c.insert_json5("listen/endpoints", &format!(r#"["{endpoint}"]"#))
-        .unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    zenoh::open(c).wait().unwrap()
 }
 
 /// Actor 0 of `run` as the router sees it: its liveliness token, and its status answered on

@@ -71,7 +71,6 @@ pub struct Evaluation<'a> {
 #[derive(Default)]
 struct Totals {
     episodes: usize,
-    successes: usize,
     crashes: usize,
     lane: f64,
     dsteer: f64,
@@ -89,7 +88,6 @@ impl Totals {
         }
         self.outcomes[episode] = Some(success);
         self.episodes += 1;
-        self.successes += success as usize;
         self.crashes += last.crashed as usize;
         self.lane += tally.own_lane_fraction();
         self.dsteer += tally.mean_abs_dsteer();
@@ -101,7 +99,7 @@ impl Totals {
         let k = episodes.max(1) as f64;
         EvalReport {
             episodes,
-            success_rate: self.successes as f64 / k,
+            success_rate: self.outcomes.iter().filter(|o| **o == Some(true)).count() as f64 / k,
             own_lane_fraction: self.lane / k,
             mean_abs_dsteer: self.dsteer / k,
             mean_return: self.ret / k,

@@ -139,19 +139,7 @@ pub fn open(net: &NetConfig) -> Result<zenoh::Session, NetError> {
 /// Opens a session configured by `net`, but gives up when no router or peer accepts it within
 /// `timeout` (roles wait for theirs forever; a probe or a health check must not).
 pub fn open_within(net: &NetConfig, timeout: Duration) -> Result<zenoh::Session, NetError> {
-    let mut config = zenoh_config(net)?;
-    for (key, value) in [
-        ("connect/timeout_ms", timeout.as_millis().to_string()),
-        ("connect/exit_on_failure", "true".to_string()),
-    ] {
-        config
-            .insert_json5(key, &value)
-            .map_err(|e| NetError::Config {
-                key: key.into(),
-                reason: e.to_string(),
-            })?;
-    }
-    zenoh::open(config)
+    zenoh::open(bounded_config(net, Some(timeout))?)
         .wait()
         .map_err(|e| NetError::Open(e.to_string()))
 }

@@ -188,7 +188,6 @@ fn windows(samples: &[SoakSample], counter: fn(&SoakSample) -> u64) -> (f64, f64
     (median, if median > 0.0 { slowest / median } else { 0.0 })
 }
 
-// Long because it is one report: every figure of the soak, its JSON and its printed lines.
 fn report(
     args: &SoakBenchArgs,
     all: &[SoakSample],
@@ -231,28 +230,14 @@ fn report(
     let (sampled, sampled_slowest) = windows(measured, |s| s.sampled);
     let minutes = (last.t_s - first.t_s) / 60.0;
     let max_pending = all.iter().map(|s| s.pending_batches).max().unwrap_or(0);
-    let mut failures = Vec::new();
-    for (role, slope, start) in [
-        ("replay", replay_slope, first.replay_rss_mb),
-        ("learner", learner_slope, first.learner_rss_mb),
-    ] {
-        let allowed = (GROWTH_SHARE * start).max(GROWTH_MB);
-        if slope * minutes > allowed {
-            failures.push(format!(
-                "{role} memory grew {:.1} MB over {:.1} min (allowed {allowed:.1})",
-                slope * minutes,
-                minutes
-            ));
-        }
-    }
-    for (what, share) in [("ingest", ingest_slowest), ("sampling", sampled_slowest)] {
-        if share < STEADY_SHARE {
-            failures.push(format!(
-                "{what}: the slowest 10 s ran at {:.0} % of the median",
-                share * 100.0
-            ));
-        }
-    }
+    let failures = verdict(
+        [
+            ("replay", replay_slope, first.replay_rss_mb),
+            ("learner", learner_slope, first.learner_rss_mb),
+        ],
+        minutes,
+        [("ingest", ingest_slowest), ("sampling", sampled_slowest)],
+    );
     Ok(SoakReport {
         actors: args.actors,
         offered_per_actor: args.rate,
@@ -276,6 +261,32 @@ fn report(
         rejected: last.rejected,
         failures,
     })
+}
+
+/// What fails the soak: a role's memory (MB per minute, MB at the start) that grew past its
+/// allowance over `minutes`, or a rate whose slowest window fell below [`STEADY_SHARE`] of the
+/// median.
+fn verdict(memory: [(&str, f64, f64); 2], minutes: f64, rates: [(&str, f64); 2]) -> Vec<String> {
+    let mut failures = Vec::new();
+    for (role, slope, start) in memory {
+        let allowed = (GROWTH_SHARE * start).max(GROWTH_MB);
+        if slope * minutes > allowed {
+            failures.push(format!(
+                "{role} memory grew {:.1} MB over {:.1} min (allowed {allowed:.1})",
+                slope * minutes,
+                minutes
+            ));
+        }
+    }
+    for (what, share) in rates {
+        if share < STEADY_SHARE {
+            failures.push(format!(
+                "{what}: the slowest 10 s ran at {:.0} % of the median",
+                share * 100.0
+            ));
+        }
+    }
+    failures
 }
 
 /// Every second's sample, written (and flushed) as it is taken, so a soak cut short keeps

@@ -138,6 +138,17 @@ pub fn actor(s: &Statuses, id: u32) -> Option<ActorStatus> {
     }
 }
 
+/// A zenoh router on `endpoint` in this process (no multicast scouting).
+pub fn router_session(endpoint: &str) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", r#""router""#).unwrap();
+    c.insert_json5("listen/endpoints", &format!(r#"["{endpoint}"]"#))
+        .unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    zenoh::open(c).wait().unwrap()
+}
+
 /// A zenoh router on `endpoint` in this process, collecting every status of `run` (keys
 /// relative to `latentdrive/<run>/`).
 pub struct Router {
@@ -148,13 +159,7 @@ pub struct Router {
 
 impl Router {
     pub fn start(endpoint: &str, run: &str, statuses: Statuses) -> Router {
-        let mut c = zenoh::Config::default();
-        c.insert_json5("mode", r#""router""#).unwrap();
-        c.insert_json5("listen/endpoints", &format!(r#"["{endpoint}"]"#))
-            .unwrap();
-        c.insert_json5("scouting/multicast/enabled", "false")
-            .unwrap();
-        let session = zenoh::open(c).wait().unwrap();
+        let session = router_session(endpoint);
         let s2 = statuses.clone();
         let prefix = format!("latentdrive/{run}/");
         let sub = session
