@@ -92,7 +92,9 @@ fn bad_input_is_a_clear_error_not_a_panic() {
         .unwrap();
     assert!(!output.status.success());
     let err = String::from_utf8_lossy(&output.stderr);
-    assert!(err.contains("unknown field `speed`"), "{err}");
+    // The key with its section, and the keys the section has.
+    assert!(err.contains("unknown field `sim.speed`"), "{err}");
+    assert!(err.contains("`target_speed`"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -19,7 +19,7 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use latentdrive_common::Rng;
 use latentdrive_common::classes::{NUM_CLASSES, colorize};
-use latentdrive_common::config::{PerceptionConfig, PerceptionInput, Weather};
+use latentdrive_common::config::{self, PerceptionConfig, PerceptionInput, Weather};
 use latentdrive_common::image::{ImageError, hstack, vstack, write_rgb_png};
 use latentdrive_sim::{IMAGE_SIZE, LABEL_BYTES, RGB_BYTES};
 use serde::{Deserialize, Serialize};
@@ -93,10 +93,11 @@ pub struct TrainReport {
     pub val_held_out: SplitReport,
 }
 
+/// `checkpoint/state.json`.
 #[derive(Serialize, Deserialize)]
-struct CheckpointState {
+struct CheckpointState<C = PerceptionConfig> {
     step: u64,
-    config: PerceptionConfig,
+    config: C,
 }
 
 /// A batch of frames as tensors: RGB `[B, 3, 128, 128]` and labels `[B, 128, 128]`.
@@ -384,7 +385,14 @@ impl Trainer {
         let Ok(text) = std::fs::read_to_string(&state_path) else {
             return Ok(false);
         };
-        let state: CheckpointState = serde_json::from_str(&text)
+        // A checkpoint of an earlier version may lack keys added since: they take defaults.
+        let state = serde_json::from_str::<CheckpointState<serde_json::Value>>(&text)
+            .and_then(|s| {
+                Ok(CheckpointState {
+                    step: s.step,
+                    config: config::section_from_json::<PerceptionConfig>(s.config)?,
+                })
+            })
             .map_err(|e| TrainError::Invalid(format!("{}: {e}", state_path.display())))?;
         self.check_preset(&state.config.preset, &state_path)?;
         if state.config.input != self.cfg.input {

@@ -47,7 +47,7 @@
 //! transitions replayed from the log get the largest priority of the snapshot.
 
 use crate::table::{Counters, Item, RestoreError, Table};
-use latentdrive_common::config::{ConfigError, ReplayConfig};
+use latentdrive_common::config::{self, ConfigError, ReplayConfig};
 use latentdrive_common::transition::Transition;
 use latentdrive_common::wire::{self, TRANSITION_BYTES};
 use serde::{Deserialize, Serialize};
@@ -581,7 +581,9 @@ pub fn decode_snapshot(bytes: &[u8]) -> Result<(u64, Meta, Table), PersistError>
     let meta = serde_json::from_slice(r.take(meta_len, "meta")?)
         .map_err(|e| PersistError::Corrupt(format!("snapshot meta: {e}")))?;
     let cfg_len = r.u32("configuration length")? as usize;
+    // A snapshot of an earlier version may lack keys added since: they take their defaults.
     let cfg: ReplayConfig = serde_json::from_slice(r.take(cfg_len, "configuration")?)
+        .and_then(config::section_from_json)
         .map_err(|e| PersistError::Corrupt(format!("snapshot configuration: {e}")))?;
     let counters = Counters {
         seed: r.u64("seed")?,

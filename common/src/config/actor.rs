@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 /// `[actor]`: environments, encoder and exploration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct ActorConfig {
     /// Environments per actor process (stepped and rendered together).
     pub envs: usize,
@@ -48,25 +48,9 @@ pub struct ActorConfig {
 }
 
 impl Default for ActorConfig {
+    /// `[actor]` of `config/default.toml`, where every default is written.
     fn default() -> Self {
-        ActorConfig {
-            envs: 8,
-            lanes: 2,
-            publish_batch: 64,
-            outbox_batches: 4096,
-            encoder: "models/encoder-default".into(),
-            epsilon_start: 0.9,
-            epsilon_end: 0.05,
-            epsilon_decay_steps: 100_000,
-            per_actor_epsilon: false,
-            per_actor_epsilon_base: 0.4,
-            n_step: 1,
-            novelty_bonus: 0.0,
-            novelty_bits: 16,
-            augment_dark: 0.0,
-            augment_streaks: 0.0,
-            seed: 3,
-        }
+        super::defaults().actor.clone()
     }
 }
 

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 /// `[collect]`: recording the perception data set by random driving.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct CollectConfig {
     /// Episodes to record (spread evenly over `tracks` and every weather preset).
     pub episodes: u32,
@@ -25,16 +25,9 @@ pub struct CollectConfig {
 }
 
 impl Default for CollectConfig {
+    /// `[collect]` of `config/default.toml`, where every default is written.
     fn default() -> Self {
-        CollectConfig {
-            episodes: 2000,
-            tracks: TrackKind::ORIGINAL.to_vec(),
-            frame_every: 2,
-            max_episode_steps: 150,
-            max_hold_steps: 12,
-            envs: 16,
-            seed: 1,
-        }
+        super::defaults().collect.clone()
     }
 }
 

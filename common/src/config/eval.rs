@@ -14,7 +14,7 @@ pub const EVAL_SEEDS_END: u64 = 1 << 62;
 
 /// `[eval]`: greedy evaluation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct EvalConfig {
     /// Episodes per evaluation.
     pub episodes: u32,
@@ -50,12 +50,8 @@ impl EvalConfig {
 }
 
 impl Default for EvalConfig {
+    /// `[eval]` of `config/default.toml`, where every default is written.
     fn default() -> Self {
-        EvalConfig {
-            episodes: 100,
-            seed: 1_000_000,
-            envs: 16,
-            lanes: 2,
-        }
+        super::defaults().eval.clone()
     }
 }

@@ -10,7 +10,7 @@ pub const MAX_HIDDEN_WIDTH: usize = 4096;
 
 /// `[learner]`: the DQN.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct LearnerConfig {
     /// Widths of the Q-network's hidden layers, input side first (the paper's 100, 50, 25, 15,
     /// 8).
@@ -53,26 +53,9 @@ pub struct LearnerConfig {
 }
 
 impl Default for LearnerConfig {
+    /// `[learner]` of `config/default.toml`, where every default is written.
     fn default() -> Self {
-        LearnerConfig {
-            hidden: vec![100, 50, 25, 15, 8],
-            previous_action: false,
-            batch_size: 512,
-            gamma: 0.999,
-            learning_rate: 1e-4,
-            target_update_period: 256,
-            weights_period: 256,
-            double_dqn: false,
-            huber: false,
-            huber_delta: 1.0,
-            max_grad_norm: 10.0,
-            checkpoint_every: 5000,
-            requests_in_flight: 4,
-            colocated_replay: false,
-            threads: 1,
-            nice: 0,
-            seed: 5,
-        }
+        super::defaults().learner.clone()
     }
 }
 

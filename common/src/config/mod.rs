@@ -2,6 +2,11 @@
 //! `config/default.toml`, parsed with unknown keys rejected and validated into typed structs.
 //! One module per section: [`sim`](SimConfig), [`actor`](ActorConfig), … beside this one's
 //! [`Config`], the whole file.
+//!
+//! `config/default.toml` is also the one place a default is written: it is compiled in
+//! ([`DEFAULT_TOML`]) and must name every key; a user's file is laid over it key by key (a key
+//! it does not name is unknown) and the result read into the structs, none of which has a
+//! default of its own. `Config::default()` and each section's `default()` are that file's.
 
 mod actor;
 mod collect;
@@ -23,8 +28,33 @@ pub use replay::{MAX_CAPACITY, ReplayConfig};
 pub use run::{RunConfig, valid_run_name};
 pub use sim::{MAX_ACTIONS, MIN_ACTIONS, RewardKind, SimConfig, TrackKind, Weather};
 
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use std::sync::LazyLock;
+
+/// `config/default.toml`, compiled in: every key with its default and its comment.
+pub const DEFAULT_TOML: &str = include_str!("../../../config/default.toml");
+
+/// [`DEFAULT_TOML`] as a table (what a user's file is laid over) and as a [`Config`].
+struct Defaults {
+    table: toml::Table,
+    config: Config,
+}
+
+static DEFAULTS: LazyLock<Defaults> = LazyLock::new(|| {
+    // A compiled-in constant, not input: `the_default_file_names_every_key_and_is_valid`
+    // checks it, so these cannot fail in a build whose tests pass.
+    let table: toml::Table = toml::from_str(DEFAULT_TOML).expect("config/default.toml is TOML");
+    let config = Config::deserialize(toml::Value::Table(table.clone()))
+        .expect("config/default.toml names every key of every section");
+    Defaults { table, config }
+});
+
+/// The defaults, read once from [`DEFAULT_TOML`].
+fn defaults() -> &'static Config {
+    &DEFAULTS.config
+}
 
 /// Everything that can go wrong turning a file into a [`Config`].
 #[derive(Debug, thiserror::Error)]
@@ -36,6 +66,10 @@ pub enum ConfigError {
     },
     #[error("invalid config: {0}")]
     Parse(#[from] toml::de::Error),
+    #[error("invalid config: unknown field `{key}`, expected one of {known}")]
+    Unknown { key: String, known: String },
+    #[error("invalid config: `{key}` is a section ([{key}]), not a value")]
+    NotASection { key: String },
     #[error("invalid value for `{key}`: {reason}")]
     Invalid { key: &'static str, reason: String },
 }
@@ -48,8 +82,8 @@ fn invalid(key: &'static str, reason: impl Into<String>) -> ConfigError {
 }
 
 /// The whole configuration file.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Config {
     pub run: RunConfig,
     pub net: NetConfig,
@@ -62,10 +96,21 @@ pub struct Config {
     pub perception: PerceptionConfig,
 }
 
+impl Default for Config {
+    /// `config/default.toml`.
+    fn default() -> Config {
+        defaults().clone()
+    }
+}
+
 impl Config {
-    /// Parses and validates TOML text.
+    /// Parses TOML text, lays it over the defaults and validates the result. Syntax errors
+    /// show their line; a wrong type or an unknown key names its key (`sim.dt`).
     pub fn from_toml(text: &str) -> Result<Config, ConfigError> {
-        let config: Config = toml::from_str(text)?;
+        let user: toml::Table = toml::from_str(text)?;
+        let mut merged = DEFAULTS.table.clone();
+        lay_over(&mut merged, user, "")?;
+        let config = Config::deserialize(toml::Value::Table(merged))?;
         config.validate()?;
         Ok(config)
     }
@@ -148,14 +193,108 @@ impl Config {
     }
 }
 
+/// Lays `user` over `defaults` key by key: a value replaces the default, a section is laid
+/// over the default section; a key the defaults do not have is unknown.
+fn lay_over(defaults: &mut toml::Table, user: toml::Table, path: &str) -> Result<(), ConfigError> {
+    for (key, value) in user {
+        let name = if path.is_empty() {
+            key.clone()
+        } else {
+            format!("{path}.{key}")
+        };
+        let Some(slot) = defaults.get_mut(&key) else {
+            let known: Vec<String> = defaults.keys().map(|k| format!("`{k}`")).collect();
+            return Err(ConfigError::Unknown {
+                key: name,
+                known: known.join(", "),
+            });
+        };
+        match (slot, value) {
+            (toml::Value::Table(section), toml::Value::Table(user)) => {
+                lay_over(section, user, &name)?
+            }
+            (toml::Value::Table(_), _) => return Err(ConfigError::NotASection { key: name }),
+            (slot, value) => *slot = value,
+        }
+    }
+    Ok(())
+}
+
+/// A section read from JSON that an earlier version may have written (a replay snapshot's
+/// `[replay]`, a perception checkpoint's `[perception]`): the keys it lacks take their
+/// defaults, a key the section does not have is still an error.
+pub fn section_from_json<T>(value: serde_json::Value) -> Result<T, serde_json::Error>
+where
+    T: Default + Serialize + DeserializeOwned,
+{
+    let mut merged = serde_json::to_value(T::default())?;
+    match (merged.as_object_mut(), value) {
+        (Some(defaults), serde_json::Value::Object(given)) => defaults.extend(given),
+        (_, other) => return serde_json::from_value(other),
+    }
+    serde_json::from_value(merged)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn documented_default_file_is_the_default() {
-        let text = include_str!("../../../config/default.toml");
-        assert_eq!(Config::from_toml(text).unwrap(), Config::default());
+    fn the_default_file_names_every_key_and_is_valid() {
+        // Read with nothing laid under it: a key missing from the file would fail here.
+        let strict: Config = toml::from_str(DEFAULT_TOML).expect("every key, nothing unknown");
+        strict.validate().expect("the defaults validate");
+        assert_eq!(strict, Config::default());
+        assert_eq!(Config::from_toml("").unwrap(), strict);
+        assert_eq!(Config::from_toml(DEFAULT_TOML).unwrap(), strict);
+        // The sections' defaults are the file's, and some of its figures are the paper's.
+        assert_eq!(SimConfig::default(), strict.sim);
+        assert_eq!(ReplayConfig::default(), strict.replay);
+        assert_eq!(LearnerConfig::default(), strict.learner);
+        assert_eq!(strict.replay.capacity, 7500);
+        assert_eq!(strict.learner.batch_size, 512);
+        assert_eq!(strict.learner.gamma, 0.999);
+        assert_eq!(strict.sim.actions, vec![-0.4, 0.0, 0.4]);
+        // Dropping one key from the file makes it incomplete.
+        let without = DEFAULT_TOML.replace("gamma = 0.999\n", "");
+        let err = toml::from_str::<Config>(&without).unwrap_err();
+        assert!(err.to_string().contains("gamma"), "{err}");
+    }
+
+    #[test]
+    fn a_file_is_laid_over_the_defaults_key_by_key() {
+        let c =
+            Config::from_toml("[learner]\nhidden = [32]\n[sim]\nactions = [-1.0, 1.0]\n").unwrap();
+        assert_eq!(c.learner.hidden, vec![32]);
+        assert_eq!(c.sim.actions, vec![-1.0, 1.0]);
+        let mut want = Config::default();
+        want.learner.hidden = vec![32];
+        want.sim.actions = vec![-1.0, 1.0];
+        assert_eq!(c, want);
+        let err = Config::from_toml("sim = 3\n").unwrap_err();
+        assert!(err.to_string().contains("`sim` is a section"), "{err}");
+        let err = Config::from_toml("[sim]\ndt = \"fast\"\n").unwrap_err();
+        assert!(err.to_string().contains("sim.dt"), "{err}");
+        // Syntax errors keep their line.
+        let err = Config::from_toml("[sim]\ndt = = 1\n").unwrap_err();
+        assert!(err.to_string().contains("line 2"), "{err}");
+    }
+
+    #[test]
+    fn a_section_from_older_json_takes_the_defaults_it_lacks() {
+        let old = serde_json::json!({ "capacity": 100, "seed": 4 });
+        let replay: ReplayConfig = section_from_json(old).unwrap();
+        assert_eq!(
+            replay,
+            ReplayConfig {
+                capacity: 100,
+                seed: 4,
+                ..ReplayConfig::default()
+            }
+        );
+        let unknown = serde_json::json!({ "capacity": 100, "speed": 4 });
+        assert!(section_from_json::<ReplayConfig>(unknown).is_err());
+        assert!(section_from_json::<ReplayConfig>(serde_json::json!(3)).is_err());
     }
 
     #[test]
@@ -210,9 +349,18 @@ mod tests {
     #[test]
     fn unknown_keys_are_rejected() {
         let err = Config::from_toml("[sim]\nspeed = 3\n").unwrap_err();
-        assert!(err.to_string().contains("unknown field"), "{err}");
+        assert!(
+            err.to_string()
+                .contains("unknown field `sim.speed`, expected one of"),
+            "{err}"
+        );
+        assert!(err.to_string().contains("`target_speed`"), "{err}");
         let err = Config::from_toml("[simulator]\n").unwrap_err();
-        assert!(err.to_string().contains("unknown field"), "{err}");
+        assert!(
+            err.to_string().contains("unknown field `simulator`"),
+            "{err}"
+        );
+        assert!(err.to_string().contains("`perception`"), "{err}");
     }
 
     #[test]

@@ -14,7 +14,7 @@ pub enum NetMode {
 
 /// `[net]`: how a process joins the zenoh network.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct NetConfig {
     /// "peer", "client" (through a router) or "router".
     pub mode: NetMode,
@@ -36,17 +36,9 @@ pub struct NetConfig {
 }
 
 impl Default for NetConfig {
+    /// `[net]` of `config/default.toml`, where every default is written.
     fn default() -> Self {
-        NetConfig {
-            mode: NetMode::Peer,
-            connect: Vec::new(),
-            listen: Vec::new(),
-            multicast_scouting: false,
-            lease_ms: 3000,
-            keep_alive: 4,
-            user: String::new(),
-            password: String::new(),
-        }
+        super::defaults().net.clone()
     }
 }
 

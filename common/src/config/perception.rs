@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 /// `[perception]`: the encoder–decoder and its training.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct PerceptionConfig {
     /// Channel widths: "full" (64,128,256,512,512), "slim" (32,…,256) or "tiny" (16,…,128).
     pub preset: String,
@@ -38,22 +38,9 @@ pub struct PerceptionConfig {
 }
 
 impl Default for PerceptionConfig {
+    /// `[perception]` of `config/default.toml`, where every default is written.
     fn default() -> Self {
-        PerceptionConfig {
-            preset: "tiny".into(),
-            held_out_weather: vec![Weather::Sunset, Weather::Night, Weather::HeavyRain],
-            batch_size: 16,
-            learning_rate: 1e-3,
-            train_steps: 6000,
-            checkpoint_every: 250,
-            seed: 7,
-            threads: 0,
-            augment: true,
-            augment_dark: 0.0,
-            augment_streaks: 0.0,
-            input: PerceptionInput::Rgb,
-            decoder_only: false,
-        }
+        super::defaults().perception.clone()
     }
 }
 

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 /// `[replay]`: the replay table (Reverb semantics).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct ReplayConfig {
     /// Transitions held; the oldest is removed first (the paper's 7500).
     pub capacity: usize,
@@ -39,21 +39,9 @@ pub struct ReplayConfig {
 }
 
 impl Default for ReplayConfig {
+    /// `[replay]` of `config/default.toml`, where every default is written.
     fn default() -> Self {
-        ReplayConfig {
-            capacity: 7500,
-            min_size: 1000,
-            samples_per_insert: 512.0,
-            samples_per_insert_bounds: Vec::new(),
-            rate_tolerance: 2000.0,
-            prioritized: false,
-            alpha: 0.6,
-            beta_start: 0.4,
-            beta_steps: 100_000,
-            priority_epsilon: 1e-6,
-            snapshot_every_s: 10.0,
-            seed: 11,
-        }
+        super::defaults().replay.clone()
     }
 }
 

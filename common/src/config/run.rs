@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 /// `[run]`: where a run lives and what it is called on the network.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct RunConfig {
     /// Run name: the second element of every key expression (`latentdrive/<name>/…`).
     pub name: String,
@@ -18,13 +18,9 @@ pub struct RunConfig {
 }
 
 impl Default for RunConfig {
+    /// `[run]` of `config/default.toml`, where every default is written.
     fn default() -> Self {
-        RunConfig {
-            name: "default".into(),
-            dir: "runs/default".into(),
-            max_steps: 150_000,
-            actors: 1,
-        }
+        super::defaults().run.clone()
     }
 }
 

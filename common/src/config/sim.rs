@@ -165,7 +165,7 @@ pub enum RewardKind {
 
 /// `[sim]`: the driving world.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct SimConfig {
     /// Track layout.
     pub track: TrackKind,
@@ -201,22 +201,9 @@ pub struct SimConfig {
 }
 
 impl Default for SimConfig {
+    /// `[sim]` of `config/default.toml`, where every default is written.
     fn default() -> Self {
-        SimConfig {
-            track: TrackKind::RightTurn,
-            tracks: Vec::new(),
-            weather: Weather::Clear,
-            weathers: Vec::new(),
-            dt: 0.1,
-            max_episode_steps: 500,
-            target_speed: 6.0,
-            max_steer_deg: 35.0,
-            actions: vec![-0.4, 0.0, 0.4],
-            reward: RewardKind::Paper,
-            barrier_margin: 2.0,
-            lane_keeping: 0.0,
-            steer_change_penalty: 0.0,
-        }
+        super::defaults().sim.clone()
     }
 }
 
