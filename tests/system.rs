@@ -237,6 +237,31 @@ fn killed_replay_service_and_router_come_back_without_losing_accepted_data() {
         || replay(&statuses).is_some_and(|r| r.env_steps > steps + 100),
     );
     assert_eq!(router.tokens(&format!("latentdrive/{run}/alive/**")), 3);
+
+    // At least once (the default), nothing was lost and nothing taken twice: across two kills
+    // of the replay service and the router's return, every transition the actor made was
+    // accepted exactly once (the replay service's count survives its restarts).
+    procs.terminate("actor0", Duration::from_secs(20));
+    wait_for(
+        "every transition actor 0 made to be accepted, once",
+        Duration::from_secs(30),
+        &logs,
+        || {
+            let made = actor(&statuses, 0).map_or(0, |a| a.transitions_sent);
+            made > 0 && replay(&statuses).is_some_and(|r| r.env_steps == made)
+        },
+    );
+    let a = actor(&statuses, 0).unwrap();
+    assert_eq!(
+        (a.dropped_batches, a.unacked_batches),
+        (0, 0),
+        "actor 0: {a:?}"
+    );
+    assert!(a.resends >= 2, "went back after each restart: {a:?}");
+    eprintln!(
+        "at least once: {} transitions made and accepted, {} resends",
+        a.transitions_sent, a.resends
+    );
     drop(procs);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -828,6 +853,11 @@ fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
             ),
         );
         put("replay/flow", b"{not json".to_vec());
+        put("replay/acks", b"not acks".to_vec());
+        put(
+            "replay/acks",
+            wire::encode(0, 0, &Message::Priorities(PriorityUpdate::default())),
+        );
         let _ = router
             .session
             .get(key("replay/sample"))
@@ -878,7 +908,9 @@ fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
             want.iter().all(|(reason, n)| counted(&r, reason) >= *n)
                 && r.actors[&0].duplicates >= before.actors[&0].duplicates + rounds
         }) && actor(&statuses, 0).is_some_and(|a| {
-            a.rejected_weights >= weights_rejected + 2 * rounds && a.rejected_flow >= rounds
+            a.rejected_weights >= weights_rejected + 2 * rounds
+                && a.rejected_flow >= rounds
+                && a.rejected_acks >= 2 * rounds
         })
     };
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
@@ -888,7 +920,7 @@ fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
     let (r, a) = (replay(&statuses).unwrap(), actor(&statuses, 0).unwrap());
     assert!(
         all_counted(),
-        "counted {:?} (all: {:?}); duplicates {} → {}; rejected weights {weights_rejected} → {}, flow {}",
+        "counted {:?} (all: {:?}); duplicates {} → {}; rejected weights {weights_rejected} → {}, flow {}, acks {}",
         want.iter()
             .map(|(k, _)| (k, counted(&r, k)))
             .collect::<Vec<_>>(),
@@ -896,7 +928,8 @@ fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
         before.actors[&0].duplicates,
         r.actors[&0].duplicates,
         a.rejected_weights,
-        a.rejected_flow
+        a.rejected_flow,
+        a.rejected_acks
     );
     let r = replay(&statuses).unwrap();
     eprintln!("rejected by reason: {:?}", r.rejected.rejected_by_reason);

@@ -380,14 +380,14 @@ fn actors_behind_a_second_router_feed_the_learner() {
             "actor {i}: {} batches sent, {} received, {} lost ({:?}), {} dropped from its outbox",
             a.batches_sent, rec.batches, rec.gaps, rec.missing, a.dropped_batches
         );
-        // Only what was on its way when the link went: the rest waited in the outbox. (Before
-        // the actor also required a fresh pace signal, 60 % of a 30 s cut's batches were lost:
-        // zenoh kept the replay's token alive on B's side of a cut router link.)
-        assert!(
-            rec.gaps * 4 < a.batches_sent,
-            "actor {i}: {} of {} batches lost",
-            rec.gaps,
-            a.batches_sent
+        // At least once (the default), not even what was on its way when the link went: the
+        // actor resent it once acknowledgements stopped, and nothing came twice. (At most once,
+        // that was lost; before the actor also required a fresh pace signal, 60 % of a 30 s
+        // cut's batches were: zenoh kept the replay's token alive on B's side of the cut.)
+        assert_eq!(
+            (rec.gaps, a.dropped_batches),
+            (0, 0),
+            "actor {i}: lost batches: {rec:?}"
         );
     }
 

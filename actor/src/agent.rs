@@ -1,17 +1,17 @@
 //! The actor's decision loop without the network, the renderer or the encoder: ε-greedy
-//! choices, transitions (with n-step returns and the novelty bonus), episode bookkeeping, and
-//! the batching and outbox of what is published. The same episode tally and success rule serve
-//! greedy evaluation ([`crate::eval`]).
+//! choices, transitions (with n-step returns and the novelty bonus) and episode bookkeeping;
+//! what is published is batched by [`crate::outbox`]. The same episode tally and success rule
+//! serve greedy evaluation ([`crate::eval`]).
 //!
 //! [`crate::service`] feeds it what the environments and the encoder produce and sends what it
 //! returns; everything here is deterministic given its seeds.
 
 use crate::novelty::Novelty;
 use crate::nstep::NStep;
+use latentdrive_common::Rng;
 use latentdrive_common::config::{Config, SimConfig, TRAINING_SEEDS_START};
 use latentdrive_common::messages::{EpisodeRecord, EpisodeSummary, JSON_VERSION};
 use latentdrive_common::transition::{LATENT_DIM, Latent, Transition};
-use latentdrive_common::{Rng, sequence, wire};
 use latentdrive_policy::QPolicy;
 use latentdrive_sim::{Scenario, StepInfo};
 use std::collections::VecDeque;
@@ -381,111 +381,10 @@ impl Agent {
     }
 }
 
-/// Buffers an [`Outbox`] keeps for its next messages.
-const SPARE_BUFFERS: usize = 8;
-
-/// Transitions gathered into messages of `batch` and held until they are sent: at most
-/// `capacity` messages, the oldest dropped (and counted) beyond that. Each message gets the
-/// next sequence number of this incarnation (`latentdrive_common::sequence`).
-pub struct Outbox {
-    actor: u32,
-    batch: usize,
-    capacity: usize,
-    next_sequence: u64,
-    gathering: Vec<Transition>,
-    ready: VecDeque<Vec<u8>>,
-    /// Buffers of sent (or dropped) messages, reused for the next ones.
-    spare: Vec<Vec<u8>>,
-    /// Transitions put into messages.
-    pub transitions: u64,
-    /// Messages dropped from a full outbox.
-    pub dropped: u64,
-}
-
-impl Outbox {
-    /// The outbox of actor `actor`, started at `unix_ms` (its incarnation).
-    pub fn new(actor: u32, batch: usize, capacity: usize, unix_ms: u64) -> Outbox {
-        Outbox {
-            actor,
-            batch: batch.max(1),
-            capacity: capacity.max(1),
-            next_sequence: sequence::first(unix_ms),
-            gathering: Vec::with_capacity(batch),
-            ready: VecDeque::with_capacity(capacity.clamp(1, 1024) + 1),
-            spare: Vec::new(),
-            transitions: 0,
-            dropped: 0,
-        }
-    }
-
-    /// Adds transitions; every full batch becomes a message.
-    pub fn extend(&mut self, transitions: impl IntoIterator<Item = Transition>) {
-        for t in transitions {
-            self.gathering.push(t);
-            if self.gathering.len() == self.batch {
-                self.seal();
-            }
-        }
-    }
-
-    /// Makes a message of what is gathered, however few (before leaving).
-    pub fn flush(&mut self) {
-        if !self.gathering.is_empty() {
-            self.seal();
-        }
-    }
-
-    fn seal(&mut self) {
-        let mut bytes = self.spare.pop().unwrap_or_default();
-        wire::encode_transitions_into(&mut bytes, self.actor, self.next_sequence, &self.gathering);
-        self.transitions += self.gathering.len() as u64;
-        self.next_sequence += 1;
-        self.gathering.clear();
-        self.ready.push_back(bytes);
-        if self.ready.len() > self.capacity
-            && let Some(old) = self.ready.pop_front()
-        {
-            self.dropped += 1;
-            self.recycle(old);
-        }
-    }
-
-    /// Keeps a few buffers for the next messages.
-    fn recycle(&mut self, buffer: Vec<u8>) {
-        if self.spare.len() < SPARE_BUFFERS {
-            self.spare.push(buffer);
-        }
-    }
-
-    /// Messages waiting to be sent.
-    pub fn len(&self) -> usize {
-        self.ready.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.ready.is_empty()
-    }
-
-    /// Sends messages oldest first through `send` until it fails (that one stays for the next
-    /// try) or none is left; returns how many went.
-    pub fn send<E>(&mut self, mut send: impl FnMut(&[u8]) -> Result<(), E>) -> Result<u64, E> {
-        let mut sent = 0;
-        while let Some(bytes) = self.ready.front() {
-            send(bytes)?;
-            if let Some(done) = self.ready.pop_front() {
-                self.recycle(done);
-            }
-            sent += 1;
-        }
-        Ok(sent)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use latentdrive_common::config::TrackKind;
-    use latentdrive_common::wire::{Limits, Message};
     use latentdrive_sim::physics::Pose;
 
     fn info(step: u32, reward: f32, done: Option<&str>) -> StepInfo {
@@ -679,42 +578,5 @@ mod tests {
         // After an episode's end, no previous action: all zeros, ties go to action 0.
         agent.observe(&[info(2, 1.0, Some("crash")); 16], vec![latent(0.0); 16], 1);
         assert_eq!(agent.act(Some(&policy), 0.0), &[0; 16]);
-    }
-
-    #[test]
-    fn the_outbox_batches_numbers_and_bounds_what_it_holds() {
-        let mut out = Outbox::new(3, 2, 2, 5_000);
-        let t = |step| {
-            let mut t = Transition::zeroed();
-            t.actor = 3;
-            t.step = step;
-            t
-        };
-        out.extend((0..5).map(t));
-        assert_eq!((out.len(), out.transitions), (2, 4));
-        // A third full message pushes the first out.
-        out.extend((5..7).map(t));
-        assert_eq!((out.len(), out.dropped), (2, 1));
-        out.flush();
-        assert_eq!((out.len(), out.dropped, out.transitions), (2, 2, 7));
-        let mut got = Vec::new();
-        let limits = Limits::default();
-        let fail_second = |bytes: &[u8]| -> Result<(), ()> {
-            if got.len() == 1 {
-                return Err(());
-            }
-            got.push(wire::decode(bytes, &limits).unwrap());
-            Ok(())
-        };
-        assert_eq!(out.send(fail_second), Err(()));
-        assert_eq!(out.len(), 1, "the failed message stays");
-        let (header, Message::Transitions(batch)) = &got[0] else {
-            panic!("not transitions");
-        };
-        // Messages 0 and 1 were dropped: this is number 2 of incarnation 5 (s).
-        assert_eq!(header.sequence, sequence::compose(5, 2));
-        assert_eq!(batch.transitions[0].step, 4);
-        assert_eq!(out.send(|_| Ok::<(), ()>(())), Ok(1));
-        assert!(out.is_empty());
     }
 }

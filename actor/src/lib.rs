@@ -2,7 +2,9 @@
 //! newest Q-network weights, and transitions published over zenoh.
 //!
 //! - [`agent`]: the decision loop's pure core (ε-greedy choice, transitions, n-step, episode
-//!   bookkeeping, the outbox), shared with evaluation.
+//!   bookkeeping), shared with evaluation.
+//! - [`outbox`]: messages numbered and held until delivered (at least once: acknowledged,
+//!   resent, within a window).
 //! - [`explore`]: the paper's linear ε decay and Ape-X's per-actor ε.
 //! - [`nstep`]: n-step returns. [`novelty`]: the count-based exploration bonus.
 //! - [`eval`]: greedy evaluation of a policy.
@@ -17,5 +19,6 @@ pub mod eval;
 pub mod explore;
 pub mod novelty;
 pub mod nstep;
+pub mod outbox;
 pub mod service;
 pub mod world;

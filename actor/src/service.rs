@@ -6,12 +6,16 @@
 //! The environment loop never waits on the network: weights arrive through a subscriber
 //! callback into a slot the loop looks at once per step; transitions are published with
 //! congestion control `Block` while a replay service is alive, and held in a bounded outbox
-//! while none is (so a restarted replay service receives them).
+//! while none is (so a restarted replay service receives them). At least once (the default),
+//! the outbox also keeps what was sent until the replay service's acknowledgements
+//! (`replay/acks`, into a slot like the weights) say it is durable, sends within a window, and
+//! a full outbox pauses the loop while a replay service is alive.
 
-use crate::agent::{Agent, Ended, Moment, Outbox};
+use crate::agent::{Agent, Ended, Moment};
 use crate::explore::{LinearEpsilon, ape_x_epsilon};
+use crate::outbox::{AckPolicy, Outbox};
 use crate::world::World;
-use latentdrive_common::config::Config;
+use latentdrive_common::config::{Config, Delivery};
 use latentdrive_common::keys::{Keys, Role};
 use latentdrive_common::messages::{self, Flow};
 use latentdrive_common::net::{self, Clock, NetError, Presence, unix_ms};
@@ -54,6 +58,8 @@ const WEIGHTS_REFRESH: Duration = Duration::from_secs(5);
 const FLOW_STALE: Duration = Duration::from_secs(1);
 /// How long the loop sleeps while the replay service holds inserts back.
 const PAUSE: Duration = Duration::from_millis(2);
+/// At least once, how long a leaving actor waits for its last messages to be durable.
+const LEAVING: Duration = Duration::from_secs(5);
 
 /// How one actor runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -78,8 +84,7 @@ pub fn run(
     let mut world = World::new(cfg, &agent.first_scenarios(), encoder, Gpu::new()?)?;
     agent.start(world.latents_now());
     let epsilon = Exploration::new(cfg, opts);
-    let a = &cfg.actor;
-    let mut outbox = Outbox::new(opts.id, a.publish_batch, a.outbox_batches, unix_ms());
+    let mut outbox = new_outbox(cfg, opts.id);
     let mut status = ActorStatus::new(opts.id, agent.len());
     let (mut policy, mut version) = (None::<QPolicy>, 0u64);
     let mut rate = (Instant::now(), 0u64);
@@ -96,7 +101,10 @@ pub fn run(
             (policy, version) = (Some(p), v);
         }
         let (global, blocked) = links.pace.global_steps(status.env_steps);
-        if blocked {
+        // At least once, a full outbox waits for the replay service instead of dropping.
+        let full = outbox.is_full() && links.pace.replay_alive();
+        if blocked || full {
+            status.batches_sent += links.deliver(&mut outbox);
             std::thread::sleep(PAUSE);
             status.paused_for_replay_ms += PAUSE.as_millis() as u64;
             clock.lap(&mut status.time.paused_ms);
@@ -126,19 +134,37 @@ pub fn run(
         }
         status.replay_alive = links.pace.replay_alive();
         status.rejected_flow = links.pace.rejected.load(Ordering::Relaxed);
-        status.batches_sent += links.send(&mut outbox);
+        status.rejected_acks = links.acks.rejected.load(Ordering::Relaxed);
+        status.batches_sent += links.deliver(&mut outbox);
         update_status(&mut status, &agent, &outbox, version, &mut rate);
         links.publish_status(&mut status, false);
         clock.lap(&mut status.time.publish_ms);
         status.time.total_ms = started.elapsed().as_secs_f64() * 1e3;
     }
-    // Whatever is complete goes out before leaving (a killed actor loses only its last batch).
-    outbox.flush();
-    status.batches_sent += links.send(&mut outbox);
+    status.batches_sent += links.leave(&mut outbox);
     update_status(&mut status, &agent, &outbox, version, &mut rate);
     status.steps_per_sec = status.env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
     links.publish_status(&mut status, true);
     Ok(status)
+}
+
+/// The outbox `[actor]` asks for: at least once (acknowledged) or at most once.
+pub fn new_outbox(cfg: &Config, id: u32) -> Outbox {
+    let a = &cfg.actor;
+    match a.delivery {
+        Delivery::AtMostOnce => Outbox::new(id, a.publish_batch, a.outbox_batches, unix_ms()),
+        Delivery::AtLeastOnce => Outbox::acknowledged(
+            id,
+            a.publish_batch,
+            a.outbox_batches,
+            unix_ms(),
+            AckPolicy {
+                window: a.window_batches,
+                resend_after: Duration::from_millis(a.resend_after_ms),
+            },
+            Instant::now(),
+        ),
+    }
 }
 
 fn load_encoder(cfg: &Config) -> Result<LatentEncoder, ActorError> {
@@ -157,6 +183,7 @@ struct Links {
     presence: Presence,
     weights: WeightsIn,
     pace: Pace,
+    acks: AcksIn,
     publisher: zenoh::pubsub::Publisher<'static>,
     episodes_key: String,
 }
@@ -169,6 +196,7 @@ impl Links {
         let presence = Presence::declare(&session, &keys, Role::Actor, &id.to_string())?;
         let weights = WeightsIn::subscribe(&session, &keys, cfg.sim.actions.len())?;
         let pace = Pace::follow(&session, &keys)?;
+        let acks = AcksIn::subscribe(&session, &keys, id)?;
         let publisher = session
             .declare_publisher(keys.transitions(id))
             .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -181,6 +209,7 @@ impl Links {
             presence,
             weights,
             pace,
+            acks,
             publisher,
         })
     }
@@ -190,17 +219,38 @@ impl Links {
             .poll(&self.session, &self.keys, status, version)
     }
 
-    /// Publishes the outbox's messages while a replay service is alive; returns how many went.
-    fn send(&self, outbox: &mut Outbox) -> u64 {
+    /// Hands the outbox the acknowledgements that came, and publishes its messages while a
+    /// replay service is alive; returns how many went.
+    fn deliver(&self, outbox: &mut Outbox) -> u64 {
+        let now = Instant::now();
+        if let Some((replay, ack)) = self.acks.take() {
+            outbox.on_ack(replay, ack, now);
+        }
+        outbox.tick(now);
         if !self.pace.replay_alive() {
             return 0;
         }
-        match outbox.send(|bytes| self.publisher.put(bytes.to_vec()).wait()) {
+        match outbox.send(now, |bytes| self.publisher.put(bytes.to_vec()).wait()) {
             Ok(n) => n,
             Err(e) => {
                 tracing::warn!(error = %e, "publishing transitions failed");
                 0
             }
+        }
+    }
+
+    /// Sends whatever is complete before leaving (a killed actor loses only its last batch)
+    /// and, at least once, waits until it is durable, for at most [`LEAVING`]; returns how many
+    /// messages went.
+    fn leave(&self, outbox: &mut Outbox) -> u64 {
+        outbox.flush();
+        let (leaving, mut sent) = (Instant::now(), 0);
+        loop {
+            sent += self.deliver(outbox);
+            if outbox.is_empty() || leaving.elapsed() >= LEAVING || !self.pace.replay_alive() {
+                return sent;
+            }
+            std::thread::sleep(PAUSE);
         }
     }
 
@@ -254,6 +304,8 @@ fn update_status(
     status.recent_return = agent.recent_return();
     status.transitions_sent = outbox.transitions;
     status.outbox_batches = outbox.len();
+    status.unacked_batches = outbox.len();
+    status.resends = outbox.resends;
     status.dropped_batches = outbox.dropped;
 }
 
@@ -405,6 +457,71 @@ fn keep_weights(slot: &Mutex<WeightsSlot>, bytes: &[u8], limits: &Limits) {
             s.rejected += 1;
             tracing::warn!(error = %e, "rejected a weights message");
         }
+    }
+}
+
+/// The newest acknowledgement: the replay service's incarnation and, if it had one for this
+/// actor, its (received, durable) sequence numbers.
+pub type AckSeen = (u64, Option<(u64, u64)>);
+
+/// The replay service's acknowledgements (`replay/acks`) of this actor's messages, into a slot
+/// the loop takes once per step.
+pub struct AcksIn {
+    slot: Arc<Mutex<Option<AckSeen>>>,
+    /// Acknowledgement messages that did not decode.
+    pub rejected: Arc<AtomicU64>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl AcksIn {
+    /// Follows the acknowledgements of actor `id`'s messages.
+    pub fn subscribe(session: &zenoh::Session, keys: &Keys, id: u32) -> Result<AcksIn, ActorError> {
+        let slot: Arc<Mutex<Option<AckSeen>>> = Arc::new(Mutex::new(None));
+        let into = slot.clone();
+        let rejected = Arc::new(AtomicU64::new(0));
+        let count_rejected = rejected.clone();
+        let sub = session
+            .declare_subscriber(keys.replay_acks())
+            .callback(move |sample| {
+                match wire::decode_acks(&sample.payload().to_bytes(), &Limits::default()) {
+                    Ok((_, batch)) => {
+                        let mine = batch
+                            .acks
+                            .iter()
+                            .find(|a| a.actor == id)
+                            .map(|a| (a.received, a.durable));
+                        if let Ok(mut s) = into.lock() {
+                            *s = Some(newer_ack(s.take(), (batch.incarnation, mine)));
+                        }
+                    }
+                    Err(e) => {
+                        count_rejected.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(error = %e, "rejected an acknowledgement message");
+                    }
+                }
+            })
+            .wait()
+            .map_err(zerr)?;
+        Ok(AcksIn {
+            slot,
+            rejected,
+            _sub: sub,
+        })
+    }
+
+    /// The newest acknowledgement since the last call: the replay service's incarnation and
+    /// this actor's (received, durable), for [`Outbox::on_ack`].
+    pub fn take(&self) -> Option<AckSeen> {
+        self.slot.lock().ok().and_then(|mut s| s.take())
+    }
+}
+
+/// What the slot keeps when `new` comes on top of `old`: the new incarnation, and this actor's
+/// figures from the newer message that has them.
+fn newer_ack(old: Option<AckSeen>, new: AckSeen) -> AckSeen {
+    match (old, new) {
+        (Some((inc, Some(mine))), (new_inc, None)) if inc == new_inc => (inc, Some(mine)),
+        (_, new) => new,
     }
 }
 

@@ -6,7 +6,8 @@
 //! simulator's step (physics and the wgpu camera) is counted apart and reported, not asserted:
 //! what wgpu and Mesa allocate inside a frame is theirs.
 
-use latentdrive_actor::agent::{Agent, Outbox};
+use latentdrive_actor::agent::Agent;
+use latentdrive_actor::outbox::{AckPolicy, Outbox};
 use latentdrive_actor::world::World;
 use latentdrive_common::config::{Config, TrackKind};
 use latentdrive_common::transition::Latent;
@@ -17,6 +18,7 @@ use safetensors::{SafeTensors, tensor::TensorView};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
 
 struct Counting;
 
@@ -98,7 +100,13 @@ fn a_step_of_the_loop_allocates_nothing() {
     let mut world = World::new(&cfg, &scenarios, encoder, Gpu::new().unwrap()).unwrap();
     agent.start(world.latents_now());
     let policy = straight_on(cfg.sim.actions.len());
-    let mut outbox = Outbox::new(0, cfg.actor.publish_batch, 64, 0);
+    // At least once, as actors run by default: messages stay until acknowledged.
+    let policy_acks = AckPolicy {
+        window: cfg.actor.window_batches,
+        resend_after: Duration::from_millis(cfg.actor.resend_after_ms),
+    };
+    let now = Instant::now();
+    let mut outbox = Outbox::acknowledged(0, cfg.actor.publish_batch, 64, 0, policy_acks, now);
     let mut next: Vec<Latent> = Vec::with_capacity(agent.len());
     let (mut transitions, mut ended) = (Vec::new(), Vec::new());
     let (mut in_loop, mut in_encode, mut in_sim, mut steps) = (0u64, 0u64, 0u64, 0u64);
@@ -115,7 +123,11 @@ fn a_step_of_the_loop_allocates_nothing() {
         agent.observe_into(&world.infos, &mut next, 1, &mut transitions, &mut ended);
         outbox.extend(transitions.drain(..));
         // What the zenoh shell would send; the outbox keeps the buffers.
-        outbox.send(|_| Ok::<(), ()>(())).unwrap();
+        outbox.send(now, |_| Ok::<(), ()>(())).unwrap();
+        // And what the replay service would acknowledge, received and durable.
+        if let Some(last) = outbox.newest() {
+            outbox.on_ack(1, Some((last, last)), now);
+        }
         let a3 = allocations();
         assert!(
             ended.is_empty(),

@@ -114,6 +114,11 @@ impl Keys {
         format!("{}/replay/flow", self.prefix)
     }
 
+    /// The replay service's acknowledgements of the actors' batches (binary, wire kind 6).
+    pub fn replay_acks(&self) -> String {
+        format!("{}/replay/acks", self.prefix)
+    }
+
     pub fn priorities(&self) -> String {
         format!("{}/priorities", self.prefix)
     }
@@ -178,6 +183,7 @@ mod tests {
         assert_eq!(k.transitions_all(), "latentdrive/exp-1/transitions/*");
         assert_eq!(k.weights(), "latentdrive/exp-1/weights");
         assert_eq!(k.replay_sample(), "latentdrive/exp-1/replay/sample");
+        assert_eq!(k.replay_acks(), "latentdrive/exp-1/replay/acks");
         assert_eq!(k.priorities(), "latentdrive/exp-1/priorities");
         assert_eq!(
             k.status(Role::Learner, "0"),

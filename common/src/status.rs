@@ -33,10 +33,20 @@ pub struct ActorStatus {
     /// Pace signals (`replay/flow`) that did not parse.
     #[serde(default)]
     pub rejected_flow: u64,
+    /// Acknowledgement messages that did not decode.
+    #[serde(default)]
+    pub rejected_acks: u64,
     pub transitions_sent: u64,
     pub batches_sent: u64,
     /// Batches waiting for a replay service.
     pub outbox_batches: usize,
+    /// Batches sent and not yet acknowledged as durable (at-least-once delivery).
+    #[serde(default)]
+    pub unacked_batches: usize,
+    /// Times the actor went back to resend from the last acknowledged batch (an ack late, a
+    /// replay service restarted).
+    #[serde(default)]
+    pub resends: u64,
     /// Batches dropped from a full outbox.
     pub dropped_batches: u64,
     pub replay_alive: bool,
@@ -84,9 +94,12 @@ impl ActorStatus {
             weights_received: 0,
             rejected_weights: 0,
             rejected_flow: 0,
+            rejected_acks: 0,
             transitions_sent: 0,
             batches_sent: 0,
             outbox_batches: 0,
+            unacked_batches: 0,
+            resends: 0,
             dropped_batches: 0,
             replay_alive: false,
             paused_for_replay_ms: 0,
@@ -144,6 +157,13 @@ pub struct ActorRecord {
     /// incarnation, the newest [`MISSING_RANGES_KEPT`].
     #[serde(default)]
     pub missing: Vec<[u64; 2]>,
+    /// Batches of an acknowledged sender refused because one before them had not arrived
+    /// (the sender resends from the gap); none is lost.
+    #[serde(default)]
+    pub out_of_order: u64,
+    /// Whether its batches come acknowledged (at least once, in order).
+    #[serde(default)]
+    pub acked: bool,
 }
 
 /// Missing-sequence ranges an [`ActorRecord`] keeps.

@@ -74,19 +74,25 @@ fn limits() -> Limits {
     }
 }
 
-/// Every wire message (transitions, weights, sample requests and batches, priorities). A
+/// Every wire message (transitions, weights, sample requests and batches, priorities,
+/// acknowledgements). A
 /// message that decodes re-encodes to bytes that decode to the same message and encode alike.
 pub fn wire(data: &[u8]) -> bool {
     let limits = limits();
     let Ok((header, message)) = wire::decode(data, &limits) else {
         return false;
     };
-    let again = wire::encode(header.sender, header.sequence, &message);
+    let encode = |h: &wire::Header, m: &Message| {
+        let mut bytes = wire::encode(h.sender, h.sequence, m);
+        wire::set_transition_flags(&mut bytes, h.flags);
+        bytes
+    };
+    let again = encode(&header, &message);
     let (header2, message2) = wire::decode(&again, &limits)
         .unwrap_or_else(|e| panic!("a decoded message re-encodes to bytes that fail: {e}"));
     assert_eq!(header, header2);
     assert_eq!(
-        wire::encode(header2.sender, header2.sequence, &message2),
+        encode(&header2, &message2),
         again,
         "re-encoding is not stable"
     );
@@ -97,6 +103,7 @@ pub fn wire(data: &[u8]) -> bool {
         Message::SampleRequest(_) => wire::decode_sample_request(data, &limits).is_ok(),
         Message::SampleBatch(_) => wire::decode_sample_batch(data, &limits).is_ok(),
         Message::Priorities(_) => wire::decode_priorities(data, &limits).is_ok(),
+        Message::Acks(_) => wire::decode_acks(data, &limits).is_ok(),
     };
     assert!(typed_ok, "the typed decoder refuses what decode accepts");
     true
@@ -280,6 +287,17 @@ fn wire_seeds() -> Vec<(String, Vec<u8>)> {
             "priorities",
             Message::Priorities(wire::PriorityUpdate {
                 updates: vec![(41, 0.5), (42, 2.0)],
+            }),
+        ),
+        (
+            "acks",
+            Message::Acks(wire::AckBatch {
+                incarnation: 5,
+                acks: vec![wire::Ack {
+                    actor: 7,
+                    received: 12,
+                    durable: 11,
+                }],
             }),
         ),
     ];

@@ -12,8 +12,8 @@ use latentdrive_common::config::ReplayConfig;
 use latentdrive_common::sequence;
 use latentdrive_common::status::{ActorRecord, SnapshotStats};
 use latentdrive_common::transition::{SampledTransition, Transition};
-use latentdrive_common::wire::{self, Limits, Message, WireStats};
-use std::collections::{BTreeMap, VecDeque};
+use latentdrive_common::wire::{self, Ack, Limits, Message, WireStats};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -32,6 +32,17 @@ pub struct Ingest {
     pub snapshots: SnapshotStats,
     limits: Limits,
     snapshot: SnapshotState,
+    acks: AckState,
+}
+
+/// What the acknowledgements have told the actors, and who is owed a new one.
+#[derive(Default)]
+struct AckState {
+    /// Actors whose received or durable figure moved since the last [`Ingest::take_acks`].
+    changed: BTreeSet<u32>,
+    /// The durable figure last told, per actor: it moves only while every accepted batch is
+    /// in the log (a failed append holds it until a snapshot has the batch).
+    durable: BTreeMap<u32, u64>,
 }
 
 /// Where the background snapshots stand.
@@ -68,6 +79,8 @@ pub enum Accepted {
     /// Held until the rate limiter lets inserts through.
     Held(usize),
     Duplicate,
+    /// From an acknowledged sender, after a gap: refused until the batches before it come.
+    OutOfOrder,
     Rejected,
 }
 
@@ -117,6 +130,7 @@ impl Ingest {
                 ..Limits::default()
             },
             snapshot: SnapshotState::default(),
+            acks: AckState::default(),
         }
     }
 
@@ -171,6 +185,11 @@ impl Ingest {
         self.wire.accept();
         let seq = header.sequence;
         let rec = self.actors.entry(actor).or_default();
+        // Whatever comes, the sender hears where it stands (a resend or a gap says it is lost).
+        self.acks.changed.insert(actor);
+        let acked = header.flags & wire::FLAG_ACKED != 0;
+        let resync = header.flags & wire::FLAG_RESYNC != 0;
+        rec.acked = acked;
         let (incarnation, counter) = (sequence::incarnation(seq), sequence::counter(seq));
         let last_counter = sequence::counter(rec.last_sequence);
         if rec.batches > 0 || rec.last_sequence > 0 {
@@ -179,6 +198,10 @@ impl Ingest {
             } else if counter <= last_counter {
                 rec.duplicates += 1;
                 return Ok(Accepted::Duplicate);
+            } else if counter > last_counter + 1 && acked && !resync {
+                // Go-back-N: the sender still holds the ones between and resends them.
+                rec.out_of_order += 1;
+                return Ok(Accepted::OutOfOrder);
             } else if counter > last_counter + 1 {
                 rec.note_missing(last_counter + 1, counter - 1);
             }
@@ -224,7 +247,41 @@ impl Ingest {
         }
         self.table.insert_batch(&transitions);
         self.meta.record(actor, seq, transitions.len());
+        self.acks.changed.insert(actor);
         Ok(())
+    }
+
+    /// The acknowledgements owed: of the actors whose figures moved since the last call, or of
+    /// every actor with `all`. An actor's `durable` is the last batch in the log (in the table,
+    /// without one), held where it was while accepted batches are not logged.
+    pub fn take_acks(&mut self, all: bool) -> Vec<Ack> {
+        let logged = self
+            .durable
+            .as_ref()
+            .is_none_or(|d| d.unlogged_batches() == 0);
+        if logged {
+            for (&actor, &seq) in &self.meta.last_sequence {
+                if self.acks.durable.insert(actor, seq) != Some(seq) {
+                    self.acks.changed.insert(actor);
+                }
+            }
+        }
+        let changed = std::mem::take(&mut self.acks.changed);
+        let who: Vec<u32> = if all {
+            self.actors.keys().copied().collect()
+        } else {
+            changed.into_iter().collect()
+        };
+        who.into_iter()
+            .filter_map(|actor| {
+                let rec = self.actors.get(&actor)?;
+                Some(Ack {
+                    actor,
+                    received: rec.last_sequence,
+                    durable: self.acks.durable.get(&actor).copied().unwrap_or(0),
+                })
+            })
+            .collect()
     }
 
     /// Inserts held-back batches as far as the rate limiter allows; returns how many.
@@ -486,6 +543,107 @@ mod tests {
         assert_eq!(ing.wire.rejected, 2);
     }
 
+    /// A batch of an acknowledged sender, with `flags` besides [`wire::FLAG_ACKED`].
+    fn acked(actor: u32, seq: u64, tag: u32, flags: u8) -> Vec<u8> {
+        let mut bytes = encode_transitions(actor, seq, &batch(actor, 4, tag));
+        wire::set_transition_flags(&mut bytes, wire::FLAG_ACKED | flags);
+        bytes
+    }
+
+    #[test]
+    fn an_acknowledged_sender_is_taken_in_order_and_told_what_is_held() {
+        let mut ing = Ingest::open(&cfg(0.0), 3, None).unwrap();
+        let inc = sequence::compose(5, 0);
+        let ack = |received, durable| Ack {
+            actor: 1,
+            received,
+            durable,
+        };
+        assert_eq!(ing.take_acks(false), vec![]);
+        assert_eq!(
+            ing.on_transitions(&acked(1, inc, 0, 0)).unwrap(),
+            Accepted::Inserted(4)
+        );
+        assert_eq!(ing.take_acks(false), vec![ack(inc, inc)]);
+        assert_eq!(ing.take_acks(false), vec![], "nothing moved");
+        // A gap: refused, nothing counted missing; the sender is told again where it stands.
+        assert_eq!(
+            ing.on_transitions(&acked(1, inc + 2, 2, 0)).unwrap(),
+            Accepted::OutOfOrder
+        );
+        assert_eq!(ing.take_acks(false), vec![ack(inc, inc)]);
+        // The resend from the gap goes in; a second copy is a duplicate.
+        for (seq, tag) in [(inc + 1, 1), (inc + 2, 2)] {
+            assert_eq!(
+                ing.on_transitions(&acked(1, seq, tag, 0)).unwrap(),
+                Accepted::Inserted(4)
+            );
+        }
+        assert_eq!(
+            ing.on_transitions(&acked(1, inc + 2, 2, 0)).unwrap(),
+            Accepted::Duplicate
+        );
+        // A sender that let go of batches (its outbox overflowed) says so: the gap is taken.
+        assert_eq!(
+            ing.on_transitions(&acked(1, inc + 5, 5, wire::FLAG_RESYNC))
+                .unwrap(),
+            Accepted::Inserted(4)
+        );
+        assert_eq!(ing.take_acks(false), vec![ack(inc + 5, inc + 5)]);
+        let r = &ing.actors[&1];
+        assert!(r.acked);
+        assert_eq!(
+            (r.out_of_order, r.duplicates, r.gaps, r.batches),
+            (1, 1, 2, 4)
+        );
+        assert_eq!(ing.table.len(), 16);
+        // An unacknowledged sender's gap is taken and counted, as before.
+        let other = sequence::compose(9, 0);
+        ing.on_transitions(&encode_transitions(2, other, &batch(2, 4, 0)))
+            .unwrap();
+        assert_eq!(
+            ing.on_transitions(&encode_transitions(2, other + 3, &batch(2, 4, 3)))
+                .unwrap(),
+            Accepted::Inserted(4)
+        );
+        assert_eq!(ing.actors[&2].gaps, 2);
+        // Every actor, when asked for all.
+        assert_eq!(ing.take_acks(true).len(), 2);
+    }
+
+    #[test]
+    fn held_batches_are_received_but_not_durable() {
+        // 1 sample per insert: after min size + tolerance inserts, batches are held.
+        let mut ing = Ingest::open(&cfg(1.0), 3, None).unwrap();
+        let mut last = (0, 0);
+        for seq in 0..10u64 {
+            ing.on_transitions(&acked(1, seq, seq as u32, 0)).unwrap();
+            if let Some(a) = ing.take_acks(false).pop() {
+                last = (a.received, a.durable);
+            }
+        }
+        let held = ing.pending_batches() as u64;
+        assert!(held > 0, "some batches held");
+        assert_eq!(ing.table.len() as u64, 4 * (10 - held));
+        assert_eq!(
+            last,
+            (9, 9 - held),
+            "all received, the held ones not durable"
+        );
+        while ing.pending_batches() > 0 {
+            ing.sample(20).unwrap();
+            ing.drain_pending().unwrap();
+        }
+        assert_eq!(
+            ing.take_acks(false),
+            vec![Ack {
+                actor: 1,
+                received: 9,
+                durable: 9
+            }]
+        );
+    }
+
     #[test]
     fn batches_wait_while_the_rate_limiter_holds_inserts_back() {
         // 1 sample per insert, min size 10, tolerance 20 inserts.
@@ -529,7 +687,7 @@ mod tests {
                 Accepted::Held(n) => held += n,
                 Accepted::Rejected => refused += 1,
                 Accepted::Inserted(_) => {}
-                Accepted::Duplicate => panic!("not a duplicate"),
+                other => panic!("not {other:?}"),
             }
             seq += 1;
         }

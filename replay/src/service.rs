@@ -40,6 +40,9 @@ fn zerr(e: impl std::fmt::Display) -> ReplayError {
 /// learner asks again).
 const QUERY_PATIENCE: Duration = Duration::from_secs(5);
 const FLOW_PERIOD: Duration = Duration::from_millis(100);
+/// Every actor's acknowledgement goes out this often even when nothing moved, so that an actor
+/// whose ack was lost, or that joined after a restart, hears where it stands.
+const ACK_ALL_PERIOD: Duration = Duration::from_secs(1);
 /// Most messages waiting for the serving loop (batches, priority updates, sample queries);
 /// at the default batch of 64 transitions, about 140 MB.
 pub const EVENT_QUEUE: usize = 4096;
@@ -90,6 +93,7 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
     let snapshot_every =
         Duration::try_from_secs_f64(cfg.replay.snapshot_every_s).unwrap_or(Duration::MAX);
     let mut rates = Rates::start(&ingest);
+    let mut last_ack_all = Instant::now();
 
     let mut iteration = Instant::now();
     while !shutdown.load(Ordering::SeqCst) {
@@ -115,6 +119,11 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
         queries.serve(&mut ingest, &links.sample_key);
         // Sampling may have released held-back inserts.
         ingest.drain_pending()?;
+        let all = last_ack_all.elapsed() >= ACK_ALL_PERIOD;
+        if all {
+            last_ack_all = Instant::now();
+        }
+        links.publish_acks(&mut ingest, all);
         if last_flow.elapsed() >= FLOW_PERIOD {
             last_flow = Instant::now();
             links.publish_flow(&ingest);
@@ -215,6 +224,7 @@ fn handle(
 struct Links {
     presence: Presence,
     flow: zenoh::pubsub::Publisher<'static>,
+    acks: Acks,
     _sampler: zenoh::query::Queryable<()>,
     _priorities: zenoh::pubsub::Subscriber<()>,
     _transitions: zenoh::pubsub::Subscriber<()>,
@@ -246,10 +256,22 @@ impl Links {
             .declare_publisher(keys.replay_flow())
             .wait()
             .map_err(zerr)?;
+        // Acknowledgements are cumulative, the next supersedes a lost one: a slow actor's link
+        // drops them rather than stall the serving loop.
+        let acks = session
+            .declare_publisher(keys.replay_acks())
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .wait()
+            .map_err(zerr)?;
         let presence = Presence::declare(&session, keys, Role::Replay, id)?;
         Ok(Links {
             presence,
             flow,
+            acks: Acks {
+                publisher: acks,
+                incarnation: unix_ms(),
+                sequence: 0,
+            },
             _sampler: sampler,
             _priorities: priorities,
             _transitions: transitions,
@@ -274,6 +296,35 @@ impl Links {
                 .put(body)
                 .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
                 .wait();
+        }
+    }
+}
+
+/// The acknowledgements' publisher, and this service's incarnation (its start time: an actor
+/// that sees it change resends what was not durable).
+struct Acks {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    incarnation: u64,
+    sequence: u64,
+}
+
+impl Links {
+    /// Publishes the acknowledgements owed (every actor's with `all`, and then even when there
+    /// is none, so that actors learn this service's incarnation).
+    fn publish_acks(&mut self, ingest: &mut Ingest, all: bool) {
+        let acks = ingest.take_acks(all);
+        if acks.is_empty() && !all {
+            return;
+        }
+        let a = &mut self.acks;
+        let message = Message::Acks(wire::AckBatch {
+            incarnation: a.incarnation,
+            acks,
+        });
+        let bytes = wire::encode(0, a.sequence, &message);
+        a.sequence += 1;
+        if let Err(e) = a.publisher.put(bytes).wait() {
+            tracing::debug!(error = %e, "acknowledgements not published");
         }
     }
 }

@@ -9,7 +9,8 @@ pub mod soak;
 
 use crate::cli::{ReplayBenchArgs, WeightsBenchArgs};
 use anyhow::{Context, Result};
-use latentdrive_common::config::{Config, NetMode};
+use latentdrive_actor::service::{AcksIn, new_outbox};
+use latentdrive_common::config::{Config, Delivery, NetMode};
 use latentdrive_common::keys::Keys;
 use latentdrive_common::net;
 use latentdrive_common::status::ReplayStatus;
@@ -18,7 +19,7 @@ use latentdrive_common::wire::{self, Limits, Message, WeightsMsg};
 use latentdrive_learner::dqn::{Dqn, DqnConfig, bench_updates};
 use latentdrive_learner::source::{RemoteReplay, SampleSource};
 use serde::Serialize;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, mpsc};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -184,9 +185,14 @@ pub fn replay(config: Config, args: ReplayBenchArgs) -> Result<()> {
         "colocated_batches_per_sec": colocated,
         "batch": cfg.learner.batch_size,
         "publishers": args.publishers,
+        "delivery": cfg.actor.delivery,
         "transitions_sent": ingest.sent,
         "transitions_accepted": ingest.accepted,
         "all_accepted": ingest.accepted == ingest.sent,
+        "refused_share": 1.0 - ingest.accepted as f64 / (ingest.sent as f64).max(1.0),
+        "ingest_seconds": ingest.seconds,
+        "messages_published": ingest.published,
+        "resends": ingest.resends,
         "requests_in_flight": cfg.learner.requests_in_flight,
         "next_batch_wait_ms_p50": sampled.wait_ms(0.5),
         "next_batch_wait_ms_p90": sampled.wait_ms(0.9),
@@ -210,13 +216,26 @@ pub fn replay(config: Config, args: ReplayBenchArgs) -> Result<()> {
 
 /// What the ingest phase measured.
 struct Ingested {
+    /// Transitions made, each counted once (resends are not).
     sent: u64,
     accepted: u64,
     per_sec: f64,
+    /// Messages published, resends included, and the times an outbox went back to resend.
+    published: u64,
+    resends: u64,
+    seconds: f64,
 }
 
-/// `--publishers` sessions publish batches of 64 transitions for `--seconds`; the rate is what
-/// the replay service's status says it accepted.
+/// How long the ingest phase waits, after its publishers stop making batches, for what they
+/// sent to be accepted.
+const INGEST_DRAIN: Duration = Duration::from_secs(60);
+/// At most once, the accepted count unchanged this long: the rest was dropped.
+const QUIET: Duration = Duration::from_secs(3);
+
+/// `--publishers` sessions make batches of `actor.publish_batch` transitions for `--seconds`
+/// and deliver them as actors do (`actor.delivery`: at least once, acknowledged, a full outbox
+/// waits); the rate is what the replay service accepted over the time from the first batch
+/// until the last was accepted (at least once, until every outbox is empty).
 fn ingest_phase(
     cfg: &Config,
     keys: &Keys,
@@ -224,58 +243,113 @@ fn ingest_phase(
     args: &ReplayBenchArgs,
     last_status: &std::sync::Mutex<Option<ReplayStatus>>,
 ) -> Result<Ingested> {
-    let batch = 64;
     let t0 = Instant::now();
-    let sent = Arc::new(AtomicU64::new(0));
     let mut pubs = Vec::new();
     for k in 0..args.publishers {
         let session = peer(cfg, None, Some(endpoint))?;
-        let key = keys.transitions(k as u32);
-        let sent = sent.clone();
-        let seconds = args.seconds;
+        let (cfg, keys, seconds) = (cfg.clone(), keys.clone(), args.seconds);
         // Each thread hands its session back: closing a session drops what its queues still
         // hold, so the sessions stay open until every transition is counted.
-        pubs.push(std::thread::spawn(move || -> Result<zenoh::Session> {
-            let publisher = session
-                .declare_publisher(key)
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .wait()
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
-            let data = transitions(k as u32, batch);
-            let start = Instant::now();
-            let mut seq = 0u64;
-            while start.elapsed().as_secs_f64() < seconds {
-                publisher
-                    .put(wire::encode_transitions(k as u32, seq, &data))
-                    .wait()
-                    .map_err(|e| anyhow::anyhow!("{e}"))?;
-                seq += 1;
-                sent.fetch_add(batch as u64, Ordering::SeqCst);
-            }
-            drop(publisher);
-            Ok(session)
-        }));
+        pubs.push(std::thread::spawn(
+            move || -> Result<(zenoh::Session, Published)> {
+                let published = publish(&session, &cfg, &keys, k as u32, seconds)?;
+                Ok((session, published))
+            },
+        ));
     }
     let mut sessions = Vec::new();
+    let mut total = Published::default();
     for p in pubs {
-        sessions.push(
-            p.join()
-                .map_err(|_| anyhow::anyhow!("publisher panicked"))??,
-        );
+        let (session, published) = p
+            .join()
+            .map_err(|_| anyhow::anyhow!("publisher panicked"))??;
+        sessions.push(session);
+        total.made += published.made;
+        total.messages += published.messages;
+        total.resends += published.resends;
     }
-    let total = sent.load(Ordering::SeqCst);
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while newest(last_status).env_steps < total && Instant::now() < deadline {
+    let at_least_once = cfg.actor.delivery == Delivery::AtLeastOnce;
+    // At least once, an empty outbox means accepted and durable: the time is taken now. At
+    // most once, the replay service's status says when the count stopped rising (its status
+    // comes each second; what was dropped never comes, so 3 s without a rise end the wait).
+    let mut seconds = t0.elapsed().as_secs_f64();
+    let deadline = Instant::now() + INGEST_DRAIN;
+    let (mut count, mut rose) = (newest(last_status).env_steps, Instant::now());
+    while count < total.made && Instant::now() < deadline && rose.elapsed() < QUIET {
         std::thread::sleep(Duration::from_millis(20));
+        let now = newest(last_status).env_steps;
+        if now != count {
+            (count, rose) = (now, Instant::now());
+        }
+    }
+    if !at_least_once {
+        seconds = (rose - t0).as_secs_f64();
     }
     drop(sessions);
-    let secs = t0.elapsed().as_secs_f64() - 1.0; // status arrives up to 1 s late
     let accepted = newest(last_status).env_steps;
     Ok(Ingested {
-        sent: total,
+        sent: total.made,
         accepted,
-        per_sec: accepted as f64 / secs.max(1e-3),
+        per_sec: accepted as f64 / seconds.max(1e-3),
+        published: total.messages,
+        resends: total.resends,
+        seconds,
     })
+}
+
+/// What one bench publisher did.
+#[derive(Default)]
+struct Published {
+    made: u64,
+    messages: u64,
+    resends: u64,
+}
+
+/// One publisher: an actor's outbox, fed a batch whenever it has room for `seconds`, then
+/// emptied (at least once: until everything is acknowledged as durable, within
+/// [`INGEST_DRAIN`]).
+fn publish(
+    session: &zenoh::Session,
+    cfg: &Config,
+    keys: &Keys,
+    id: u32,
+    seconds: f64,
+) -> Result<Published> {
+    let publisher = session
+        .declare_publisher(keys.transitions(id))
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let acks = AcksIn::subscribe(session, keys, id)?;
+    let mut outbox = new_outbox(cfg, id);
+    let data = transitions(id, cfg.actor.publish_batch);
+    let mut done = Published::default();
+    let start = Instant::now();
+    let drain_until = start + Duration::from_secs_f64(seconds) + INGEST_DRAIN;
+    loop {
+        let making = start.elapsed().as_secs_f64() < seconds;
+        if !making && (outbox.is_empty() || Instant::now() >= drain_until) {
+            break;
+        }
+        if making && !outbox.is_full() {
+            outbox.extend(data.iter().cloned());
+            done.made += data.len() as u64;
+        }
+        let now = Instant::now();
+        if let Some((replay, ack)) = acks.take() {
+            outbox.on_ack(replay, ack, now);
+        }
+        outbox.tick(now);
+        let sent = outbox.send(now, |bytes| publisher.put(bytes.to_vec()).wait());
+        let sent = sent.map_err(|e| anyhow::anyhow!("{e}"))?;
+        done.messages += sent;
+        if sent == 0 && (outbox.is_full() || !making) {
+            // Waiting for acknowledgements.
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+    done.resends = outbox.resends;
+    Ok(done)
 }
 
 /// What the sampling phase measured.

@@ -17,6 +17,13 @@ pub struct ActorConfig {
     /// Messages held while no replay service is alive; beyond this the oldest are dropped
     /// (and counted in the actor's status).
     pub outbox_batches: usize,
+    /// At least once (kept until acknowledged, resent, in order) or at most once.
+    pub delivery: Delivery,
+    /// At least once: most batches sent and not yet acknowledged as received.
+    pub window_batches: usize,
+    /// At least once: with batches unacknowledged and no acknowledgement for this long, ms,
+    /// send again from the first one not received.
+    pub resend_after_ms: u64,
     /// Model folder of the perception encoder.
     pub encoder: String,
     /// ε at the start (the paper's 0.9).
@@ -45,6 +52,17 @@ pub struct ActorConfig {
     pub augment_streaks: f64,
     /// Seed of episodes and exploration; each actor mixes in its id.
     pub seed: u64,
+}
+
+/// How an actor's batches reach the replay service.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Delivery {
+    /// Each batch is kept until the replay service acknowledges it as durable, resent after a
+    /// timeout or a restart of the service, taken in order and never twice.
+    AtLeastOnce,
+    /// Each batch is sent once: one lost in a cut or an overflow is counted, not resent.
+    AtMostOnce,
 }
 
 impl Default for ActorConfig {
@@ -81,6 +99,21 @@ impl ActorConfig {
             if !(0.0..=1.0).contains(&v) {
                 return Err(invalid(key, "must be in [0, 1]"));
             }
+        }
+        if self.window_batches == 0 || self.window_batches > self.outbox_batches {
+            return Err(invalid(
+                "actor.window_batches",
+                format!(
+                    "must be between 1 and actor.outbox_batches ({})",
+                    self.outbox_batches
+                ),
+            ));
+        }
+        if !(10..=600_000).contains(&self.resend_after_ms) {
+            return Err(invalid(
+                "actor.resend_after_ms",
+                "must be between 10 and 600000",
+            ));
         }
         if self.n_step == 0 || self.n_step > 32 {
             return Err(invalid("actor.n_step", "must be between 1 and 32"));

@@ -18,7 +18,7 @@ mod replay;
 mod run;
 mod sim;
 
-pub use actor::ActorConfig;
+pub use actor::{ActorConfig, Delivery};
 pub use collect::CollectConfig;
 pub use eval::{EVAL_SEEDS_END, EvalConfig, TRAINING_SEEDS_START};
 pub use learner::{LearnerConfig, MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH};
@@ -397,6 +397,12 @@ mod tests {
             ("[learner]\nhuber_delta = -1.0\n", "learner.huber_delta"),
             ("[learner]\nthreads = 0\n", "learner.threads"),
             ("[actor]\noutbox_batches = 0\n", "actor.outbox_batches"),
+            ("[actor]\nwindow_batches = 0\n", "actor.window_batches"),
+            (
+                "[actor]\noutbox_batches = 8\nwindow_batches = 9\n",
+                "actor.window_batches",
+            ),
+            ("[actor]\nresend_after_ms = 1\n", "actor.resend_after_ms"),
             ("[actor]\naugment_dark = -0.1\n", "actor.augment_dark"),
             ("[actor]\naugment_streaks = 2.0\n", "actor.augment_streaks"),
             ("[eval]\nepisodes = 0\n", "eval.episodes"),

@@ -2,9 +2,13 @@
 
 use super::bytes::{Reader, flag, widen};
 use super::error::WireError;
-use super::header::{HEADER_BYTES, Header, Kind, MAGIC, WIRE_VERSION};
+use super::header::{
+    FLAGS_OFFSET, HEADER_BYTES, Header, Kind, MAGIC, OLDEST_WIRE_VERSION, TRANSITION_FLAGS,
+    WIRE_VERSION,
+};
 use super::message::{
-    Limits, Message, PriorityUpdate, SampleBatch, SampleRequest, TransitionBatch, WeightsMsg,
+    AckBatch, Limits, Message, PriorityUpdate, SampleBatch, SampleRequest, TransitionBatch,
+    WeightsMsg,
 };
 use super::payload::Payload;
 
@@ -24,15 +28,27 @@ pub fn decode_header<'a>(
         return Err(WireError::BadMagic { found: magic });
     }
     let version = u16::from_le_bytes([head[4], head[5]]);
-    if version != WIRE_VERSION {
+    if !(OLDEST_WIRE_VERSION..=WIRE_VERSION).contains(&version) {
         return Err(WireError::UnsupportedVersion {
             found: version,
             supported: WIRE_VERSION,
         });
     }
     let kind = Kind::try_from(head[6])?;
-    if head[7] != 0 {
-        return Err(flag("header.reserved", head[7], 0));
+    let flags = head[FLAGS_OFFSET];
+    // Version 2 had neither flags nor acknowledgements.
+    let allowed = match (version, kind) {
+        (WIRE_VERSION, Kind::Transitions) => TRANSITION_FLAGS,
+        _ => 0,
+    };
+    if version < WIRE_VERSION && kind == Kind::Acks {
+        return Err(WireError::UnsupportedVersion {
+            found: version,
+            supported: WIRE_VERSION,
+        });
+    }
+    if flags & !allowed != 0 {
+        return Err(flag("header.flags", flags, 0));
     }
     let sender = u32::from_le_bytes([head[8], head[9], head[10], head[11]]);
     let sequence = u64::from_le_bytes(le(12));
@@ -54,6 +70,7 @@ pub fn decode_header<'a>(
             kind,
             sender,
             sequence,
+            flags,
         },
         payload,
     ))
@@ -91,6 +108,7 @@ pub fn decode(bytes: &[u8], limits: &Limits) -> Result<(Header, Message), WireEr
         Kind::SampleRequest => Message::SampleRequest(read_all(payload, limits)?),
         Kind::SampleBatch => Message::SampleBatch(read_all(payload, limits)?),
         Kind::Priorities => Message::Priorities(read_all(payload, limits)?),
+        Kind::Acks => Message::Acks(read_all(payload, limits)?),
     };
     Ok((header, message))
 }
@@ -129,5 +147,10 @@ pub fn decode_priorities(
     bytes: &[u8],
     limits: &Limits,
 ) -> Result<(Header, PriorityUpdate), WireError> {
+    decode_typed(bytes, limits)
+}
+
+/// Decodes a [`Kind::Acks`] message; any other kind is `WrongKind`.
+pub fn decode_acks(bytes: &[u8], limits: &Limits) -> Result<(Header, AckBatch), WireError> {
     decode_typed(bytes, limits)
 }

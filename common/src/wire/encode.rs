@@ -1,6 +1,6 @@
 //! Whole messages: the header and the payload into one exactly-sized allocation.
 
-use super::header::{HEADER_BYTES, Kind, MAGIC, WIRE_VERSION};
+use super::header::{FLAGS_OFFSET, HEADER_BYTES, Kind, MAGIC, TRANSITION_FLAGS, WIRE_VERSION};
 use super::message::Message;
 use super::payload::{transitions_payload_len, write_transitions};
 use crate::transition::Transition;
@@ -51,6 +51,14 @@ pub fn encode_transitions_into(
     write_header(out, Kind::Transitions, sender, sequence, payload_len);
     write_transitions(transitions, out);
     debug_assert_eq!(out.len(), HEADER_BYTES + payload_len);
+}
+
+/// Sets `flags` (of [`TRANSITION_FLAGS`](super::TRANSITION_FLAGS)) on an encoded transition
+/// message, in place; other bytes are left alone, as is a message too short to have a header.
+pub fn set_transition_flags(message: &mut [u8], flags: u8) {
+    if message.len() >= HEADER_BYTES && message[6] == Kind::Transitions as u8 {
+        message[FLAGS_OFFSET] |= flags & TRANSITION_FLAGS;
+    }
 }
 
 fn start(kind: Kind, sender: u32, sequence: u64, payload_len: usize) -> Vec<u8> {

@@ -88,7 +88,7 @@ pub enum WireError {
     /// not 0, `bootstrap_steps` 0).
     #[error("bad {field} value {value} in item {index}")]
     BadFlag {
-        /// The field (`header.reserved`, `done`, `bootstrap_steps`, `prev_action` (above
+        /// The field (`header.flags`, `done`, `bootstrap_steps`, `prev_action` (above
         /// `num_actions`), `weights.reserved`).
         field: &'static str,
         /// The value found.

@@ -7,12 +7,32 @@ use crate::transition::LATENT_DIM;
 
 /// The four bytes every message starts with.
 pub const MAGIC: [u8; 4] = *b"LDRV";
-/// The wire version this build writes and accepts.
+/// The wire version this build writes.
 ///
 /// Version 2: byte 519 of a transition record, reserved (0) in version 1, holds the previous
 /// action; 0 still means none, so the replay service's files of version-1 records read as
 /// transitions without one.
-pub const WIRE_VERSION: u16 = 2;
+///
+/// Version 3: header byte 7, reserved (0) in version 2, holds [`flags`](FLAG_ACKED) on
+/// transition messages, and kind 6 ([`Kind::Acks`]) is new. A version-2 message still decodes
+/// (as one without flags): an actor of the last release feeds this replay service, at most once.
+pub const WIRE_VERSION: u16 = 3;
+/// The oldest wire version this build accepts ([`WIRE_VERSION`] − 1: its messages are
+/// version-3 messages without flags or acknowledgements).
+pub const OLDEST_WIRE_VERSION: u16 = 2;
+/// Offset of the flags byte in the header.
+pub const FLAGS_OFFSET: usize = 7;
+/// Transition flag: the sender keeps this batch until it is acknowledged and resends what is
+/// not, so the receiver accepts its batches only in order (the next sequence number), and a
+/// batch it already holds is a resend, dropped.
+pub const FLAG_ACKED: u8 = 1;
+/// Transition flag, with [`FLAG_ACKED`]: the sender no longer holds the batches before this one
+/// (its outbox overflowed), so the receiver accepts the gap before it.
+pub const FLAG_RESYNC: u8 = 2;
+/// Every flag a transition message may carry; other kinds carry none.
+pub const TRANSITION_FLAGS: u8 = FLAG_ACKED | FLAG_RESYNC;
+/// Size of one acknowledgement (actor u32, received u64, durable u64).
+pub const ACK_BYTES: usize = 4 + 8 + 8;
 /// Size of the message header.
 pub const HEADER_BYTES: usize = 24;
 /// Size of one encoded [`Transition`](crate::transition::Transition).
@@ -40,16 +60,19 @@ pub enum Kind {
     SampleBatch = 4,
     /// Learner → replay: new priorities ([`PriorityUpdate`](super::PriorityUpdate)).
     Priorities = 5,
+    /// Replay → actors: the batches received and made durable ([`AckBatch`](super::AckBatch)).
+    Acks = 6,
 }
 
 impl Kind {
     /// Every kind, in wire order.
-    pub const ALL: [Kind; 5] = [
+    pub const ALL: [Kind; 6] = [
         Kind::Transitions,
         Kind::Weights,
         Kind::SampleRequest,
         Kind::SampleBatch,
         Kind::Priorities,
+        Kind::Acks,
     ];
 
     /// The kind for a header byte, if any.
@@ -60,6 +83,7 @@ impl Kind {
             3 => Some(Kind::SampleRequest),
             4 => Some(Kind::SampleBatch),
             5 => Some(Kind::Priorities),
+            6 => Some(Kind::Acks),
             _ => None,
         }
     }
@@ -72,6 +96,7 @@ impl Kind {
             Kind::SampleRequest => "sample_request",
             Kind::SampleBatch => "sample_batch",
             Kind::Priorities => "priorities",
+            Kind::Acks => "acks",
         }
     }
 }
@@ -91,4 +116,6 @@ pub struct Header {
     pub sender: u32,
     /// The sender's message counter, for detecting loss and reordering.
     pub sequence: u64,
+    /// [`FLAG_ACKED`], [`FLAG_RESYNC`] (transition messages only; 0 otherwise).
+    pub flags: u8,
 }

@@ -48,6 +48,27 @@ pub struct PriorityUpdate {
     pub updates: Vec<(u64, f32)>,
 }
 
+/// What the replay service holds of one actor's batches: sequence numbers as the actor wrote
+/// them (incarnation and counter, `crate::sequence`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Ack {
+    pub actor: u32,
+    /// The last batch received in order (held back or in the table).
+    pub received: u64,
+    /// The last batch that survives a crash of the replay service (in its log, or in the table
+    /// when it keeps none).
+    pub durable: u64,
+}
+
+/// The replay service's acknowledgements, to every actor at once.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct AckBatch {
+    /// Changes when the replay service restarts: what was received but not durable is gone.
+    pub incarnation: u64,
+    /// The actors whose figures changed (or all of them, about once a second).
+    pub acks: Vec<Ack>,
+}
+
 /// Any message.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Message {
@@ -61,6 +82,8 @@ pub enum Message {
     SampleBatch(SampleBatch),
     /// Kind 5.
     Priorities(PriorityUpdate),
+    /// Kind 6.
+    Acks(AckBatch),
 }
 
 impl Message {
@@ -72,6 +95,7 @@ impl Message {
             Message::SampleRequest(_) => Kind::SampleRequest,
             Message::SampleBatch(_) => Kind::SampleBatch,
             Message::Priorities(_) => Kind::Priorities,
+            Message::Acks(_) => Kind::Acks,
         }
     }
 }
@@ -97,6 +121,12 @@ impl From<SampleRequest> for Message {
 impl From<SampleBatch> for Message {
     fn from(m: SampleBatch) -> Message {
         Message::SampleBatch(m)
+    }
+}
+
+impl From<AckBatch> for Message {
+    fn from(m: AckBatch) -> Message {
+        Message::Acks(m)
     }
 }
 

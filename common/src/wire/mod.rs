@@ -11,7 +11,7 @@
 //! | 0      | 4    | magic       | `b"LDRV"`                                     |
 //! | 4      | 2    | version     | u16, [`WIRE_VERSION`]                         |
 //! | 6      | 1    | kind        | u8, [`Kind`]                                  |
-//! | 7      | 1    | reserved    | must be 0                                     |
+//! | 7      | 1    | flags       | transitions: [`FLAG_ACKED`] \| [`FLAG_RESYNC`]; others 0 |
 //! | 8      | 4    | sender      | u32                                           |
 //! | 12     | 8    | sequence    | u64, bit layout in [`crate::sequence`]        |
 //! | 20     | 4    | payload_len | u32, must equal the bytes after the header    |
@@ -25,6 +25,7 @@
 //! | 3 `SampleRequest` | request_id u64, batch_size u32                                       |
 //! | 4 `SampleBatch`   | request_id u64, count u32, `count` × (key u64, probability f64, weight f32, transition record) |
 //! | 5 `Priorities`    | count u32, `count` × (key u64, priority f32)                         |
+//! | 6 `Acks`          | incarnation u64, count u32, `count` × (actor u32, received u64, durable u64) |
 //!
 //! Transition record ([`TRANSITION_BYTES`] = 544 bytes):
 //!
@@ -42,7 +43,9 @@
 //! | 528    | 8    | episode         | u64                |
 //! | 536    | 8    | policy_version  | u64                |
 //!
-//! Decoding checks, in order: the header (length, magic, version, kind, reserved byte), the
+//! Version 2 messages (no flags, no kind 6) still decode: [`OLDEST_WIRE_VERSION`].
+//!
+//! Decoding checks, in order: the header (length, magic, version, kind, flags), the
 //! total size against [`Limits::max_bytes`], the declared payload length against the bytes
 //! present, then the payload: item counts against [`Limits::max_items`] and against the bytes
 //! present (before anything is allocated), flags, action range and finiteness of every float.
@@ -65,17 +68,19 @@ mod payload;
 mod record;
 
 pub use decode::{
-    decode, decode_header, decode_priorities, decode_sample_batch, decode_sample_request,
-    decode_transitions, decode_weights,
+    decode, decode_acks, decode_header, decode_priorities, decode_sample_batch,
+    decode_sample_request, decode_transitions, decode_weights,
 };
-pub use encode::{encode, encode_transitions, encode_transitions_into};
+pub use encode::{encode, encode_transitions, encode_transitions_into, set_transition_flags};
 pub use error::{WireError, WireStats};
 pub use header::{
-    HEADER_BYTES, Header, Kind, MAGIC, PRIORITY_BYTES, SAMPLE_REQUEST_BYTES,
-    SAMPLED_TRANSITION_BYTES, TRANSITION_BYTES, WEIGHTS_FIXED_BYTES, WIRE_VERSION,
+    ACK_BYTES, FLAG_ACKED, FLAG_RESYNC, FLAGS_OFFSET, HEADER_BYTES, Header, Kind, MAGIC,
+    OLDEST_WIRE_VERSION, PRIORITY_BYTES, SAMPLE_REQUEST_BYTES, SAMPLED_TRANSITION_BYTES,
+    TRANSITION_BYTES, TRANSITION_FLAGS, WEIGHTS_FIXED_BYTES, WIRE_VERSION,
 };
 pub use message::{
-    Limits, Message, PriorityUpdate, SampleBatch, SampleRequest, TransitionBatch, WeightsMsg,
+    Ack, AckBatch, Limits, Message, PriorityUpdate, SampleBatch, SampleRequest, TransitionBatch,
+    WeightsMsg,
 };
 pub use record::{put_transition, read_transition_record};
 

@@ -3,11 +3,12 @@
 use super::bytes::{Reader, put_count, widen};
 use super::error::WireError;
 use super::header::{
-    HEADER_BYTES, Kind, PRIORITY_BYTES, SAMPLE_REQUEST_BYTES, SAMPLED_TRANSITION_BYTES,
+    ACK_BYTES, HEADER_BYTES, Kind, PRIORITY_BYTES, SAMPLE_REQUEST_BYTES, SAMPLED_TRANSITION_BYTES,
     TRANSITION_BYTES, WEIGHTS_FIXED_BYTES,
 };
 use super::message::{
-    Limits, Message, PriorityUpdate, SampleBatch, SampleRequest, TransitionBatch, WeightsMsg,
+    Ack, AckBatch, Limits, Message, PriorityUpdate, SampleBatch, SampleRequest, TransitionBatch,
+    WeightsMsg,
 };
 use super::record::{read_transition, write_transition};
 use crate::transition::{SampledTransition, Transition};
@@ -31,6 +32,7 @@ impl Message {
             Message::SampleRequest(m) => m.payload_len(),
             Message::SampleBatch(m) => m.payload_len(),
             Message::Priorities(m) => m.payload_len(),
+            Message::Acks(m) => m.payload_len(),
         }
     }
 
@@ -46,6 +48,7 @@ impl Message {
             Message::SampleRequest(m) => m.write_payload(out),
             Message::SampleBatch(m) => m.write_payload(out),
             Message::Priorities(m) => m.write_payload(out),
+            Message::Acks(m) => m.write_payload(out),
         }
     }
 }
@@ -250,5 +253,41 @@ impl Payload for PriorityUpdate {
             updates.push((key, priority));
         }
         Ok(PriorityUpdate { updates })
+    }
+}
+
+impl AckBatch {
+    /// Size of the encoded payload.
+    pub fn payload_len(&self) -> usize {
+        8 + 4 + self.acks.len() * ACK_BYTES
+    }
+}
+
+impl Payload for AckBatch {
+    const KIND: Kind = Kind::Acks;
+
+    fn write_payload(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.incarnation.to_le_bytes());
+        put_count(out, self.acks.len());
+        for a in &self.acks {
+            out.extend_from_slice(&a.actor.to_le_bytes());
+            out.extend_from_slice(&a.received.to_le_bytes());
+            out.extend_from_slice(&a.durable.to_le_bytes());
+        }
+    }
+
+    fn read_payload(r: &mut Reader<'_>, limits: &Limits) -> Result<Self, WireError> {
+        r.need(8)?;
+        let incarnation = r.u64()?;
+        let count = r.count(limits, ACK_BYTES)?;
+        let mut acks = Vec::with_capacity(count);
+        for _ in 0..count {
+            acks.push(Ack {
+                actor: r.u32()?,
+                received: r.u64()?,
+                durable: r.u64()?,
+            });
+        }
+        Ok(AckBatch { incarnation, acks })
     }
 }

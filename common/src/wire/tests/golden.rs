@@ -31,7 +31,7 @@ fn transition_layout_is_as_documented() {
     let bytes = encode_transitions(0xAABB_CCDD, 0x0011_2233_4455_6677, &[t.clone()]);
     assert_eq!(bytes.len(), HEADER_BYTES + 4 + TRANSITION_BYTES);
     assert_eq!(&bytes[0..4], b"LDRV");
-    assert_eq!(&bytes[4..6], &[2, 0]);
+    assert_eq!(&bytes[4..6], &[3, 0]);
     assert_eq!(bytes[6], 1);
     assert_eq!(bytes[7], 0);
     assert_eq!(&bytes[8..12], &[0xDD, 0xCC, 0xBB, 0xAA]);
@@ -156,6 +156,47 @@ fn other_layouts_are_as_documented() {
     assert_eq!(&s[44..52], &0.25f64.to_le_bytes());
     assert_eq!(&s[52..56], &0.5f32.to_le_bytes());
     assert_eq!(s[56 + 518], 1, "bootstrap_steps of the record");
+    let a = encode(
+        0,
+        3,
+        &AckBatch {
+            incarnation: 0x0102,
+            acks: vec![Ack {
+                actor: 7,
+                received: 0x0A0B,
+                durable: 0x0A09,
+            }],
+        }
+        .into(),
+    );
+    assert_eq!(a[6], 6);
+    assert_eq!(ACK_BYTES, 20);
+    assert_eq!(&a[20..24], &32u32.to_le_bytes());
+    assert_eq!(
+        &a[24..],
+        &[
+            2, 1, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 7, 0, 0, 0, 0x0B, 0x0A, 0, 0, 0, 0, 0, 0, 0x09,
+            0x0A, 0, 0, 0, 0, 0, 0
+        ]
+    );
+}
+
+/// Header byte 7: the flags of an acknowledged sender, set in place on an encoded batch.
+#[test]
+fn transition_flags_are_byte_7_and_only_transitions_carry_them() {
+    let mut t = encode_transitions(1, 2, &[Transition::zeroed()]);
+    set_transition_flags(&mut t, FLAG_ACKED);
+    assert_eq!(t[7], 1);
+    set_transition_flags(&mut t, FLAG_RESYNC);
+    assert_eq!(t[7], 3);
+    let (h, _) = decode_transitions(&t, &Limits::default()).unwrap();
+    assert_eq!(h.flags, FLAG_ACKED | FLAG_RESYNC);
+    // Nothing but the transition flags, and only on transitions.
+    set_transition_flags(&mut t, 0xF0);
+    assert_eq!(t[7], 3);
+    let mut p = encode(1, 2, &PriorityUpdate::default().into());
+    set_transition_flags(&mut p, FLAG_ACKED);
+    assert_eq!(p[7], 0);
 }
 
 #[test]

@@ -120,6 +120,24 @@ fn sample_batch(max: usize) -> impl Strategy<Value = SampleBatch> {
         .prop_map(|(request_id, items)| SampleBatch { request_id, items })
 }
 
+fn ack_batch(max: usize) -> impl Strategy<Value = AckBatch> {
+    (
+        any::<u64>(),
+        prop::collection::vec((any::<u32>(), any::<u64>(), any::<u64>()), 0..=max),
+    )
+        .prop_map(|(incarnation, acks)| AckBatch {
+            incarnation,
+            acks: acks
+                .into_iter()
+                .map(|(actor, received, durable)| Ack {
+                    actor,
+                    received,
+                    durable,
+                })
+                .collect(),
+        })
+}
+
 fn priority_update() -> impl Strategy<Value = PriorityUpdate> {
     prop::collection::vec((any::<u64>(), finite_f32()), 0..64)
         .prop_map(|updates| PriorityUpdate { updates })
@@ -133,6 +151,7 @@ fn message() -> impl Strategy<Value = Message> {
         sample_request().prop_map(Message::from),
         sample_batch(3).prop_map(Message::from),
         priority_update().prop_map(Message::from),
+        ack_batch(3).prop_map(Message::from),
     ]
 }
 
@@ -144,6 +163,7 @@ fn decode_both(bytes: &[u8], limits: &Limits, kind: Kind) -> Result<(Header, Mes
         Kind::SampleRequest => decode_sample_request(bytes, limits).map(|(h, m)| (h, m.into())),
         Kind::SampleBatch => decode_sample_batch(bytes, limits).map(|(h, m)| (h, m.into())),
         Kind::Priorities => decode_priorities(bytes, limits).map(|(h, m)| (h, m.into())),
+        Kind::Acks => decode_acks(bytes, limits).map(|(h, m)| (h, m.into())),
     };
     let generic = decode(bytes, limits);
     assert_eq!(typed, generic, "typed helper and decode disagree");
@@ -160,7 +180,8 @@ fn check_round_trip(sender: u32, sequence: u64, message: Message) -> Result<(), 
         Header {
             kind: message.kind(),
             sender,
-            sequence
+            sequence,
+            flags: 0,
         }
     );
     prop_assert_eq!(&decoded, &message);

@@ -93,7 +93,7 @@ proptest! {
     }
 
     #[test]
-    fn wrong_version_is_rejected(msg in message(), version in any::<u16>().prop_filter("not ours", |v| *v != WIRE_VERSION)) {
+    fn wrong_version_is_rejected(msg in message(), version in any::<u16>().prop_filter("not ours", |v| !(OLDEST_WIRE_VERSION..=WIRE_VERSION).contains(v))) {
         let mut bytes = encode(1, 2, &msg);
         bytes[4..6].copy_from_slice(&version.to_le_bytes());
         prop_assert_eq!(
@@ -124,13 +124,36 @@ proptest! {
     }
 
     #[test]
-    fn header_reserved_byte_must_be_zero(msg in message(), value in 1u8..=u8::MAX) {
+    fn header_flags_are_checked(msg in message(), value in 1u8..=u8::MAX) {
         let mut bytes = encode(1, 2, &msg);
-        bytes[7] = value;
-        prop_assert_eq!(
-            decode_both(&bytes, &Limits::default(), msg.kind()).unwrap_err(),
-            WireError::BadFlag { field: "header.reserved", value, index: 0 }
-        );
+        bytes[FLAGS_OFFSET] = value;
+        let got = decode_both(&bytes, &Limits::default(), msg.kind());
+        if msg.kind() == Kind::Transitions && value & !TRANSITION_FLAGS == 0 {
+            // The transition flags: the message decodes, and carries them.
+            let (header, decoded) = got.unwrap();
+            prop_assert_eq!(header.flags, value);
+            prop_assert_eq!(decoded, msg);
+        } else {
+            prop_assert_eq!(got.unwrap_err(), WireError::BadFlag { field: "header.flags", value, index: 0 });
+        }
+    }
+
+    #[test]
+    fn a_version_2_message_decodes_without_flags(msg in message(), value in 1u8..=u8::MAX) {
+        let mut bytes = encode(1, 2, &msg);
+        bytes[4..6].copy_from_slice(&OLDEST_WIRE_VERSION.to_le_bytes());
+        let got = decode_both(&bytes, &Limits::default(), msg.kind());
+        if msg.kind() == Kind::Acks {
+            // Version 2 had no acknowledgements.
+            prop_assert_eq!(got.unwrap_err(), WireError::UnsupportedVersion { found: 2, supported: WIRE_VERSION });
+        } else {
+            prop_assert_eq!(got.unwrap().1, msg.clone());
+            bytes[FLAGS_OFFSET] = value;
+            prop_assert_eq!(
+                decode_both(&bytes, &Limits::default(), msg.kind()).unwrap_err(),
+                WireError::BadFlag { field: "header.flags", value, index: 0 }
+            );
+        }
     }
 
     #[test]
