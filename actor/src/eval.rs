@@ -3,6 +3,7 @@
 //! recorded to MCAP (RGB, labels, and per step the steering, reward and pose) for Foxglove.
 
 use crate::agent::{EpisodeTally, is_success};
+use crate::world::frames_for;
 use latentdrive_common::config::{Config, TrackKind, Weather};
 use latentdrive_common::transition::LATENT_DIM;
 use latentdrive_perception::LatentEncoder;
@@ -197,6 +198,8 @@ struct Lane {
     /// Whether it stepped since it was last booked.
     stepped: bool,
     latents: Vec<f32>,
+    /// The label images in the class colours, for an encoder that reads them.
+    labels: Vec<u8>,
     /// Each environment's action before its current frame (`None` at an episode's start).
     previous: Vec<Option<u8>>,
     /// The policy's input rows, when it sees the previous action.
@@ -241,6 +244,7 @@ impl Lane {
                         active: Vec::new(),
                         stepped: false,
                         latents: Vec::new(),
+                        labels: Vec::new(),
                         previous: Vec::new(),
                         inputs: Vec::new(),
                         actions: Vec::new(),
@@ -274,8 +278,8 @@ impl Lane {
             return;
         }
         let n = self.scenarios.len();
-        e.encoder
-            .encode_into(self.env.rgb_batch(), n, &mut self.latents);
+        let frames = frames_for(e.encoder.reads_labels(), &self.env, &mut self.labels);
+        e.encoder.encode_into(frames, n, &mut self.latents);
         debug_assert_eq!(self.latents.len(), n * LATENT_DIM);
         e.policy.greedy_after_into(
             &self.latents,
@@ -423,8 +427,9 @@ pub fn drive_snapshots(
     let mut shots = Vec::new();
     let every = every.max(1);
     let (mut previous, mut inputs, mut greedy) = (None, Vec::new(), Vec::new());
+    let mut labels = Vec::new();
     loop {
-        let latent = encoder.encode(env.rgb_batch(), 1);
+        let latent = encoder.encode(frames_for(encoder.reads_labels(), &env, &mut labels), 1);
         policy.greedy_after_into(&latent, &[previous], &mut inputs, &mut greedy);
         let action = greedy[0];
         previous = Some(action as u8);

@@ -9,9 +9,15 @@
 //! training frames (perception's low-light and streak augmentations), each env drawing from its
 //! own random stream: the frames the envs show stay as rendered, and lanes and restarts still
 //! change nothing.
+//!
+//! An encoder whose manifest says it reads labels (the label autoencoder,
+//! `models/encoder-ceiling`) sees each env's true label image in the class colours instead of
+//! its camera: the privileged driver, whose latent is what a perfect perception would give
+//! (the same in every weather). Frame changes do not apply to labels.
 
 use crate::agent::{Agent, Ended};
 use latentdrive_common::Rng;
+use latentdrive_common::classes::colorize_into;
 use latentdrive_common::config::Config;
 use latentdrive_common::net::Clock;
 use latentdrive_common::status::ActorTimes;
@@ -32,8 +38,52 @@ pub struct World {
     /// Each lane's latents, flat.
     flat: [Vec<f32>; 2],
     rgb: Vec<u8>,
-    /// What the encoder's frames go through first, when the config asks for changes.
-    changes: Option<FrameChanges>,
+    /// What the encoder is shown of each env.
+    view: View,
+}
+
+/// What the encoder is shown: the camera (changed first, when the config asks for changes),
+/// or the label image in the class colours, built into a buffer per lane.
+enum View {
+    Camera(Option<FrameChanges>),
+    Labels([Vec<u8>; 2]),
+}
+
+impl View {
+    fn of(cfg: &Config, scenarios: &[Scenario], encoder: &LatentEncoder) -> View {
+        if encoder.reads_labels() {
+            View::Labels([Vec::new(), Vec::new()])
+        } else {
+            View::Camera(FrameChanges::of(cfg, scenarios))
+        }
+    }
+
+    /// What the encoder sees of `lane`'s frames (envs `envs` of the world), in buffer `slot`.
+    fn of_lane<'a>(
+        &'a mut self,
+        lane: &'a VecEnv,
+        envs: std::ops::Range<usize>,
+        slot: usize,
+    ) -> &'a [u8] {
+        match self {
+            View::Camera(changes) => seen(changes, lane.rgb_batch(), envs, slot),
+            View::Labels(frames) => frames_for(true, lane, &mut frames[slot]),
+        }
+    }
+}
+
+/// The frames an encoder reads of `env`'s environments, in order: their cameras, or with
+/// `labels` (an encoder that reads labels) their label images in the class colours, built in
+/// `buf`.
+pub fn frames_for<'a>(labels: bool, env: &'a VecEnv, buf: &'a mut Vec<u8>) -> &'a [u8] {
+    if !labels {
+        return env.rgb_batch();
+    }
+    buf.clear();
+    for j in 0..env.len() {
+        colorize_into(env.labels(j), buf);
+    }
+    buf
 }
 
 /// The training frames' changes before they are encoded: each env's own random stream and
@@ -99,13 +149,14 @@ impl World {
             .chunks(first.max(1))
             .map(|own| VecEnv::new(cfg.sim.clone(), own, Some(gpu.clone())))
             .collect::<Result<Vec<_>, _>>()?;
+        let view = View::of(cfg, scenarios, &encoder);
         let mut world = World {
             lanes,
             encoder,
             infos: Vec::with_capacity(n),
             flat: [Vec::new(), Vec::new()],
             rgb: Vec::new(),
-            changes: FrameChanges::of(cfg, scenarios),
+            view,
         };
         world.gather_infos();
         Ok(world)
@@ -148,6 +199,12 @@ impl World {
         self.lanes[k].rgb(j)
     }
 
+    /// Environment `i`'s latest label image (class ids).
+    pub fn labels(&self, i: usize) -> &[u8] {
+        let (k, j) = self.locate(i);
+        self.lanes[k].labels(j)
+    }
+
     /// The latents of the frames the envs show now.
     pub fn latents_now(&mut self) -> Vec<Latent> {
         let mut out = Vec::new();
@@ -186,8 +243,8 @@ impl World {
         for (slot, (lane, flat)) in self.lanes.iter().zip(&mut self.flat).enumerate() {
             let envs = first..first + lane.len();
             first = envs.end;
-            let rgb = seen(&mut self.changes, lane.rgb_batch(), envs, slot);
-            self.encoder.encode_into(rgb, lane.len(), flat);
+            let frames = self.view.of_lane(lane, envs, slot);
+            self.encoder.encode_into(frames, lane.len(), flat);
             append_latents(flat, into);
         }
     }
@@ -219,18 +276,19 @@ impl World {
         a.step(first)?;
         clock.lap(&mut time.render_ms);
         let [flat_a, flat_b] = &mut self.flat;
-        let (encoder, changes) = (&self.encoder, &mut self.changes);
+        let (encoder, view) = (&self.encoder, &mut self.view);
+        let lane_a: &VecEnv = a;
         let (stepped, ()) = rayon::join(
             || b.step(second),
             || {
-                let rgb = seen(changes, a.rgb_batch(), 0..a.len(), 0);
-                encoder.encode_into(rgb, a.len(), flat_a)
+                let frames = view.of_lane(lane_a, 0..lane_a.len(), 0);
+                encoder.encode_into(frames, lane_a.len(), flat_a)
             },
         );
         stepped?;
         clock.lap(&mut time.overlap_ms);
-        let rgb = seen(changes, b.rgb_batch(), a.len()..a.len() + b.len(), 1);
-        encoder.encode_into(rgb, b.len(), flat_b);
+        let frames = view.of_lane(b, a.len()..a.len() + b.len(), 1);
+        encoder.encode_into(frames, b.len(), flat_b);
         into.clear();
         append_latents(flat_a, into);
         append_latents(flat_b, into);
@@ -266,11 +324,17 @@ impl World {
         self.rgb.clear();
         for e in ended {
             let (k, j) = self.locate(e.env);
-            self.rgb.extend_from_slice(self.lanes[k].rgb(j));
+            match self.view {
+                View::Camera(_) => self.rgb.extend_from_slice(self.lanes[k].rgb(j)),
+                View::Labels(_) => colorize_into(self.lanes[k].labels(j), &mut self.rgb),
+            }
         }
         let flat = &mut self.flat[0];
-        let rgb = seen(&mut self.changes, &self.rgb, ended.iter().map(|e| e.env), 0);
-        self.encoder.encode_into(rgb, ended.len(), flat);
+        let frames = match &mut self.view {
+            View::Camera(changes) => seen(changes, &self.rgb, ended.iter().map(|e| e.env), 0),
+            View::Labels(_) => &self.rgb,
+        };
+        self.encoder.encode_into(frames, ended.len(), flat);
         for (e, latent) in ended.iter().zip(flat.chunks_exact(LATENT_DIM)) {
             let mut l = [0f32; LATENT_DIM];
             l.copy_from_slice(latent);

@@ -96,3 +96,47 @@ fn two_lanes_as_one(mut cfg: Config) {
     assert!(restarts >= 5, "only {restarts} episodes ended");
     assert!(time.overlap_ms > 0.0);
 }
+
+/// The label autoencoder's encoder (`models/encoder-ceiling`, whose manifest reads labels) is
+/// shown each env's true label image in the class colours: its latents are the encoder's of
+/// those images, and the same in clear weather and at night (labels do not change with the
+/// weather; the camera does).
+#[test]
+fn an_encoder_that_reads_labels_sees_the_label_images_whatever_the_weather() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let ceiling = || LatentEncoder::load(&root.join("models/encoder-ceiling")).unwrap();
+    assert!(ceiling().reads_labels());
+    assert!(
+        !LatentEncoder::load(&root.join("models/encoder-default"))
+            .unwrap()
+            .reads_labels()
+    );
+    let gpu = Gpu::new().unwrap();
+    let mut latents = Vec::new();
+    for weather in [
+        latentdrive_common::config::Weather::Clear,
+        latentdrive_common::config::Weather::Night,
+    ] {
+        let mut cfg = Config::default();
+        cfg.actor.envs = 3;
+        cfg.sim.weather = weather;
+        let agent = Agent::new(&cfg, 0);
+        let mut w = World::new(&cfg, &agent.first_scenarios(), ceiling(), gpu.clone()).unwrap();
+        let now = w.latents_now();
+        let encoder = ceiling();
+        for (i, latent) in now.iter().enumerate() {
+            let labels = latentdrive_common::classes::colorize(w.labels(i));
+            // One image alone against a lane's batch: the same up to the matrix products'
+            // rounding.
+            let alone = encoder.encode(&labels, 1);
+            let off = latent.iter().zip(&alone).map(|(a, b)| (a - b).abs());
+            assert!(off.fold(0f32, f32::max) < 1e-4, "env {i}");
+        }
+        latents.push((now, w.rgb(0).to_vec()));
+    }
+    assert_eq!(
+        latents[0].0, latents[1].0,
+        "the same latents in clear and at night"
+    );
+    assert_ne!(latents[0].1, latents[1].1, "though the cameras differ");
+}

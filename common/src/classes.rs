@@ -94,10 +94,15 @@ impl Class {
 /// Ids outside the table are drawn white so that they stand out.
 pub fn colorize(labels: &[u8]) -> Vec<u8> {
     let mut out = Vec::with_capacity(labels.len() * 3);
+    colorize_into(labels, &mut out);
+    out
+}
+
+/// As [`colorize`], appended to `out` (no allocation once it has the capacity).
+pub fn colorize_into(labels: &[u8], out: &mut Vec<u8>) {
     for &id in labels {
         out.extend_from_slice(&Class::from_id(id).map_or([255, 255, 255], Class::color));
     }
-    out
 }
 
 #[cfg(test)]

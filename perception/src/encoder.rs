@@ -97,6 +97,14 @@ impl LatentEncoder {
         rayon::current_num_threads()
     }
 
+    /// Whether it reads label images in the class colours (the label autoencoder's encoder),
+    /// not the camera: its manifest's `reads`.
+    pub fn reads_labels(&self) -> bool {
+        self.manifest
+            .as_ref()
+            .is_some_and(|m| m.reads == latentdrive_common::config::PerceptionInput::Labels)
+    }
+
     /// `batch` HWC RGB images → `batch × 64` latents, row-major.
     pub fn encode(&self, rgb: &[u8], batch: usize) -> Vec<f32> {
         if batch == 0 {
