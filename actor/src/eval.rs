@@ -3,11 +3,11 @@
 //! recorded to MCAP (RGB, labels, and per step the steering, reward and pose) for Foxglove.
 
 use crate::agent::{EpisodeTally, is_success};
-use crate::world::frames_for;
 use latentdrive_common::config::{Config, TrackKind, Weather};
 use latentdrive_common::transition::LATENT_DIM;
 use latentdrive_perception::LatentEncoder;
 use latentdrive_perception::dataset::{DatasetError, DatasetWriter};
+use latentdrive_perception::encoder::env_frames;
 use latentdrive_policy::QPolicy;
 use latentdrive_sim::{Gpu, Scenario, SimError, StepInfo, VecEnv};
 use serde::{Deserialize, Serialize};
@@ -278,7 +278,7 @@ impl Lane {
             return;
         }
         let n = self.scenarios.len();
-        let frames = frames_for(e.encoder.reads_labels(), &self.env, &mut self.labels);
+        let frames = env_frames(e.encoder.reads_labels(), &self.env, &mut self.labels);
         e.encoder.encode_into(frames, n, &mut self.latents);
         debug_assert_eq!(self.latents.len(), n * LATENT_DIM);
         e.policy.greedy_after_into(
@@ -429,7 +429,7 @@ pub fn drive_snapshots(
     let (mut previous, mut inputs, mut greedy) = (None, Vec::new(), Vec::new());
     let mut labels = Vec::new();
     loop {
-        let latent = encoder.encode(frames_for(encoder.reads_labels(), &env, &mut labels), 1);
+        let latent = encoder.encode(env_frames(encoder.reads_labels(), &env, &mut labels), 1);
         policy.greedy_after_into(&latent, &[previous], &mut inputs, &mut greedy);
         let action = greedy[0];
         previous = Some(action as u8);

@@ -24,6 +24,7 @@ use latentdrive_common::status::ActorTimes;
 use latentdrive_common::transition::{LATENT_DIM, Latent};
 use latentdrive_perception::LatentEncoder;
 use latentdrive_perception::augment::Extra;
+use latentdrive_perception::encoder::env_frames;
 use latentdrive_sim::{Episode, Gpu, RGB_BYTES, Scenario, SimError, StepInfo, VecEnv};
 use std::sync::Arc;
 
@@ -67,23 +68,9 @@ impl View {
     ) -> &'a [u8] {
         match self {
             View::Camera(changes) => seen(changes, lane.rgb_batch(), envs, slot),
-            View::Labels(frames) => frames_for(true, lane, &mut frames[slot]),
+            View::Labels(frames) => env_frames(true, lane, &mut frames[slot]),
         }
     }
-}
-
-/// The frames an encoder reads of `env`'s environments, in order: their cameras, or with
-/// `labels` (an encoder that reads labels) their label images in the class colours, built in
-/// `buf`.
-pub fn frames_for<'a>(labels: bool, env: &'a VecEnv, buf: &'a mut Vec<u8>) -> &'a [u8] {
-    if !labels {
-        return env.rgb_batch();
-    }
-    buf.clear();
-    for j in 0..env.len() {
-        colorize_into(env.labels(j), buf);
-    }
-    buf
 }
 
 /// The training frames' changes before they are encoded: each env's own random stream and

@@ -5,7 +5,8 @@ use crate::model::{Encoder, LATENT, Widths};
 use crate::store::{Manifest, Naming, StoreError, load_weights};
 use burn::module::Module;
 use burn::prelude::*;
-use latentdrive_sim::{IMAGE_SIZE, LABEL_BYTES, RGB_BYTES};
+use latentdrive_common::classes::colorize_into;
+use latentdrive_sim::{IMAGE_SIZE, LABEL_BYTES, RGB_BYTES, VecEnv};
 use std::path::Path;
 
 /// The neural-network device: burn's first enabled backend, GPUs before CPUs, unless
@@ -45,6 +46,20 @@ pub fn rgb_to_tensor(rgb: &[u8], batch: usize, device: &Device) -> Tensor<4> {
     }
     let s = IMAGE_SIZE as usize;
     Tensor::from_data(TensorData::new(out, [batch, 3, s, s]), device)
+}
+
+/// The frames an encoder reads of `env`'s environments, in order: their cameras, or with
+/// `labels` (an encoder that [reads labels](LatentEncoder::reads_labels)) their label images in
+/// the class colours, built in `buf`.
+pub fn env_frames<'a>(labels: bool, env: &'a VecEnv, buf: &'a mut Vec<u8>) -> &'a [u8] {
+    if !labels {
+        return env.rgb_batch();
+    }
+    buf.clear();
+    for j in 0..env.len() {
+        colorize_into(env.labels(j), buf);
+    }
+    buf
 }
 
 /// An encoder ready for inference: [`LatentEncoder::encode`] runs the inference path

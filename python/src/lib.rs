@@ -8,6 +8,7 @@
 
 use latentdrive_common::config::Config;
 use latentdrive_perception::LatentEncoder;
+use latentdrive_perception::encoder::env_frames;
 use latentdrive_policy::folder;
 use latentdrive_sim::{Gpu, Scenario, StepInfo, VecEnv};
 use pyo3::exceptions::{PyIndexError, PyRuntimeError, PyValueError};
@@ -22,6 +23,8 @@ struct Sim {
     config: Config,
     encoder: Option<LatentEncoder>,
     latents: Vec<f32>,
+    /// The label images in the class colours, for an encoder that reads them.
+    labels: Vec<u8>,
 }
 
 fn value_error(e: impl std::fmt::Display) -> PyErr {
@@ -60,6 +63,7 @@ impl Sim {
             config,
             encoder,
             latents: Vec::new(),
+            labels: Vec::new(),
         })
     }
 
@@ -97,7 +101,9 @@ impl Sim {
         let Some(encoder) = &self.encoder else {
             return Err(value_error("this Sim was made without an encoder"));
         };
-        encoder.encode_into(self.env.rgb_batch(), self.env.len(), &mut self.latents);
+        // The camera, or the label images for the label autoencoder's encoder.
+        let frames = env_frames(encoder.reads_labels(), &self.env, &mut self.labels);
+        encoder.encode_into(frames, self.env.len(), &mut self.latents);
         let bytes: Vec<u8> = self.latents.iter().flat_map(|x| x.to_le_bytes()).collect();
         Ok(PyBytes::new(py, &bytes))
     }

@@ -1,6 +1,8 @@
 """The Gymnasium environments: the API checker on every id and observation, determinism,
 and clear errors for bad input."""
 
+import os
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -110,3 +112,15 @@ def test_bad_actions_and_seeds_are_python_errors():
             env.step(bad)
     with pytest.raises((ValueError, OverflowError, gym.error.Error)):
         env.reset(seed=-4)
+
+
+def test_the_label_encoder_reads_labels_the_same_in_every_weather():
+    # models/encoder-ceiling reads the true label image (the privileged driver's latent):
+    # the same track seed gives the same latent in clear weather and at night.
+    ceiling = os.path.join(latentdrive.REPOSITORY, "models", "encoder-ceiling")
+    clear = make(observation="latent", encoder=ceiling).reset(seed=4)[0]
+    night = make(observation="latent", encoder=ceiling, weather="night").reset(seed=4)[0]
+    np.testing.assert_array_equal(clear, night)
+    default = make(observation="latent").reset(seed=4)[0]
+    default_night = make(observation="latent", weather="night").reset(seed=4)[0]
+    assert not np.array_equal(default, default_night)
