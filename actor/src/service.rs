@@ -226,10 +226,11 @@ impl Links {
         if let Some((replay, ack)) = self.acks.take() {
             outbox.on_ack(replay, ack, now);
         }
-        outbox.tick(now);
         if !self.pace.replay_alive() {
             return 0;
         }
+        // (Only while a replay service is there: a cut is not a reason to go back each second.)
+        outbox.tick(now);
         match outbox.send(now, |bytes| self.publisher.put(bytes.to_vec()).wait()) {
             Ok(n) => n,
             Err(e) => {
