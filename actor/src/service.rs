@@ -305,7 +305,7 @@ fn update_status(
     status.recent_return = agent.recent_return();
     status.transitions_sent = outbox.transitions;
     status.outbox_batches = outbox.len();
-    status.unacked_batches = outbox.len();
+    status.unacked_batches = outbox.in_flight() as usize;
     status.resends = outbox.resends;
     status.dropped_batches = outbox.dropped;
 }

@@ -40,7 +40,7 @@ pub struct ActorStatus {
     pub batches_sent: u64,
     /// Batches waiting for a replay service.
     pub outbox_batches: usize,
-    /// Batches sent and not yet acknowledged as durable (at-least-once delivery).
+    /// Batches sent and not yet acknowledged as received (at least once; 0 at most once).
     #[serde(default)]
     pub unacked_batches: usize,
     /// Times the actor went back to resend from the last acknowledged batch (an ack late, a

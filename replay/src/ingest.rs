@@ -40,9 +40,12 @@ pub struct Ingest {
 struct AckState {
     /// Actors whose received or durable figure moved since the last [`Ingest::take_acks`].
     changed: BTreeSet<u32>,
-    /// The durable figure last told, per actor: it moves only while every accepted batch is
-    /// in the log (a failed append holds it until a snapshot has the batch).
+    /// The durable figure, per actor: the last batch inserted while every accepted batch was in
+    /// the log.
     durable: BTreeMap<u32, u64>,
+    /// An append failed: the figures wait until a snapshot has what the log missed, and then
+    /// catch up with what was accepted.
+    lagging: bool,
 }
 
 /// Where the background snapshots stand.
@@ -116,6 +119,11 @@ impl Ingest {
                 )
             })
             .collect();
+        // What was recovered is on disk.
+        let acks = AckState {
+            durable: meta.last_sequence.clone(),
+            ..AckState::default()
+        };
         Ingest {
             table,
             durable,
@@ -130,7 +138,7 @@ impl Ingest {
                 ..Limits::default()
             },
             snapshot: SnapshotState::default(),
-            acks: AckState::default(),
+            acks,
         }
     }
 
@@ -248,18 +256,28 @@ impl Ingest {
         self.table.insert_batch(&transitions);
         self.meta.record(actor, seq, transitions.len());
         self.acks.changed.insert(actor);
+        if self.logged() && !self.acks.lagging {
+            self.acks.durable.insert(actor, seq);
+        } else {
+            self.acks.lagging = true;
+        }
         Ok(())
+    }
+
+    /// Whether every accepted batch is on disk (in the log or a snapshot), or there is no disk.
+    fn logged(&self) -> bool {
+        self.durable
+            .as_ref()
+            .is_none_or(|d| d.unlogged_batches() == 0)
     }
 
     /// The acknowledgements owed: of the actors whose figures moved since the last call, or of
     /// every actor with `all`. An actor's `durable` is the last batch in the log (in the table,
     /// without one), held where it was while accepted batches are not logged.
     pub fn take_acks(&mut self, all: bool) -> Vec<Ack> {
-        let logged = self
-            .durable
-            .as_ref()
-            .is_none_or(|d| d.unlogged_batches() == 0);
-        if logged {
+        if self.acks.lagging && self.logged() {
+            // A snapshot holds what the log missed: everything accepted is durable again.
+            self.acks.lagging = false;
             for (&actor, &seq) in &self.meta.last_sequence {
                 if self.acks.durable.insert(actor, seq) != Some(seq) {
                     self.acks.changed.insert(actor);
