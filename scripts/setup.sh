@@ -14,6 +14,8 @@ command -v curl >/dev/null 2>&1 || need_pkgs+=(curl)
 # run in a virtual environment (python3 -m venv, which Debian ships apart).
 command -v python3 >/dev/null 2>&1 || need_pkgs+=(python3)
 dpkg -s python3-venv >/dev/null 2>&1 || need_pkgs+=(python3-venv)
+# The certificates of TLS links (scripts/make-certs.sh, and the test that uses it).
+command -v openssl >/dev/null 2>&1 || need_pkgs+=(openssl)
 
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   echo "setup: installing ${need_pkgs[*]}"

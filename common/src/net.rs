@@ -112,7 +112,59 @@ pub fn zenoh_config(net: &NetConfig) -> Result<zenoh::Config, NetError> {
         set("transport/auth/usrpwd/user", json(&net.user))?;
         set("transport/auth/usrpwd/password", json(&net.password))?;
     }
+    net.validate_tls().map_err(|e| match e {
+        crate::config::ConfigError::Invalid { key, reason } => NetError::Config {
+            key: key.into(),
+            reason,
+        },
+        other => NetError::Config {
+            key: "net".into(),
+            reason: other.to_string(),
+        },
+    })?;
+    set_tls(net, &mut set)?;
     Ok(c)
+}
+
+/// Zenoh's `transport/link/tls` settings from `net.tls_*`: the same certificate and key on
+/// both ends of a link; a missing file is named here rather than by the link that fails.
+fn set_tls(
+    net: &NetConfig,
+    set: &mut impl FnMut(&str, String) -> Result<(), NetError>,
+) -> Result<(), NetError> {
+    let files = [
+        ("net.tls_ca", &net.tls_ca, &["root_ca_certificate"][..]),
+        (
+            "net.tls_certificate",
+            &net.tls_certificate,
+            &["listen_certificate", "connect_certificate"],
+        ),
+        (
+            "net.tls_private_key",
+            &net.tls_private_key,
+            &["listen_private_key", "connect_private_key"],
+        ),
+    ];
+    let mut any = false;
+    for (key, path, zenoh_keys) in files {
+        if path.is_empty() {
+            continue;
+        }
+        if let Err(e) = std::fs::metadata(path) {
+            return Err(NetError::Config {
+                key: key.into(),
+                reason: format!("{path}: {e}"),
+            });
+        }
+        for k in zenoh_keys {
+            set(&format!("transport/link/tls/{k}"), json(path))?;
+        }
+        any = true;
+    }
+    if any {
+        set("transport/link/tls/enable_mtls", json(&net.tls_mutual))?;
+    }
+    Ok(())
 }
 
 /// JSON text of a value, for zenoh's `insert_json5`.
@@ -399,6 +451,74 @@ mod tests {
         assert!(s.contains("client"), "{s}");
         assert!(s.contains("tcp/127.0.0.1:7447"), "{s}");
         assert!(s.contains("2000"), "{s}");
+    }
+
+    #[test]
+    fn tls_settings_go_to_both_ends_of_a_link_and_a_missing_file_is_named() {
+        let dir = std::env::temp_dir().join(format!("latentdrive-tls-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = |name: &str| {
+            let p = dir.join(name);
+            std::fs::write(&p, "PEM").unwrap();
+            p.to_string_lossy().into_owned()
+        };
+        let net = NetConfig {
+            listen: vec!["tls/127.0.0.1:0".into()],
+            tls_ca: file("ca.pem"),
+            tls_certificate: file("a.pem"),
+            tls_private_key: file("a.key"),
+            ..NetConfig::default()
+        };
+        net.validate().unwrap();
+        let c = zenoh_config(&net).unwrap();
+        let get = |k: &str| c.get_json(&format!("transport/link/tls/{k}")).unwrap();
+        assert_eq!(get("root_ca_certificate"), json(&net.tls_ca));
+        for k in ["listen_certificate", "connect_certificate"] {
+            assert_eq!(get(k), json(&net.tls_certificate));
+        }
+        for k in ["listen_private_key", "connect_private_key"] {
+            assert_eq!(get(k), json(&net.tls_private_key));
+        }
+        assert_eq!(get("enable_mtls"), "true");
+
+        let missing = NetConfig {
+            tls_ca: dir.join("nothing.pem").to_string_lossy().into_owned(),
+            ..net.clone()
+        };
+        match zenoh_config(&missing) {
+            Err(NetError::Config { key, reason }) => {
+                assert_eq!(key, "net.tls_ca");
+                assert!(reason.contains("nothing.pem"), "{reason}");
+            }
+            other => panic!("{:?}", other.map(|_| ())),
+        }
+        // A listener without its certificate, a certificate without its key, a mutual
+        // listener or a TLS connection without an authority: refused before any link.
+        let bad = [
+            NetConfig {
+                tls_certificate: String::new(),
+                tls_private_key: String::new(),
+                ..net.clone()
+            },
+            NetConfig {
+                tls_private_key: String::new(),
+                ..net.clone()
+            },
+            NetConfig {
+                tls_ca: String::new(),
+                ..net.clone()
+            },
+            NetConfig {
+                listen: vec![],
+                connect: vec!["tls/10.0.0.5:7447".into()],
+                tls_ca: String::new(),
+                ..net.clone()
+            },
+        ];
+        for b in bad {
+            assert!(b.validate().is_err(), "{b:?}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     fn client_of_nobody() -> NetConfig {

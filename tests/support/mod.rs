@@ -10,6 +10,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
+pub mod netns;
+
 /// Children that are killed when dropped.
 pub struct Procs(pub Vec<(String, Child)>);
 

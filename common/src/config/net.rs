@@ -33,6 +33,14 @@ pub struct NetConfig {
     /// Zenoh user name and password for authenticated deployments (empty: none).
     pub user: String,
     pub password: String,
+    /// TLS for `tls/HOST:PORT` endpoints: the certificate authority's certificate (PEM), which
+    /// every peer's certificate must be signed by (empty: no TLS settings).
+    pub tls_ca: String,
+    /// This machine's certificate and private key (PEM), presented on both ends of a link.
+    pub tls_certificate: String,
+    pub tls_private_key: String,
+    /// Mutual TLS: a `tls/` listener refuses a peer without a certificate signed by `tls_ca`.
+    pub tls_mutual: bool,
 }
 
 impl Default for NetConfig {
@@ -70,6 +78,45 @@ impl NetConfig {
             return Err(invalid(
                 "net.password",
                 "a password needs a user (net.user)",
+            ));
+        }
+        self.validate_tls()
+    }
+
+    /// Whether an endpoint is one of zenoh's TLS ones.
+    pub fn is_tls(endpoint: &str) -> bool {
+        endpoint.starts_with("tls/")
+    }
+
+    /// The TLS settings against the endpoints (also checked when a session opens, after the
+    /// command line has set the endpoints).
+    pub fn validate_tls(&self) -> Result<(), ConfigError> {
+        if self.tls_certificate.is_empty() != self.tls_private_key.is_empty() {
+            return Err(invalid(
+                "net.tls_certificate",
+                "give a certificate and its private key (net.tls_private_key) together",
+            ));
+        }
+        let has_cert = !self.tls_certificate.is_empty();
+        if self.listen.iter().any(|e| Self::is_tls(e)) {
+            if !has_cert {
+                return Err(invalid(
+                    "net.listen",
+                    "a tls/ listener needs net.tls_certificate and net.tls_private_key \
+                     (scripts/make-certs.sh makes them)",
+                ));
+            }
+            if self.tls_mutual && self.tls_ca.is_empty() {
+                return Err(invalid(
+                    "net.tls_ca",
+                    "mutual TLS (net.tls_mutual) checks peers against an authority: give its certificate",
+                ));
+            }
+        }
+        if self.connect.iter().any(|e| Self::is_tls(e)) && self.tls_ca.is_empty() {
+            return Err(invalid(
+                "net.tls_ca",
+                "a tls/ endpoint to connect to needs the authority that signed its certificate",
             ));
         }
         Ok(())
