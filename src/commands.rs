@@ -766,7 +766,9 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
         )
     })?;
     let progress = driver.progress(episodes);
+    let started = std::time::Instant::now();
     let report = driver.evaluate(track, weather, episodes, args.record.as_deref(), &progress)?;
+    let timing = EvalTiming::of(&report, started.elapsed());
     if let Some(path) = &args.strip {
         write_strip(&driver, track, weather, args.strip_frames, path)?;
         eprintln!(
@@ -776,7 +778,11 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
         );
     }
     if args.json {
-        crate::outln!("{}", serde_json::to_string(&report)?)?;
+        let out = TimedEval {
+            report: &report,
+            timing,
+        };
+        crate::outln!("{}", serde_json::to_string(&out)?)?;
     } else {
         crate::outln!(
             "{} episodes on {} / {}: success {:.1}%, own lane {:.1}% of steps, mean |Δsteer| {:.3}, mean return {:.1}, crashes {:.1}%",
@@ -789,8 +795,46 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
             report.mean_return,
             report.crash_rate * 100.0
         )?;
+        crate::outln!(
+            "{} env steps in {:.1} s: {:.0} env steps/s",
+            timing.env_steps,
+            timing.wall_seconds,
+            timing.env_steps_per_sec
+        )?;
     }
     Ok(())
+}
+
+/// How long an evaluation took: what `eval` reports beside its figures, so that its speed can be
+/// reproduced from its own output.
+#[derive(Clone, Copy, serde::Serialize)]
+struct EvalTiming {
+    /// Environment steps driven (rendered, encoded and acted on), all episodes together.
+    env_steps: u64,
+    /// Wall-clock seconds of the episodes (loading the policy not included).
+    wall_seconds: f64,
+    env_steps_per_sec: f64,
+}
+
+impl EvalTiming {
+    fn of(report: &EvalReport, took: std::time::Duration) -> EvalTiming {
+        let env_steps = (report.mean_length * report.episodes as f64).round() as u64;
+        let wall_seconds = took.as_secs_f64();
+        EvalTiming {
+            env_steps,
+            wall_seconds,
+            env_steps_per_sec: env_steps as f64 / wall_seconds.max(1e-9),
+        }
+    }
+}
+
+/// `eval --json`: the report's fields and the timing's, side by side.
+#[derive(serde::Serialize)]
+struct TimedEval<'a> {
+    #[serde(flatten)]
+    report: &'a EvalReport,
+    #[serde(flatten)]
+    timing: EvalTiming,
 }
 
 fn experiment(config: Config, args: ExperimentArgs) -> Result<()> {

@@ -184,6 +184,17 @@ fn eval_of_the_shipped_policy_prints_the_documented_json_and_records_mcap() {
     let outcomes = regression["measured"]["outcomes"].as_str().unwrap();
     assert_eq!(v.outcomes, outcomes[..2], "{v:?}");
     assert_eq!(v.success_rate, 1.0, "{v:?}");
+    // It times itself: both episodes ran their 500 steps, in the seconds it reports.
+    let timing: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(timing["env_steps"], 1000, "{timing}");
+    let (secs, rate) = (
+        timing["wall_seconds"].as_f64().unwrap(),
+        timing["env_steps_per_sec"].as_f64().unwrap(),
+    );
+    assert!(
+        secs > 0.0 && (rate * secs - 1000.0).abs() < 1e-6 * 1000.0,
+        "{timing}"
+    );
     let bytes = std::fs::read(&record).unwrap();
     assert_eq!(&bytes[..8], b"\x89MCAP0\r\n", "an MCAP file");
     assert!(bytes.len() > 100_000, "frames were recorded");
