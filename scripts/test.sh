@@ -31,10 +31,10 @@ phase "feature check (scripts/same-features.sh)"
 scripts/same-features.sh latentdrive
 scripts/same-features.sh latentdrive-python extension-module
 phase "cargo test"
-# tests/two_routers.rs needs root for its network namespaces; without root it fails unless
+# tests/two_routers.rs and tests/tls.rs need root for their network namespaces; without root they fail unless
 # skipped on purpose, which this script does, and says so (CI runs as root and may not skip).
 if [ "$(id -u)" -ne 0 ] && [ "${LATENTDRIVE_REQUIRE_NETNS:-0}" != 1 ]; then
-  echo "test: not root, so tests/two_routers.rs is skipped (LATENTDRIVE_SKIP_NETNS=1)"
+  echo "test: not root, so tests/two_routers.rs and tests/tls.rs are skipped (LATENTDRIVE_SKIP_NETNS=1)"
   export LATENTDRIVE_SKIP_NETNS=1
 fi
 cargo test --release --locked --workspace --all-targets "$@"
