@@ -4,9 +4,15 @@
 The same encoder–decoder as perception/src/model.rs (no skip connections): encoder layers
 1–15 (conv 4/2/1 ×5 with BatchNorm after the 2nd..5th, LeakyReLU 0.2, then conv 4/1/0 to 64),
 decoder from layer 16 (convT 4/1/0 to 4×4, convT 4/2/1 up to 128×128×13, BatchNorm and
-LeakyReLU between). Measures encoder forward ms/image at batch 1 and 16 (eval mode, no grad)
-and the seconds of one training step (weighted cross-entropy, Adam) at batch 16, for each
-width preset. Prints one JSON object. Not run by CI. To run it:
+LeakyReLU between). Measures encoder forward ms/image at batch 1 and 16 and the seconds of one
+training step (weighted cross-entropy, Adam) at batch 16, for each width preset, in every
+variant PyTorch offers for it, and reports the best beside them (a peer at its best):
+inference under `no_grad` or `inference_mode`, contiguous or `channels_last`, BatchNorm folded
+into the convolutions as LatentDrive folds it, and `torch.compile` of the folded encoder; the
+training step eager or compiled whole (forward, loss, backward, Adam(foreach)), contiguous or
+`channels_last`. Each variant: three untimed calls, then as many timed ones as
+`latentdrive perception bench` makes (40 at batch 1, 8 at batch 16, 3 training steps, after the
+same three warm-ups), or more with --reps / --min-seconds. Prints one JSON object. Not run by CI. To run it:
 
     pip install torch
     OMP_WAIT_POLICY=PASSIVE python3 bench/perception_torch.py [--threads 2] [--presets tiny,slim,full]
@@ -17,6 +23,7 @@ its latents for a gray image, to check that encoder.safetensors loads in PyTorch
 """
 
 import argparse
+import copy
 import json
 import time
 
@@ -56,43 +63,116 @@ class Decoder(nn.Module):
         return x
 
 
-def per_call(reps, f):
-    f()
-    t = time.perf_counter()
-    for _ in range(reps):
+def timed(f, reps, min_seconds):
+    """Seconds per call of `f`: three untimed calls, then at least `reps` calls and `min_seconds`."""
+    for _ in range(3):
         f()
-    return (time.perf_counter() - t) / reps
+    n, t = 0, time.perf_counter()
+    while n < reps or time.perf_counter() - t < min_seconds:
+        f()
+        n += 1
+    return (time.perf_counter() - t) / n
 
 
-def bench(name, reps):
-    w = PRESETS[name]
-    enc, dec = Encoder(w), Decoder(w)
-    x1, x16 = torch.rand(1, 3, 128, 128) * 2 - 1, torch.rand(16, 3, 128, 128) * 2 - 1
+def fused_for_inference(enc):
+    """A copy of `enc` (eval mode) with each BatchNorm folded into the convolution before it, as
+    LatentDrive's inference path does."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    f = copy.deepcopy(enc).eval()
+    for k in range(4):
+        f.convs[k + 1] = fuse_conv_bn_eval(f.convs[k + 1], f.norms[k])
+        f.norms[k] = nn.Identity()
+    return f
+
+
+def inference_variants(enc):
+    """(name, module, input layout, grad mode) of every encoder-forward variant measured."""
     enc.eval()
-    with torch.no_grad():
-        b1 = per_call(reps * 5, lambda: enc(x1))
-        b16 = per_call(reps, lambda: enc(x16))
-    enc.train()
-    dec.train()
-    opt = torch.optim.Adam(list(enc.parameters()) + list(dec.parameters()), lr=1e-3)
+    fused = fused_for_inference(enc)
+    cl = torch.channels_last
+    yield "no_grad", enc, torch.contiguous_format, torch.no_grad
+    yield "inference_mode", enc, torch.contiguous_format, torch.inference_mode
+    yield "inference_mode+channels_last", copy.deepcopy(enc).to(memory_format=cl), cl, torch.inference_mode
+    yield "fused_bn+inference_mode", fused, torch.contiguous_format, torch.inference_mode
+    yield "fused_bn+inference_mode+channels_last", copy.deepcopy(fused).to(memory_format=cl), cl, torch.inference_mode
+    yield "fused_bn+compiled", torch.compile(copy.deepcopy(fused)), torch.contiguous_format, torch.inference_mode
+
+
+def bench_inference(enc, reps, min_seconds):
+    x1, x16 = torch.rand(1, 3, 128, 128) * 2 - 1, torch.rand(16, 3, 128, 128) * 2 - 1
+    rows = []
+    for name, module, layout, mode in inference_variants(enc):
+        a, b = x1.contiguous(memory_format=layout), x16.contiguous(memory_format=layout)
+        try:
+            with mode():
+                b1 = timed(lambda: module(a), reps * 5, min_seconds)
+                b16 = timed(lambda: module(b), reps, min_seconds)
+            rows.append({"variant": name, "ms_per_image_batch1": b1 * 1e3, "ms_per_image_batch16": b16 * 1e3 / 16})
+        except Exception as e:  # a variant this torch cannot run
+            rows.append({"variant": name, "error": f"{type(e).__name__}: {e}"[:300]})
+    return rows
+
+
+def bench_training(w, reps, min_seconds):
+    """Seconds of one training step (weighted cross-entropy, Adam) at batch 16, per variant."""
+    x16 = torch.rand(16, 3, 128, 128) * 2 - 1
     labels = torch.randint(0, 13, (16, 128, 128))
     weights = torch.full((13,), 1 / 13)
+    rows = []
+    for name in ["eager", "eager+channels_last", "compiled", "compiled+channels_last"]:
+        torch.manual_seed(0)
+        enc, dec = Encoder(w).train(), Decoder(w).train()
+        layout = torch.channels_last if "channels_last" in name else torch.contiguous_format
+        enc, dec = enc.to(memory_format=layout), dec.to(memory_format=layout)
+        x = x16.contiguous(memory_format=layout)
+        opt = torch.optim.Adam(list(enc.parameters()) + list(dec.parameters()), lr=1e-3, foreach=True)
 
-    def step():
-        opt.zero_grad()
-        loss = nn.functional.cross_entropy(dec(enc(x16)), labels, weight=weights)
-        loss.backward()
-        opt.step()
+        def step():
+            opt.zero_grad(set_to_none=False)
+            loss = nn.functional.cross_entropy(dec(enc(x)), labels, weight=weights)
+            loss.backward()
+            opt.step()
+            return loss.detach()
 
-    train = per_call(max(1, reps // 3), step)
-    return {"widths": list(w), "encode_ms_per_image_batch1": b1 * 1e3, "encode_ms_per_image_batch16": b16 * 1e3 / 16, "train_step_seconds_batch16": train}
+        # The whole step compiled: forward, loss, backward and the optimizer step.
+        f = torch.compile(step) if name.startswith("compiled") else step
+        try:
+            rows.append({"variant": name, "seconds_batch16": timed(f, max(1, reps * 3 // 8), min_seconds)})
+        except Exception as e:
+            rows.append({"variant": name, "error": f"{type(e).__name__}: {e}"[:300]})
+    return rows
+
+
+def best(rows, key):
+    ran = [r for r in rows if key in r]
+    return min(ran, key=lambda r: r[key]) if ran else None
+
+
+def bench(name, reps, min_seconds):
+    w = PRESETS[name]
+    inference = bench_inference(Encoder(w), reps, min_seconds)
+    training = bench_training(w, reps, min_seconds)
+    b1, b16, tr = best(inference, "ms_per_image_batch1"), best(inference, "ms_per_image_batch16"), best(training, "seconds_batch16")
+    return {
+        "widths": list(w),
+        "encode_ms_per_image_batch1": b1 and b1["ms_per_image_batch1"],
+        "encode_ms_per_image_batch16": b16 and b16["ms_per_image_batch16"],
+        "train_step_seconds_batch16": tr and tr["seconds_batch16"],
+        "best_variants": {"batch1": b1 and b1["variant"], "batch16": b16 and b16["variant"], "train": tr and tr["variant"]},
+        "inference": inference,
+        "training": training,
+    }
 
 
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--presets", default="tiny,slim,full")
-    p.add_argument("--reps", type=int, default=8)
+    p.add_argument("--reps", type=int, default=8,
+                   help="timed calls per variant: 5× this at batch 1, this at batch 16, 3/8 of it for the training step "
+                        "(the default: `latentdrive perception bench`'s 40, 8 and 3)")
+    p.add_argument("--min-seconds", type=float, default=0.0, help="and each variant timed at least this long")
     p.add_argument("--encoder", help="a LatentDrive model folder to load encoder.safetensors from")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
@@ -105,7 +185,7 @@ def main():
         with torch.no_grad():
             print(json.dumps({"latent_of_gray_image": enc(torch.zeros(1, 3, 128, 128)).flatten().tolist()[:8]}))
         return
-    out = {"framework": "torch", "torch": torch.__version__, "threads": a.threads, "presets": {n: bench(n, a.reps) for n in a.presets.split(",")}}
+    out = {"framework": "torch", "torch": torch.__version__, "threads": a.threads, "presets": {n: bench(n, a.reps, a.min_seconds) for n in a.presets.split(",")}}
     print(json.dumps(out))
 
 

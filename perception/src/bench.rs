@@ -35,8 +35,13 @@ pub struct PerceptionBench {
     pub presets: BTreeMap<String, PresetBench>,
 }
 
+/// Untimed calls before each timing (bench/perception_torch.py makes as many).
+const WARM_UPS: usize = 3;
+
 fn per_call(reps: usize, mut f: impl FnMut()) -> f64 {
-    f(); // warm-up
+    for _ in 0..WARM_UPS {
+        f();
+    }
     let start = Instant::now();
     for _ in 0..reps {
         f();
@@ -90,8 +95,8 @@ pub fn bench(presets: &[crate::Preset], threads: usize, scale: f64) -> Perceptio
             trainer.burn_step_on(&refs);
         });
         // The training path starts over after burn's steps: these are its only steps.
-        let steps = reps(3) + 1;
-        let step = per_call(steps - 1, || {
+        let steps = reps(3) + WARM_UPS;
+        let step = per_call(steps - WARM_UPS, || {
             trainer.step_on(&refs);
         });
         let stages = trainer
