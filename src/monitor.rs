@@ -18,8 +18,11 @@ use zenoh::Wait;
 pub struct View {
     /// The latest status on each key.
     pub status: BTreeMap<String, RoleStatus>,
-    /// Status messages that did not read (another version, damaged).
+    /// Status messages that did not read (another version, damaged) or whose role is not
+    /// their key's (`status/<role>/<id>`).
     pub rejected: u64,
+    /// Episode summaries that did not read.
+    pub rejected_episodes: u64,
     pub alive: BTreeSet<String>,
     pub recent: VecDeque<bool>,
 }
@@ -27,13 +30,38 @@ pub struct View {
 impl View {
     /// Takes a status message published on `key`.
     pub fn take(&mut self, key: &str, bytes: &[u8]) {
+        let key_role = key.rsplit('/').nth(1).unwrap_or_default();
         match RoleStatus::parse(bytes) {
-            Ok(s) => {
+            Ok(s) if s.role().name() == key_role => {
                 self.status.insert(key.to_string(), s);
+            }
+            Ok(s) => {
+                self.rejected += 1;
+                tracing::debug!(
+                    key,
+                    role = s.role().name(),
+                    "rejected a status on another role's key"
+                );
             }
             Err(e) => {
                 self.rejected += 1;
                 tracing::debug!(key, error = %e, "rejected a status message");
+            }
+        }
+    }
+
+    /// Takes an episode summary.
+    pub fn take_episode(&mut self, bytes: &[u8]) {
+        match messages::parse::<EpisodeSummary>(bytes) {
+            Ok(e) => {
+                self.recent.push_back(e.record.success);
+                if self.recent.len() > 100 {
+                    self.recent.pop_front();
+                }
+            }
+            Err(e) => {
+                self.rejected_episodes += 1;
+                tracing::debug!(error = %e, "rejected an episode summary");
             }
         }
     }
@@ -50,8 +78,11 @@ pub struct Snapshot {
     pub learner: Vec<LearnerStatus>,
     pub recent_episodes: usize,
     pub recent_success_rate: f64,
-    /// Status messages that did not read.
+    /// Status messages that did not read, or not as their key's role.
     pub rejected: u64,
+    /// Episode summaries that did not read.
+    #[serde(default)]
+    pub rejected_episodes: u64,
 }
 
 /// The view of `keys`' run as a [`Snapshot`].
@@ -72,6 +103,7 @@ pub fn snapshot(keys: &Keys, view: &View) -> Snapshot {
         recent_success_rate: view.recent.iter().filter(|x| **x).count() as f64
             / view.recent.len().max(1) as f64,
         rejected: view.rejected,
+        rejected_episodes: view.rejected_episodes,
     };
     for (k, s) in &view.status {
         if keys.parse_role_key(k).is_none() {
@@ -128,10 +160,10 @@ pub fn render(keys: &Keys, view: &View) -> String {
         "\nrecent episodes: {n}, success {:.0}%\n",
         100.0 * ok as f64 / n.max(1) as f64
     ));
-    if view.rejected > 0 {
+    if view.rejected > 0 || view.rejected_episodes > 0 {
         out.push_str(&format!(
-            "status messages not read: {} (another version?)\n",
-            view.rejected
+            "not read: {} status messages, {} episode summaries (another version?)\n",
+            view.rejected, view.rejected_episodes
         ));
     }
     out
@@ -370,13 +402,8 @@ fn subscribe(
     let episodes = session
         .declare_subscriber(keys.episodes_all())
         .callback(move |s| {
-            if let Ok(e) = messages::parse::<EpisodeSummary>(&s.payload().to_bytes())
-                && let Ok(mut v) = v3.lock()
-            {
-                v.recent.push_back(e.record.success);
-                if v.recent.len() > 100 {
-                    v.recent.pop_front();
-                }
+            if let Ok(mut v) = v3.lock() {
+                v.take_episode(&s.payload().to_bytes());
             }
         })
         .wait()
@@ -430,9 +457,21 @@ mod tests {
         let key = keys.status(Role::Learner, "0");
         view.take(&key, br#"{"v": 0, "role": "learner", "updates": 5}"#);
         view.take(&key, b"not json");
+        // A learner's status on the replay service's key is not the replay service's.
+        let learner = serde_json::to_vec(&LearnerStatus::new("0")).unwrap();
+        view.take(&keys.status(Role::Replay, "0"), &learner);
+        view.take_episode(b"not an episode");
         assert!(view.status.is_empty());
-        assert_eq!(view.rejected, 2);
-        assert!(render(&keys, &view).contains("status messages not read: 2"));
+        assert_eq!((view.rejected, view.rejected_episodes), (3, 1));
+        let table = render(&keys, &view);
+        assert!(
+            table.contains("not read: 3 status messages, 1 episode summaries"),
+            "{table}"
+        );
+        // The same learner status on its own key is shown.
+        view.take(&key, &learner);
+        assert_eq!(view.status.len(), 1);
+        assert_eq!(view.rejected, 3);
     }
 
     #[test]

@@ -779,12 +779,12 @@ fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
     use zenoh::Wait;
     let Loop {
         dir,
+        config,
         logs,
         run,
         statuses,
         router,
         mut procs,
-        ..
     } = start_loop("hostile", |c| c, ROLES);
     wait_for(
         "the learner to update and the actor to have weights",
@@ -946,6 +946,57 @@ fn hostile_messages_on_every_key_are_counted_by_reason_and_learning_goes_on() {
             learner(&statuses).is_some_and(|l| l.updates > updates + 200)
                 && replay(&statuses).is_some_and(|r| r.env_steps > steps + 200)
         },
+    );
+
+    // Hostile status messages and episode summaries while a monitor watches the run: counted
+    // (by the monitor, and by this test's own collector), never shown. (Last: from here on the
+    // collector counts instead of failing on what does not read.)
+    router
+        .hostile
+        .store(true, std::sync::atomic::Ordering::SeqCst);
+    let monitor = std::thread::spawn(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_latentdrive"))
+            .arg("--config")
+            .arg(&config)
+            .args(["monitor", "--once-after", "8", "--json"])
+            .output()
+            .unwrap()
+    });
+    std::thread::sleep(Duration::from_secs(4));
+    let learner_status =
+        serde_json::to_vec(&latentdrive_common::status::LearnerStatus::new("0")).unwrap();
+    for _ in 0..rounds {
+        put("status/replay/0", b"garbage".to_vec());
+        put(
+            "status/learner/0",
+            br#"{"v": 99, "role": "learner", "updates": 1}"#.to_vec(),
+        );
+        // A learner's status on the actor's key.
+        put("status/actor/0", learner_status.clone());
+        put("episodes/0", b"{not an episode".to_vec());
+    }
+    let out = monitor.join().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let seen: Snapshot = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(
+        seen.rejected >= 3 * rounds && seen.rejected_episodes >= rounds,
+        "{seen:?}"
+    );
+    assert!(
+        router.refused.load(std::sync::atomic::Ordering::SeqCst) >= 3 * rounds,
+        "the collector saw {} refused statuses",
+        router.refused.load(std::sync::atomic::Ordering::SeqCst)
+    );
+    // What it shows are the roles' own statuses.
+    assert_eq!((seen.replay.len(), seen.learner.len()), (1, 1), "{seen:?}");
+    assert_eq!(
+        seen.actors.iter().map(|a| a.id).collect::<Vec<_>>(),
+        [0],
+        "{seen:?}"
     );
     for name in ["replay", "learner", "actor0"] {
         assert!(

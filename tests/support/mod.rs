@@ -6,6 +6,7 @@ use latentdrive_common::status::{ActorStatus, LearnerStatus, ReplayStatus, RoleS
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -156,6 +157,11 @@ pub fn router_session(endpoint: &str) -> zenoh::Session {
 pub struct Router {
     pub session: zenoh::Session,
     pub statuses: Statuses,
+    /// Set by a test that publishes hostile status messages itself: a status that does not
+    /// read, or not as its key's role, is then counted in `refused` instead of failing every
+    /// later read (it is never kept either way).
+    pub hostile: Arc<AtomicBool>,
+    pub refused: Arc<AtomicU64>,
     _sub: zenoh::pubsub::Subscriber<()>,
 }
 
@@ -163,6 +169,11 @@ impl Router {
     pub fn start(endpoint: &str, run: &str, statuses: Statuses) -> Router {
         let session = router_session(endpoint);
         let s2 = statuses.clone();
+        let (hostile, refused) = (
+            Arc::new(AtomicBool::new(false)),
+            Arc::new(AtomicU64::new(0)),
+        );
+        let (h2, r2) = (hostile.clone(), refused.clone());
         let prefix = format!("latentdrive/{run}/");
         let sub = session
             .declare_subscriber(format!("latentdrive/{run}/status/**"))
@@ -172,13 +183,24 @@ impl Router {
                     .as_str()
                     .trim_start_matches(&prefix)
                     .to_string();
-                // A status that does not read as its role's type is a broken contract: it is
-                // kept as such, and the test that reads any status fails on it.
-                match RoleStatus::parse(&s.payload().to_bytes()) {
-                    Ok(v) => {
+                // A status that does not read as its key's role's type is a broken contract:
+                // it is kept as such, and the test that reads any status fails on it.
+                let key_role = k.rsplit('/').nth(1).unwrap_or_default().to_string();
+                let what = match RoleStatus::parse(&s.payload().to_bytes()) {
+                    Ok(v) if v.role().name() == key_role => {
                         s2.lock().unwrap().insert(k, v);
+                        return;
                     }
-                    Err(e) => INVALID_STATUSES.lock().unwrap().push(format!("{k}: {e}")),
+                    Ok(v) => format!("a {} status", v.role().name()),
+                    Err(e) => e.to_string(),
+                };
+                if h2.load(Ordering::SeqCst) {
+                    r2.fetch_add(1, Ordering::SeqCst);
+                } else {
+                    INVALID_STATUSES
+                        .lock()
+                        .unwrap()
+                        .push(format!("{k}: {what}"));
                 }
             })
             .wait()
@@ -186,6 +208,8 @@ impl Router {
         Router {
             session,
             statuses,
+            hostile,
+            refused,
             _sub: sub,
         }
     }
