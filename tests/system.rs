@@ -704,9 +704,25 @@ fn a_frozen_actor_or_learner_stalls_nobody_is_noticed_and_thaws_without_a_restar
             &logs,
             || router.tokens(&alive) == 2,
         );
-        std::thread::sleep(Duration::from_secs(8));
-        // The others report on while it stays frozen. Once (1 CI run in 5), the replay
-        // service's status was a few seconds late here, unlogged: waited for, up to 20 s.
+        // For 8 s the replay service's status stays fresh: it is published about once a
+        // second, and a frozen peer must not hold the serving loop (sample replies go out on a
+        // thread of their own). Its age as this test's router last heard it, read every
+        // 100 ms: at most the period plus 2 s late, plus slack for a busy test machine.
+        let mut oldest = 0u64;
+        let watch = std::time::Instant::now();
+        while watch.elapsed() < Duration::from_secs(8) {
+            let now = latentdrive_common::net::unix_ms();
+            if let Some(r) = replay(&statuses) {
+                oldest = oldest.max(now.saturating_sub(r.t_ms));
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        eprintln!("{frozen} frozen: the replay service's status at most {oldest} ms old");
+        assert!(
+            oldest <= 4_000,
+            "the replay service's status was {oldest} ms old while {frozen} was frozen"
+        );
+        // The others report on while it stays frozen.
         let other = if frozen == "actor0" {
             "learner"
         } else {

@@ -15,7 +15,7 @@ use latentdrive_common::wire::{self, Limits, Message, SampleBatch};
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -88,7 +88,7 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
         num_actions,
         ..Limits::default()
     };
-    let mut queries = Queries::default();
+    let mut queries = Queries::new(&links.sample_key);
     let mut last_flow = Instant::now() - FLOW_PERIOD;
     let snapshot_every =
         Duration::try_from_secs_f64(cfg.replay.snapshot_every_s).unwrap_or(Duration::MAX);
@@ -116,7 +116,7 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
             );
             ingest.wire.reject_many("queue_full", overflowed);
         }
-        queries.serve(&mut ingest, &links.sample_key);
+        queries.serve(&mut ingest);
         // Sampling may have released held-back inserts.
         ingest.drain_pending()?;
         let all = last_ack_all.elapsed() >= ACK_ALL_PERIOD;
@@ -352,14 +352,66 @@ struct Waiting {
     query: zenoh::query::Query,
 }
 
+/// Sample replies not yet handed to zenoh, at most: past this the serving loop samples no
+/// more batches (the queries wait, and expire after [`QUERY_PATIENCE`]) until one is sent.
+const REPLIES_IN_FLIGHT: usize = 4;
+
+/// Sends sample replies on a thread of its own. A reply blocks while its asker's link has no
+/// room (zenoh's blocking congestion control for replies: a frozen or slow learner); on the
+/// serving loop that would stall the table, the ingest, the acknowledgements and the status
+/// with it. Here it delays only the replies behind it, and the serving loop, seeing
+/// [`REPLIES_IN_FLIGHT`] unsent, stops sampling instead of piling batches up.
+struct Replier {
+    tx: mpsc::SyncSender<(zenoh::query::Query, Vec<u8>)>,
+    in_flight: Arc<AtomicUsize>,
+}
+
+impl Replier {
+    fn start(key: String) -> Replier {
+        let (tx, rx) = mpsc::sync_channel::<(zenoh::query::Query, Vec<u8>)>(REPLIES_IN_FLIGHT);
+        let in_flight = Arc::new(AtomicUsize::new(0));
+        let count = in_flight.clone();
+        // Not joined: it ends when the serving loop drops its end, after the replies queued
+        // (a reply still blocked then ends with the session).
+        let spawned = std::thread::Builder::new()
+            .name("replay-replies".into())
+            .spawn(move || {
+                for (query, bytes) in rx {
+                    if let Err(e) = query.reply(&key, bytes).wait() {
+                        tracing::debug!(error = %e, "sample reply failed");
+                    }
+                    count.fetch_sub(1, Ordering::SeqCst);
+                }
+            });
+        if let Err(e) = spawned {
+            tracing::error!(error = %e, "cannot start the reply thread");
+        }
+        Replier { tx, in_flight }
+    }
+
+    /// Whether another reply can be handed over now.
+    fn has_room(&self) -> bool {
+        self.in_flight.load(Ordering::SeqCst) < REPLIES_IN_FLIGHT
+    }
+
+    /// Hands a reply to the thread (never waits: the caller checked [`Replier::has_room`]).
+    fn send(&self, query: zenoh::query::Query, bytes: Vec<u8>) {
+        self.in_flight.fetch_add(1, Ordering::SeqCst);
+        if let Err(e) = self.tx.try_send((query, bytes)) {
+            self.in_flight.fetch_sub(1, Ordering::SeqCst);
+            tracing::warn!(error = %e, "a sample reply could not be queued");
+        }
+    }
+}
+
 /// The sample queries waiting, oldest first, and the count of those served and dropped.
-#[derive(Default)]
 struct Queries {
     waiting: VecDeque<Waiting>,
     served: u64,
     dropped: u64,
     /// Of the next batch sent.
     sequence: u64,
+    replier: Replier,
 }
 
 impl Queries {
@@ -390,14 +442,27 @@ impl Queries {
         }
     }
 
-    /// Serves the waiting queries, oldest first, as the rate limiter allows; one that waited
-    /// longer than [`QUERY_PATIENCE`] is dropped unanswered.
-    fn serve(&mut self, ingest: &mut Ingest, key: &str) {
+    fn new(sample_key: &str) -> Queries {
+        Queries {
+            waiting: VecDeque::new(),
+            served: 0,
+            dropped: 0,
+            sequence: 0,
+            replier: Replier::start(sample_key.to_string()),
+        }
+    }
+
+    /// Serves the waiting queries, oldest first, as the rate limiter and the reply thread
+    /// allow; one that waited longer than [`QUERY_PATIENCE`] is dropped unanswered.
+    fn serve(&mut self, ingest: &mut Ingest) {
         while let Some(front) = self.waiting.front() {
             if front.since.elapsed() > QUERY_PATIENCE {
                 self.waiting.pop_front();
                 self.dropped += 1;
                 continue;
+            }
+            if !self.replier.has_room() {
+                break;
             }
             let Ok(items) = ingest.sample(front.batch_size) else {
                 break;
@@ -414,9 +479,7 @@ impl Queries {
                 }),
             );
             self.sequence += 1;
-            if let Err(e) = asked.query.reply(key, bytes).wait() {
-                tracing::debug!(error = %e, "sample reply failed");
-            }
+            self.replier.send(asked.query, bytes);
             self.served += 1;
         }
     }
