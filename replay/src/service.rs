@@ -53,6 +53,8 @@ enum Event {
     Transitions(Vec<u8>),
     Priorities(Vec<u8>),
     Sample(zenoh::query::Query),
+    /// A sample reply went out: room for the next (wakes the serving loop at once).
+    Replied,
 }
 
 pub use latentdrive_common::status::ReplayStatus;
@@ -83,12 +85,12 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
     let mut ingest = Ingest::open(&cfg.replay, num_actions, Some(&dir))?;
     tracing::info!(size = ingest.table.len(), accepted = ingest.accepted_transitions(), dir = %dir.display(), "replay table ready");
     let (enqueue, inbox) = queue();
-    let mut links = Links::open(cfg, &keys, id, enqueue)?;
+    let mut links = Links::open(cfg, &keys, id, enqueue.clone())?;
     let limits = Limits {
         num_actions,
         ..Limits::default()
     };
-    let mut queries = Queries::new(&links.sample_key);
+    let mut queries = Queries::new(&links.sample_key, enqueue);
     let mut last_flow = Instant::now() - FLOW_PERIOD;
     let snapshot_every =
         Duration::try_from_secs_f64(cfg.replay.snapshot_every_s).unwrap_or(Duration::MAX);
@@ -215,6 +217,7 @@ fn handle(
             ingest.on_priorities(&bytes);
         }
         Event::Sample(query) => queries.ask(query, ingest, limits),
+        Event::Replied => {}
     }
     Ok(())
 }
@@ -367,7 +370,7 @@ struct Replier {
 }
 
 impl Replier {
-    fn start(key: String) -> Replier {
+    fn start(key: String, wake: Enqueue) -> Replier {
         let (tx, rx) = mpsc::sync_channel::<(zenoh::query::Query, Vec<u8>)>(REPLIES_IN_FLIGHT);
         let in_flight = Arc::new(AtomicUsize::new(0));
         let count = in_flight.clone();
@@ -381,6 +384,8 @@ impl Replier {
                         tracing::debug!(error = %e, "sample reply failed");
                     }
                     count.fetch_sub(1, Ordering::SeqCst);
+                    // Not counted when the queue is full: the loop is busy then anyway.
+                    let _ = wake.tx.try_send(Event::Replied);
                 }
             });
         if let Err(e) = spawned {
@@ -442,13 +447,13 @@ impl Queries {
         }
     }
 
-    fn new(sample_key: &str) -> Queries {
+    fn new(sample_key: &str, wake: Enqueue) -> Queries {
         Queries {
             waiting: VecDeque::new(),
             served: 0,
             dropped: 0,
             sequence: 0,
-            replier: Replier::start(sample_key.to_string()),
+            replier: Replier::start(sample_key.to_string(), wake),
         }
     }
 
