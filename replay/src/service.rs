@@ -30,6 +30,8 @@ pub enum ReplayError {
     Zenoh(String),
     #[error("invalid run name `{0}`")]
     RunName(String),
+    #[error("cannot start the sample reply thread: {0}")]
+    Thread(std::io::Error),
 }
 
 fn zerr(e: impl std::fmt::Display) -> ReplayError {
@@ -85,12 +87,13 @@ pub fn run(cfg: &Config, id: &str, shutdown: Arc<AtomicBool>) -> Result<ReplaySt
     let mut ingest = Ingest::open(&cfg.replay, num_actions, Some(&dir))?;
     tracing::info!(size = ingest.table.len(), accepted = ingest.accepted_transitions(), dir = %dir.display(), "replay table ready");
     let (enqueue, inbox) = queue();
-    let mut links = Links::open(cfg, &keys, id, enqueue.clone())?;
+    let wake = enqueue.tx.clone();
+    let mut links = Links::open(cfg, &keys, id, enqueue)?;
     let limits = Limits {
         num_actions,
         ..Limits::default()
     };
-    let mut queries = Queries::new(&links.sample_key, enqueue);
+    let mut queries = Queries::new(&links.sample_key, wake)?;
     let mut last_flow = Instant::now() - FLOW_PERIOD;
     let snapshot_every =
         Duration::try_from_secs_f64(cfg.replay.snapshot_every_s).unwrap_or(Duration::MAX);
@@ -370,13 +373,14 @@ struct Replier {
 }
 
 impl Replier {
-    fn start(key: String, wake: Enqueue) -> Replier {
+    /// The thread replying on `key`, which wakes the serving loop through `wake` after each.
+    fn start(key: String, wake: mpsc::SyncSender<Event>) -> Result<Replier, ReplayError> {
         let (tx, rx) = mpsc::sync_channel::<(zenoh::query::Query, Vec<u8>)>(REPLIES_IN_FLIGHT);
         let in_flight = Arc::new(AtomicUsize::new(0));
         let count = in_flight.clone();
         // Not joined: it ends when the serving loop drops its end, after the replies queued
         // (a reply still blocked then ends with the session).
-        let spawned = std::thread::Builder::new()
+        std::thread::Builder::new()
             .name("replay-replies".into())
             .spawn(move || {
                 for (query, bytes) in rx {
@@ -385,13 +389,11 @@ impl Replier {
                     }
                     count.fetch_sub(1, Ordering::SeqCst);
                     // Not counted when the queue is full: the loop is busy then anyway.
-                    let _ = wake.tx.try_send(Event::Replied);
+                    let _ = wake.try_send(Event::Replied);
                 }
-            });
-        if let Err(e) = spawned {
-            tracing::error!(error = %e, "cannot start the reply thread");
-        }
-        Replier { tx, in_flight }
+            })
+            .map_err(ReplayError::Thread)?;
+        Ok(Replier { tx, in_flight })
     }
 
     /// Whether another reply can be handed over now.
@@ -447,14 +449,14 @@ impl Queries {
         }
     }
 
-    fn new(sample_key: &str, wake: Enqueue) -> Queries {
-        Queries {
+    fn new(sample_key: &str, wake: mpsc::SyncSender<Event>) -> Result<Queries, ReplayError> {
+        Ok(Queries {
             waiting: VecDeque::new(),
             served: 0,
             dropped: 0,
             sequence: 0,
-            replier: Replier::start(sample_key.to_string(), wake),
-        }
+            replier: Replier::start(sample_key.to_string(), wake)?,
+        })
     }
 
     /// Serves the waiting queries, oldest first, as the rate limiter and the reply thread
