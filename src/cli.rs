@@ -295,12 +295,22 @@ pub enum BenchCommand {
 
 #[derive(Debug, Args)]
 pub struct SoakBenchArgs {
-    /// Actor sessions (each its own zenoh session and sequence numbers).
+    /// Actor sessions (each its own zenoh session and sequence numbers), or with
+    /// `--processes` actor processes (1 to 64).
     #[arg(long, default_value_t = 64)]
     pub actors: usize,
-    /// Transitions each actor offers per second.
+    /// Transitions each synthetic actor offers per second (not with `--processes`: real actors
+    /// step as fast as they can and the rate limiter allows).
     #[arg(long, default_value_t = 100.0)]
     pub rate: f64,
+    /// Real actor processes (`latentdrive actor`: simulating, rendering and encoding) instead
+    /// of synthetic sessions; each one's memory is fitted too, and at the end they are stopped
+    /// and every transition they made is checked to have been accepted exactly once.
+    #[arg(long)]
+    pub processes: bool,
+    /// Environments in each actor process (with `--processes`).
+    #[arg(long, default_value_t = 1)]
+    pub envs: usize,
     /// The rate limiter's samples per insert [default: the configuration's, 512, which holds
     /// ingest to the learner's pace; a small value lets the actors' offer through].
     #[arg(long)]
@@ -340,7 +350,8 @@ pub struct ScaleBenchArgs {
     #[arg(long, default_value_t = 10.0)]
     pub seconds: f64,
     /// After the measurement, stop the learner (SIGSTOP) for this many seconds while the actors
-    /// go on offering, and report what the replay service let in meanwhile (0: skip). With
+    /// go on offering, and report what the replay service let in meanwhile and how old its
+    /// status got (0: skip). With
     /// `replay.samples_per_insert_bounds` at most two `rate_tolerance`s (and the batches in
     /// flight) should get in.
     #[arg(long, default_value_t = 0.0)]

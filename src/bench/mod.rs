@@ -6,6 +6,7 @@
 pub mod loop_;
 pub mod scale;
 pub mod soak;
+pub mod soak_processes;
 
 use crate::cli::{ReplayBenchArgs, WeightsBenchArgs};
 use anyhow::{Context, Result};

@@ -68,6 +68,10 @@ pub struct StoppedLearner {
     /// Transitions that entered the table (held-back batches do not count).
     pub inserted_transitions: u64,
     pub paused_fraction: f64,
+    /// The oldest the replay service's status got while the learner was stopped (now less its
+    /// `t_ms`, as this bench's router last heard it, read at every pacing step): a serving loop
+    /// stalled behind the frozen learner would let it grow past its one-second period.
+    pub max_replay_status_age_s: f64,
 }
 
 /// Seconds of CPU time (user + system) and resident bytes of a process, from /proc.
@@ -111,17 +115,23 @@ impl Drop for Roles {
 }
 
 pub(crate) fn spawn(config: &Path, role: &str, log: PathBuf) -> Result<Child> {
+    spawn_as(config, &[role, "--id", "0"], log)
+}
+
+/// This binary as a child process with `config` and `args` (a role's subcommand and its
+/// options), its output to `log`.
+pub(crate) fn spawn_as(config: &Path, args: &[&str], log: PathBuf) -> Result<Child> {
     let exe = std::env::current_exe()?;
     let out = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
     Command::new(exe)
         .arg("--config")
         .arg(config)
-        .args([role, "--id", "0"])
+        .args(args)
         .stdin(Stdio::null())
         .stdout(out.try_clone()?)
         .stderr(out)
         .spawn()
-        .with_context(|| format!("starting the {role}"))
+        .with_context(|| format!("starting `{}`", args.join(" ")))
 }
 
 /// One synthetic actor: its session, publisher and sequence numbers.
@@ -245,7 +255,7 @@ impl Stack {
         samples_per_insert: Option<f64>,
         actors: usize,
     ) -> Result<Stack> {
-        anyhow::ensure!((1..=1024).contains(&actors), "--actors must be 1 to 1024");
+        anyhow::ensure!(actors <= 1024, "--actors must be 1 to 1024");
         let endpoint = format!("tcp/127.0.0.1:{}", net::free_loopback_port()?);
         let cfg = bench_config(base, name, samples_per_insert, &endpoint)?;
         let mut router = cfg.net.clone();
@@ -277,6 +287,21 @@ impl Stack {
         })
     }
 
+    /// The run folder, where the roles' configuration and logs are.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The configuration file the roles read.
+    pub fn config_path(&self) -> PathBuf {
+        self.dir.join("config.toml")
+    }
+
+    /// The bench's own session: the router every role connects to.
+    pub fn router(&self) -> &zenoh::Session {
+        &self.router
+    }
+
     /// Waits (up to 60 s) for the first statuses of the replay service and the learner.
     pub fn wait_for_statuses(&self) -> Result<()> {
         let deadline = Instant::now() + Duration::from_secs(60);
@@ -300,6 +325,7 @@ impl Drop for Stack {
 
 /// Runs the bench.
 pub fn run(base: &Config, args: ScaleBenchArgs) -> Result<()> {
+    anyhow::ensure!(args.actors >= 1, "--actors must be 1 to 1024");
     let mut stack = Stack::start(base, "scale", args.samples_per_insert, args.actors)?;
     let mut report = drive(&mut stack, &args)?;
     if args.stop_learner > 0.0 {
@@ -356,6 +382,11 @@ impl Watch {
         })
     }
 
+    /// The replay service's last status.
+    pub fn replay(&self) -> Option<ReplayStatus> {
+        self.replay.lock().ok()?.clone()
+    }
+
     pub fn now(&self) -> Option<(ReplayStatus, LearnerStatus)> {
         let r = self.replay.lock().ok()?.clone()?;
         let l = self.learner.lock().ok()?.clone()?;
@@ -395,6 +426,11 @@ impl Pacer {
 
     pub fn elapsed(&self) -> Duration {
         self.start.elapsed()
+    }
+
+    /// Batches published so far.
+    pub fn sent(&self) -> u64 {
+        self.sent
     }
 
     /// Publishes the next batch if it is due, else sleeps a little (at most 5 ms).
@@ -554,14 +590,19 @@ fn stop_learner(stack: &mut Stack, seconds: f64, rate: f64) -> Result<StoppedLea
     let outcome = (|| {
         let before = inserts(session)?;
         let mut pacer = Pacer::new(cfg, rate, actors.len());
+        let mut oldest = 0u64;
         while pacer.elapsed() < Duration::from_secs_f64(seconds) {
             pacer.tick(actors, watch)?;
+            if let Some(r) = watch.replay() {
+                oldest = oldest.max(net::unix_ms().saturating_sub(r.t_ms));
+            }
         }
         let after = inserts(session)?;
         Ok(StoppedLearner {
             seconds,
             inserted_transitions: after - before,
             paused_fraction: pacer.paused.as_secs_f64() / seconds,
+            max_replay_status_age_s: oldest as f64 / 1e3,
         })
     })();
     signal("-CONT")?;

@@ -59,6 +59,12 @@ pub struct SoakReport {
     /// Messages missing at the replay service (by sequence number), and refused, over the run.
     pub gaps: u64,
     pub rejected: u64,
+    /// Synthetic actors: transitions they published over the whole run, warm-up included,
+    /// and of those the replay service accepted (read once the last had time to arrive).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sent_transitions: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub accepted_transitions: Option<u64>,
     /// What failed the verdict (empty: passed).
     pub failures: Vec<String>,
 }
@@ -73,6 +79,13 @@ const WINDOW_S: usize = 10;
 
 /// Runs the soak.
 pub fn run(base: &Config, args: SoakBenchArgs) -> Result<()> {
+    if args.processes {
+        return crate::bench::soak_processes::run(base, args);
+    }
+    anyhow::ensure!(
+        (1..=1024).contains(&args.actors),
+        "--actors must be 1 to 1024"
+    );
     anyhow::ensure!(
         args.seconds >= 2.0 * WINDOW_S as f64,
         "--seconds must be at least {}",
@@ -84,11 +97,18 @@ pub fn run(base: &Config, args: SoakBenchArgs) -> Result<()> {
     };
     let mut stack = Stack::start(base, "soak", args.samples_per_insert, args.actors)?;
     stack.wait_for_statuses()?;
-    let samples = drive(&mut stack, &args, csv.as_mut())?;
+    let (samples, sent) = drive(&mut stack, &args, csv.as_mut())?;
+    let accepted = settle(&stack, sent)?;
     let samples_per_insert = stack.cfg.replay.samples_per_insert;
     let batch = stack.cfg.actor.publish_batch;
     drop(stack);
-    let report = report(&args, &samples, samples_per_insert, batch)?;
+    let mut report = report(&args, &samples, samples_per_insert, batch)?;
+    (report.sent_transitions, report.accepted_transitions) = (Some(sent), Some(accepted));
+    if accepted != sent {
+        report.failures.push(format!(
+            "{sent} transitions sent, {accepted} accepted by the replay service"
+        ));
+    }
     if args.json {
         crate::outln!("{}", serde_json::to_string(&report)?)?;
     } else {
@@ -100,12 +120,29 @@ pub fn run(base: &Config, args: SoakBenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// Publishes at the offered rate and samples once a second until the end.
+/// How long the replay service has to accept what was sent last.
+const SETTLE: Duration = Duration::from_secs(10);
+
+/// Waits (at most [`SETTLE`]) until the replay service has accepted `sent` transitions;
+/// returns what it accepted.
+fn settle(stack: &Stack, sent: u64) -> Result<u64> {
+    let deadline = Instant::now() + SETTLE;
+    loop {
+        let accepted = stack.watch.replay().context("no replay status")?.env_steps;
+        if accepted >= sent || Instant::now() >= deadline {
+            return Ok(accepted);
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Publishes at the offered rate and samples once a second until the end; returns the
+/// samples and the transitions published.
 fn drive(
     stack: &mut Stack,
     args: &SoakBenchArgs,
     mut csv: Option<&mut Csv>,
-) -> Result<Vec<SoakSample>> {
+) -> Result<(Vec<SoakSample>, u64)> {
     let total = Duration::from_secs_f64(args.warmup + args.seconds);
     let progress = crate::progress::Progress::new(total.as_secs(), "soak seconds");
     let mut pacer = Pacer::new(&stack.cfg, args.rate, args.actors);
@@ -125,10 +162,10 @@ fn drive(
         pacer.tick(&mut stack.actors, &stack.watch)?;
     }
     progress.finish();
-    Ok(samples)
+    Ok((samples, pacer.sent() * stack.cfg.actor.publish_batch as u64))
 }
 
-fn sample(stack: &Stack, start: Instant) -> Result<SoakSample> {
+pub(crate) fn sample(stack: &Stack, start: Instant) -> Result<SoakSample> {
     let rss = |i: usize| {
         stack
             .roles
@@ -188,7 +225,7 @@ fn windows(samples: &[SoakSample], counter: fn(&SoakSample) -> u64) -> (f64, f64
     (median, if median > 0.0 { slowest / median } else { 0.0 })
 }
 
-fn report(
+pub(crate) fn report(
     args: &SoakBenchArgs,
     all: &[SoakSample],
     samples_per_insert: f64,
@@ -259,6 +296,8 @@ fn report(
         max_waiting_queries: all.iter().map(|s| s.waiting_queries).max().unwrap_or(0),
         gaps: last.gaps,
         rejected: last.rejected,
+        sent_transitions: None,
+        accepted_transitions: None,
         failures,
     })
 }
@@ -269,14 +308,7 @@ fn report(
 fn verdict(memory: [(&str, f64, f64); 2], minutes: f64, rates: [(&str, f64); 2]) -> Vec<String> {
     let mut failures = Vec::new();
     for (role, slope, start) in memory {
-        let allowed = (GROWTH_SHARE * start).max(GROWTH_MB);
-        if slope * minutes > allowed {
-            failures.push(format!(
-                "{role} memory grew {:.1} MB over {:.1} min (allowed {allowed:.1})",
-                slope * minutes,
-                minutes
-            ));
-        }
+        failures.extend(memory_failure(role, slope, start, minutes));
     }
     for (what, share) in rates {
         if share < STEADY_SHARE {
@@ -289,9 +321,27 @@ fn verdict(memory: [(&str, f64, f64); 2], minutes: f64, rates: [(&str, f64); 2])
     failures
 }
 
+/// A process whose memory (`slope` MB per minute, `start` MB at the start) grew past its
+/// allowance over `minutes`.
+pub(crate) fn memory_failure(
+    process: &str,
+    slope: f64,
+    start: f64,
+    minutes: f64,
+) -> Option<String> {
+    let allowed = (GROWTH_SHARE * start).max(GROWTH_MB);
+    (slope * minutes > allowed).then(|| {
+        format!(
+            "{process} memory grew {:.1} MB over {:.1} min (allowed {allowed:.1})",
+            slope * minutes,
+            minutes
+        )
+    })
+}
+
 /// Every second's sample, written (and flushed) as it is taken, so a soak cut short keeps
 /// what it measured.
-struct Csv {
+pub(crate) struct Csv {
     path: std::path::PathBuf,
     out: std::io::BufWriter<std::fs::File>,
 }
@@ -299,7 +349,7 @@ struct Csv {
 impl Csv {
     const HEADER: &str = "t_s,replay_rss_mb,learner_rss_mb,accepted,sampled,updates,pending_batches,waiting_queries,gaps,rejected";
 
-    fn create(path: &std::path::Path) -> Result<Csv> {
+    pub(crate) fn create(path: &std::path::Path) -> Result<Csv> {
         let file =
             std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
         let mut csv = Csv {
@@ -311,7 +361,7 @@ impl Csv {
         Ok(csv)
     }
 
-    fn row(&mut self, s: &SoakSample) -> Result<()> {
+    pub(crate) fn row(&mut self, s: &SoakSample) -> Result<()> {
         writeln!(
             self.out,
             "{:.2},{:.2},{:.2},{},{},{},{},{},{},{}",
@@ -377,6 +427,8 @@ mod tests {
             json: true,
             check: true,
             csv: None,
+            processes: false,
+            envs: 1,
         };
         let r = report(&args, &samples, 512.0, 64).unwrap();
         assert_eq!(r.failures.len(), 2, "{:?}", r.failures);
