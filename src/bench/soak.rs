@@ -60,7 +60,8 @@ pub struct SoakReport {
     pub gaps: u64,
     pub rejected: u64,
     /// Synthetic actors: transitions they published over the whole run, warm-up included,
-    /// and of those the replay service accepted (read once the last had time to arrive).
+    /// and of those the replay service accepted, inserted or held back for the rate limiter
+    /// (read once the last had time to arrive).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sent_transitions: Option<u64>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -123,12 +124,14 @@ pub fn run(base: &Config, args: SoakBenchArgs) -> Result<()> {
 /// How long the replay service has to accept what was sent last.
 const SETTLE: Duration = Duration::from_secs(10);
 
-/// Waits (at most [`SETTLE`]) until the replay service has accepted `sent` transitions;
-/// returns what it accepted.
+/// Waits (at most [`SETTLE`]) until the replay service has accepted `sent` transitions
+/// (received and taken, whether inserted or still held back for the rate limiter); returns
+/// what it accepted.
 fn settle(stack: &Stack, sent: u64) -> Result<u64> {
     let deadline = Instant::now() + SETTLE;
     loop {
-        let accepted = stack.watch.replay().context("no replay status")?.env_steps;
+        let r = stack.watch.replay().context("no replay status")?;
+        let accepted: u64 = r.actors.values().map(|a| a.transitions).sum();
         if accepted >= sent || Instant::now() >= deadline {
             return Ok(accepted);
         }

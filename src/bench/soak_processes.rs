@@ -51,7 +51,8 @@ pub struct Delivery {
     pub env_steps: u64,
     /// Transitions it made into messages.
     pub made: u64,
-    /// Transitions the replay service accepted from it.
+    /// Transitions the replay service accepted from it (inserted, or held back for the rate
+    /// limiter).
     pub accepted: u64,
     /// Messages missing at the replay service, by sequence number.
     pub gaps: u64,
@@ -308,18 +309,18 @@ fn losses(delivery: &[Delivery]) -> (u64, u64) {
     })
 }
 
-/// An actor whose transitions were not all accepted exactly once, or that stopped with
-/// messages undelivered or dropped.
+/// An actor whose transitions were not all accepted exactly once, or that dropped messages
+/// from its outbox. (Messages it still held unacknowledged when it left are not a failure
+/// when the replay service has them: batches held back for the rate limiter are acknowledged
+/// only once inserted and logged.)
 fn delivery_failures(delivery: &[Delivery]) -> Vec<String> {
     delivery
         .iter()
-        .filter(|d| {
-            d.made != d.accepted || d.gaps > 0 || d.left_in_outbox > 0 || d.dropped_batches > 0
-        })
+        .filter(|d| d.made != d.accepted || d.gaps > 0 || d.dropped_batches > 0)
         .map(|d| {
             format!(
-                "actor {}: made {} transitions, {} accepted, {} gaps, {} messages left, {} dropped",
-                d.actor, d.made, d.accepted, d.gaps, d.left_in_outbox, d.dropped_batches
+                "actor {}: made {} transitions, {} accepted, {} gaps, {} dropped",
+                d.actor, d.made, d.accepted, d.gaps, d.dropped_batches
             )
         })
         .collect()
@@ -351,10 +352,10 @@ mod tests {
         assert_eq!(d[1].duplicates_dropped, 2);
 
         // One batch of 64 never arrived at actor 1, actor 2's was taken twice, and actor 0
-        // stopped with a message left.
+        // dropped one from its outbox.
         records.insert(1, record(576, 1));
         records.insert(2, record(704, 0));
-        left.get_mut(&0).unwrap().outbox_batches = 1;
+        left.get_mut(&0).unwrap().dropped_batches = 1;
         let d = deliveries(3, &left, &records).unwrap();
         assert_eq!(losses(&d), (64, 64));
         let failures = delivery_failures(&d);
