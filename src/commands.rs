@@ -795,6 +795,19 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
             report.mean_return,
             report.crash_rate * 100.0
         )?;
+        let f = &report.failures;
+        if f.total() > 0 {
+            crate::outln!(
+                "failed {}: crash {}, swinging {}, inside of a bend {}, outside {}, on a straight {}, road ran out {}",
+                f.total(),
+                f.crash,
+                f.oscillation,
+                f.inside,
+                f.outside,
+                f.straight,
+                f.short
+            )?;
+        }
         crate::outln!(
             "{} env steps in {:.1} s: {:.0} env steps/s",
             timing.env_steps,

@@ -13,6 +13,7 @@ use latentdrive_common::config::{Config, SimConfig, TRAINING_SEEDS_START};
 use latentdrive_common::messages::{EpisodeRecord, EpisodeSummary, JSON_VERSION};
 use latentdrive_common::transition::{LATENT_DIM, Latent, Transition};
 use latentdrive_policy::QPolicy;
+use latentdrive_sim::outcome::Reversals;
 use latentdrive_sim::{Scenario, StepInfo};
 use std::collections::VecDeque;
 
@@ -33,6 +34,8 @@ pub struct EpisodeTally {
     pub sum_dsteer: f64,
     pub last_steer: f32,
     pub steps: u32,
+    /// Steering reversals over the last steps (what tells a swinging failure).
+    pub reversals: Reversals,
 }
 
 impl EpisodeTally {
@@ -48,6 +51,7 @@ impl EpisodeTally {
             self.sum_dsteer += (info.steer - self.last_steer).abs() as f64;
         }
         self.last_steer = info.steer;
+        self.reversals.add(self.steps, info.steer);
         self.steps += 1;
     }
 
@@ -401,6 +405,7 @@ mod tests {
             lateral_offset: 0.0,
             speed: 6.0,
             barrier_gap: f32::INFINITY,
+            curvature: 0.0,
             pose: Pose {
                 x: 0.0,
                 y: 0.0,

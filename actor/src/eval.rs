@@ -9,6 +9,7 @@ use latentdrive_perception::LatentEncoder;
 use latentdrive_perception::dataset::{DatasetError, DatasetWriter};
 use latentdrive_perception::encoder::env_frames;
 use latentdrive_policy::QPolicy;
+use latentdrive_sim::outcome::{self, Failure};
 use latentdrive_sim::{Gpu, Scenario, SimError, StepInfo, VecEnv};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -39,6 +40,46 @@ pub struct EvalReport {
     /// check compares episode by episode.
     #[serde(default)]
     pub outcomes: String,
+    /// The episodes that did not succeed, by how they ended.
+    #[serde(default)]
+    pub failures: FailureCounts,
+}
+
+/// Failed episodes by how they ended ([`Failure`]; they sum to the episodes that did not
+/// succeed).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub struct FailureCounts {
+    /// Hit a rail, a barrier or a roadside prop.
+    pub crash: usize,
+    /// Left the road swinging from side to side.
+    pub oscillation: usize,
+    /// Left the road on the inside of a bend.
+    pub inside: usize,
+    /// Left the road on the outside of a bend.
+    pub outside: usize,
+    /// Left the road where it runs straight.
+    pub straight: usize,
+    /// Ended before the step limit without crashing or leaving the road.
+    pub short: usize,
+}
+
+impl FailureCounts {
+    /// Counts one failed episode.
+    pub fn add(&mut self, failure: Failure) {
+        *match failure {
+            Failure::Crash => &mut self.crash,
+            Failure::Oscillation => &mut self.oscillation,
+            Failure::Inside => &mut self.inside,
+            Failure::Outside => &mut self.outside,
+            Failure::Straight => &mut self.straight,
+            Failure::Short => &mut self.short,
+        } += 1;
+    }
+
+    /// Every failed episode.
+    pub fn total(&self) -> usize {
+        self.crash + self.oscillation + self.inside + self.outside + self.straight + self.short
+    }
 }
 
 const STEP_SCHEMA: &str = r#"{"type":"object","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"steer":{"type":"number"},"reward":{"type":"number"},"l":{"type":"number"},"r":{"type":"number"},"x":{"type":"number"},"y":{"type":"number"},"yaw":{"type":"number"},"crashed":{"type":"boolean"}}}"#;
@@ -79,6 +120,7 @@ struct Totals {
     length: f64,
     /// Success of episode `k` (the episodes of a wave finish in any order).
     outcomes: Vec<Option<bool>>,
+    failures: FailureCounts,
 }
 
 impl Totals {
@@ -88,6 +130,10 @@ impl Totals {
             self.outcomes.resize(episode + 1, None);
         }
         self.outcomes[episode] = Some(success);
+        let max_steps = cfg.sim.max_episode_steps;
+        if let Some(f) = outcome::failure(last, tally.reversals.recent(), max_steps) {
+            self.failures.add(f);
+        }
         self.episodes += 1;
         self.crashes += last.crashed as usize;
         self.lane += tally.own_lane_fraction();
@@ -117,6 +163,7 @@ impl Totals {
                     None => '-',
                 })
                 .collect(),
+            failures: self.failures.clone(),
         }
     }
 }

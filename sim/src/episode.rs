@@ -75,6 +75,9 @@ pub struct StepInfo {
     pub speed: f32,
     /// Distance from the footprint to the nearest barrier face, metres (infinite if none).
     pub barrier_gap: f32,
+    /// Signed curvature of the road where the car is, 1/m, positive where it bends left
+    /// ([`Track::curvature_at`](crate::track::Track::curvature_at)).
+    pub curvature: f32,
     pub pose: Pose,
 }
 
@@ -172,6 +175,7 @@ impl Episode {
                 lateral_offset: 0.0,
                 speed: 0.0,
                 barrier_gap: f32::INFINITY,
+                curvature: 0.0,
                 pose,
             },
         };
@@ -242,6 +246,7 @@ impl Episode {
             lateral_offset,
             speed: self.world.speed(),
             barrier_gap: gap.unwrap_or(f32::INFINITY),
+            curvature: self.track.curvature_at(centre.s),
             pose,
         }
     }

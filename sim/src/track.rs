@@ -24,6 +24,8 @@ pub const START_S: f32 = 8.0;
 const VIEW_MARGIN: f64 = 120.0;
 /// Half-width of the index window searched by a hinted projection (in samples).
 const SEARCH_WINDOW: usize = 48;
+/// Metres either side of a point over which [`Track::curvature_at`] measures the heading's turn.
+pub const CURVATURE_SPAN: f32 = 4.0;
 
 /// Which side of the road something stands on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -176,6 +178,23 @@ impl Track {
         let dir = self.points[i + 1] - self.points[i];
         let heading = dir.y.atan2(dir.x);
         (p, heading, Vector2::new(-heading.sin(), heading.cos()))
+    }
+
+    /// Signed curvature of the centre line around arc length `s`, 1/m, positive where the
+    /// road bends left: the heading's change over [`CURVATURE_SPAN`] metres either side of
+    /// `s` (clamped to the track), over their length.
+    pub fn curvature_at(&self, s: f32) -> f32 {
+        let (a, b) = (
+            (s - CURVATURE_SPAN).max(0.0),
+            (s + CURVATURE_SPAN).min(self.length()),
+        );
+        if b - a <= f32::EPSILON {
+            return 0.0;
+        }
+        let (h0, h1) = (self.frame_at(a).1, self.frame_at(b).1);
+        let turn = (h1 - h0 + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU)
+            - std::f32::consts::PI;
+        turn / (b - a)
     }
 
     /// World position of road coordinates `(s, d)`.
@@ -825,6 +844,36 @@ mod tests {
             assert_eq!(a.rails, b.rails, "{kind}");
             let c = Track::generate(kind, 4, 300.0);
             assert_ne!(a.props, c.props, "{kind}");
+        }
+    }
+
+    #[test]
+    fn curvature_is_the_bend_s_one_over_radius_with_its_sign() {
+        for seed in 0..10 {
+            for (kind, sign) in [(TrackKind::RightTurn, -1.0f32), (TrackKind::LeftTurn, 1.0)] {
+                let t = Track::generate(kind, seed, 300.0);
+                // The start is on the straight before the bend (45–75 m long).
+                assert!(t.curvature_at(START_S).abs() < 1e-3, "{kind} {seed}");
+                let k: Vec<f32> = (0..t.length() as usize)
+                    .map(|s| sign * t.curvature_at(s as f32))
+                    .collect();
+                // The bend's radius is 16–24 m: its curvature 1/24–1/16, the right sign.
+                let peak = k.iter().copied().fold(f32::MIN, f32::max);
+                assert!(
+                    (1.0 / 25.0..=1.0 / 15.0).contains(&peak),
+                    "{kind} {seed}: {peak}"
+                );
+                assert!(
+                    k.iter().all(|&c| c > -1e-3),
+                    "{kind} {seed}: bends the wrong way"
+                );
+                // Curvature over the length is the whole turn (a quarter turn, ±5 %).
+                let turn: f32 = k.iter().sum();
+                assert!(
+                    (turn - std::f32::consts::FRAC_PI_2).abs() < 0.1,
+                    "{kind} {seed}: {turn}"
+                );
+            }
         }
     }
 

@@ -43,6 +43,7 @@ fn results_csv_reads_back_as_its_rows() {
         track: "right-turn".into(),
         weather: "clear".into(),
         outcomes: "11110".into(),
+        failures: Default::default(),
     };
     let result = RunResult {
         config: "a, b".into(),
