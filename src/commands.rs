@@ -798,13 +798,15 @@ fn eval(config: Config, args: PolicyEvalArgs) -> Result<()> {
         let f = &report.failures;
         if f.total() > 0 {
             crate::outln!(
-                "failed {}: crash {}, swinging {}, inside of a bend {}, outside {}, on a straight {}, road ran out {}",
+                "failed {}: crashed on the inside of a bend {}, on the outside {}, on a straight {}; swinging {}; off the road on the inside {}, on the outside {}, on a straight {}; road ran out {}",
                 f.total(),
-                f.crash,
+                f.crash_inside,
+                f.crash_outside,
+                f.crash_straight,
                 f.oscillation,
-                f.inside,
-                f.outside,
-                f.straight,
+                f.off_inside,
+                f.off_outside,
+                f.off_straight,
                 f.short
             )?;
         }

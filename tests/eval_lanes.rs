@@ -47,7 +47,7 @@ fn every_failed_episode_is_counted_under_one_kind() {
     assert!(failed >= 1, "{r:?}");
     assert_eq!(r.failures.total(), failed, "{r:?}");
     assert_eq!(
-        r.failures.crash as f64,
+        r.failures.crashes() as f64,
         (r.crash_rate * 4.0).round(),
         "{r:?}"
     );

@@ -49,16 +49,20 @@ pub struct EvalReport {
 /// succeed).
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub struct FailureCounts {
-    /// Hit a rail, a barrier or a roadside prop.
-    pub crash: usize,
+    /// Hit a rail, a barrier or a roadside prop on the inside of a bend.
+    pub crash_inside: usize,
+    /// … on the outside of a bend (ran wide into it).
+    pub crash_outside: usize,
+    /// … where the road runs straight.
+    pub crash_straight: usize,
     /// Left the road swinging from side to side.
     pub oscillation: usize,
     /// Left the road on the inside of a bend.
-    pub inside: usize,
+    pub off_inside: usize,
     /// Left the road on the outside of a bend.
-    pub outside: usize,
+    pub off_outside: usize,
     /// Left the road where it runs straight.
-    pub straight: usize,
+    pub off_straight: usize,
     /// Ended before the step limit without crashing or leaving the road.
     pub short: usize,
 }
@@ -66,19 +70,32 @@ pub struct FailureCounts {
 impl FailureCounts {
     /// Counts one failed episode.
     pub fn add(&mut self, failure: Failure) {
+        use latentdrive_sim::outcome::Place::{Inside, Outside, Straight};
         *match failure {
-            Failure::Crash => &mut self.crash,
+            Failure::Crash(Inside) => &mut self.crash_inside,
+            Failure::Crash(Outside) => &mut self.crash_outside,
+            Failure::Crash(Straight) => &mut self.crash_straight,
             Failure::Oscillation => &mut self.oscillation,
-            Failure::Inside => &mut self.inside,
-            Failure::Outside => &mut self.outside,
-            Failure::Straight => &mut self.straight,
+            Failure::OffRoad(Inside) => &mut self.off_inside,
+            Failure::OffRoad(Outside) => &mut self.off_outside,
+            Failure::OffRoad(Straight) => &mut self.off_straight,
             Failure::Short => &mut self.short,
         } += 1;
     }
 
+    /// Crashes, wherever they were.
+    pub fn crashes(&self) -> usize {
+        self.crash_inside + self.crash_outside + self.crash_straight
+    }
+
     /// Every failed episode.
     pub fn total(&self) -> usize {
-        self.crash + self.oscillation + self.inside + self.outside + self.straight + self.short
+        self.crashes()
+            + self.oscillation
+            + self.off_inside
+            + self.off_outside
+            + self.off_straight
+            + self.short
     }
 }
 

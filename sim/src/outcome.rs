@@ -1,5 +1,6 @@
 //! How a failed episode ended: the failure kinds that tell perception's failures from
-//! control's (issue 42). A pure function of the episode's last step and its recent steering.
+//! control's (issue 42): a crash or leaving the road, each on the inside or the outside of a
+//! bend or on a straight, or swinging. A pure function of the episode's last step and its recent steering.
 
 use crate::episode::{OWN_LANE_D, StepInfo};
 use serde::{Deserialize, Serialize};
@@ -13,22 +14,31 @@ pub const OSCILLATION_REVERSALS: u32 = 6;
 /// Below this |curvature| (1/m: a radius of 200 m) the road counts as straight.
 pub const STRAIGHT_CURVATURE: f32 = 1.0 / 200.0;
 
+/// Where on the road a failure happened: on the inside or the outside of a bend (by which
+/// side of the road the car was on), or where the road runs straight.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Place {
+    /// The inside of a bend (cutting the corner).
+    Inside,
+    /// The outside of a bend (running wide).
+    Outside,
+    /// |curvature| below [`STRAIGHT_CURVATURE`].
+    Straight,
+}
+
 /// How an episode that did not succeed ended. Checked in this order: a crash first, then
-/// swinging, then the side of the bend the car left the road on.
+/// swinging, then leaving the road.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Failure {
-    /// Hit a rail, a barrier or a roadside prop.
-    Crash,
+    /// Hit a rail, a barrier or a roadside prop, on that side of the road.
+    Crash(Place),
     /// Left the road while swinging from side to side: at least [`OSCILLATION_REVERSALS`]
     /// steering reversals in its last [`OSCILLATION_WINDOW`] steps.
     Oscillation,
-    /// Left the road on the inside of a bend (cut the corner).
-    Inside,
-    /// Left the road on the outside of a bend (ran wide).
-    Outside,
-    /// Left the road where it runs straight (|curvature| below [`STRAIGHT_CURVATURE`]).
-    Straight,
+    /// Left the road on that side.
+    OffRoad(Place),
     /// Neither crashed nor left the road, but ended before the step limit (the road ran out).
     Short,
 }
@@ -79,23 +89,29 @@ pub fn failure(last: &StepInfo, reversals: u32, max_steps: u32) -> Option<Failur
     if !last.terminated {
         return (last.step < max_steps).then_some(Failure::Short);
     }
-    if last.crashed {
-        return Some(Failure::Crash);
-    }
-    if reversals >= OSCILLATION_REVERSALS {
-        return Some(Failure::Oscillation);
-    }
-    if last.curvature.abs() < STRAIGHT_CURVATURE {
-        return Some(Failure::Straight);
+    Some(if last.crashed {
+        Failure::Crash(place(last))
+    } else if reversals >= OSCILLATION_REVERSALS {
+        Failure::Oscillation
+    } else {
+        Failure::OffRoad(place(last))
+    })
+}
+
+/// Which side of the bend the car is on at `info`: the side of the road's centre line it is
+/// on, against the way the road bends there.
+pub fn place(info: &StepInfo) -> Place {
+    if info.curvature.abs() < STRAIGHT_CURVATURE {
+        return Place::Straight;
     }
     // The car's offset from the road's centre line, positive left; a bend to the left has
     // its inside on the left.
-    let left = last.lateral_offset + OWN_LANE_D > 0.0;
-    Some(if left == (last.curvature > 0.0) {
-        Failure::Inside
+    let left = info.lateral_offset + OWN_LANE_D > 0.0;
+    if left == (info.curvature > 0.0) {
+        Place::Inside
     } else {
-        Failure::Outside
-    })
+        Place::Outside
+    }
 }
 
 #[cfg(test)]
@@ -128,39 +144,43 @@ mod tests {
 
     #[test]
     fn the_side_of_the_bend_decides_inside_or_outside() {
+        use Failure::{Crash, OffRoad, Oscillation};
+        use Place::{Inside, Outside, Straight};
         // A left bend (radius 20 m): off on the left is the inside, on the right the outside.
-        assert_eq!(failure(&off_road(4.5, 0.05), 0, 500), Some(Failure::Inside));
+        assert_eq!(failure(&off_road(4.5, 0.05), 0, 500), Some(OffRoad(Inside)));
         assert_eq!(
             failure(&off_road(-4.5, 0.05), 0, 500),
-            Some(Failure::Outside)
+            Some(OffRoad(Outside))
         );
         // A right bend: the other way round.
         assert_eq!(
             failure(&off_road(4.5, -0.05), 0, 500),
-            Some(Failure::Outside)
+            Some(OffRoad(Outside))
         );
         assert_eq!(
             failure(&off_road(-4.5, -0.05), 0, 500),
-            Some(Failure::Inside)
+            Some(OffRoad(Inside))
         );
         // Nearly straight.
         assert_eq!(
             failure(&off_road(-4.5, 0.001), 0, 500),
-            Some(Failure::Straight)
+            Some(OffRoad(Straight))
         );
-        // Swinging wins over the side, a crash over both.
+        // Swinging wins over leaving the road, a crash over both; a crash has its side too.
         assert_eq!(
             failure(&off_road(-4.5, 0.05), OSCILLATION_REVERSALS, 500),
-            Some(Failure::Oscillation)
+            Some(Oscillation)
         );
-        let crash = StepInfo {
+        let crash = |d, k| StepInfo {
             crashed: true,
-            ..off_road(-4.5, 0.05)
+            ..off_road(d, k)
         };
         assert_eq!(
-            failure(&crash, OSCILLATION_REVERSALS, 500),
-            Some(Failure::Crash)
+            failure(&crash(-4.5, 0.05), OSCILLATION_REVERSALS, 500),
+            Some(Crash(Outside))
         );
+        assert_eq!(failure(&crash(4.5, 0.05), 0, 500), Some(Crash(Inside)));
+        assert_eq!(failure(&crash(4.5, 0.0), 0, 500), Some(Crash(Straight)));
     }
 
     #[test]
