@@ -286,10 +286,11 @@ pub enum BenchCommand {
     /// replay service and one learner over a router: what they accept, drop and cost, and
     /// which role saturates first.
     Scale(ScaleBenchArgs),
-    /// A long run of N light actor sessions against one replay service and one learner: each
-    /// role's memory sampled every second and its growth fitted after the warm-up, ingest and
-    /// sample rates in 10 s windows, the largest queues. `--check` fails on growth past 5 %
-    /// (or 8 MB) or a window under half the median rate.
+    /// A long run of N light actor sessions (or, with `--processes`, N actor processes)
+    /// against one replay service and one learner: each process's memory sampled every second
+    /// and its growth fitted after the warm-up, ingest and sample rates in 10 s windows, the
+    /// largest queues, and what was sent against what was accepted. `--check` fails on growth
+    /// past 5 % (or 8 MB), a window under half the median rate, or a transition lost.
     Soak(SoakBenchArgs),
 }
 
