@@ -532,8 +532,8 @@ struct Pace {
     /// The replay services' liveliness tokens seen (a set: a token can be announced twice,
     /// by the history query and live, and a count would then never fall back to zero).
     alive: Arc<Mutex<BTreeSet<String>>>,
-    /// The global count at the last flow signal, and this actor's own count then.
-    base: Mutex<(u64, u64)>,
+    /// The global count as this actor estimates it.
+    global: Mutex<GlobalSteps>,
     /// Flow messages that did not parse.
     rejected: Arc<AtomicU64>,
     _flow: zenoh::pubsub::Subscriber<()>,
@@ -584,7 +584,7 @@ impl Pace {
         Ok(Pace {
             flow,
             alive,
-            base: Mutex::new((0, 0)),
+            global: Mutex::new(GlobalSteps::default()),
             rejected,
             _flow: flow_sub,
             _alive: alive_sub,
@@ -610,18 +610,65 @@ impl Pace {
     /// since), and whether the replay service asks inserts to wait.
     fn global_steps(&self, local: u64) -> (u64, bool) {
         let current = self.flow.lock().ok().and_then(|f| f.clone());
-        let Ok(mut base) = self.base.lock() else {
+        let Ok(mut global) = self.global.lock() else {
             return (local, false);
         };
         let mut blocked = false;
+        let mut heard = None;
         if let Some((f, at)) = current
             && at.elapsed() < FLOW_STALE
         {
-            if f.env_steps != base.0 {
-                *base = (f.env_steps, local);
-            }
+            heard = Some(f.env_steps);
             blocked = f.insert_blocked && self.replay_alive();
         }
-        (base.0 + (local - base.1), blocked)
+        (global.at(heard, local), blocked)
+    }
+}
+
+/// The global environment-step count an actor acts on: the last flow signal's count plus its
+/// own steps since, never less than it said before. The flow counts the transitions the
+/// replay service has inserted, so a new signal can be behind this actor's own steps still on
+/// their way (gathering, in flight, held back for the rate limiter); without the floor, ε and
+/// the episodes' step counts would go back by that much.
+#[derive(Debug, Default)]
+struct GlobalSteps {
+    flow: u64,
+    local_at_flow: u64,
+    said: u64,
+}
+
+impl GlobalSteps {
+    fn at(&mut self, heard: Option<u64>, local: u64) -> u64 {
+        if let Some(f) = heard
+            && f != self.flow
+        {
+            (self.flow, self.local_at_flow) = (f, local);
+        }
+        self.said = self.said.max(self.flow + (local - self.local_at_flow));
+        self.said
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::GlobalSteps;
+
+    #[test]
+    fn the_global_count_follows_the_flow_and_never_goes_back() {
+        let mut g = GlobalSteps::default();
+        // No signal yet: the actor's own steps.
+        assert_eq!(g.at(None, 64), 64);
+        // The replay service has inserted 1 000 (other actors' too): 1 000 plus steps since.
+        assert_eq!(g.at(Some(1000), 128), 1000);
+        assert_eq!(g.at(Some(1000), 192), 1064);
+        // A signal that counts less than the estimate would (this actor's last steps are
+        // still on their way): the count holds instead of going back, then follows the new
+        // signal once it is past.
+        assert_eq!(g.at(Some(1040), 256), 1064);
+        assert_eq!(g.at(Some(1040), 280), 1064);
+        assert_eq!(g.at(Some(1040), 320), 1104);
+        // A signal ahead of the estimate (others' steps): taken at once.
+        assert_eq!(g.at(Some(5000), 464), 5000);
+        assert_eq!(g.at(None, 528), 5064);
     }
 }
