@@ -5,8 +5,10 @@
 //! 512 they would wait most of the time); with more actors than the lower bound allows they
 //! wait, and a learner stopped under that load lets at most two tolerances of transitions in.
 
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+mod support;
+
+use std::process::Command;
+use std::time::Duration;
 
 /// The window of the limiter in these runs (inserts), small against what a run inserts so that
 /// the bounds are visible in a 10-second measurement.
@@ -24,33 +26,14 @@ fn scale(dir: &std::path::Path, bounds: [f64; 2], args: &[&str]) -> serde_json::
     )
     .unwrap();
     let (out, err) = (config.with_extension("json"), config.with_extension("log"));
-    let mut child = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
+    let mut scale = Command::new(env!("CARGO_BIN_EXE_latentdrive"));
+    scale
         .arg("--config")
         .arg(&config)
         .args(["bench", "scale", "--json"])
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(std::fs::File::create(&out).unwrap())
-        .stderr(std::fs::File::create(&err).unwrap())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!(
-                "bench scale {args:?} did not end within 120 s:\n{}",
-                std::fs::read_to_string(&err).unwrap_or_default()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    };
-    let text = std::fs::read_to_string(&out).unwrap();
-    let stderr = std::fs::read_to_string(&err).unwrap_or_default();
+        .args(args);
+    let ran = support::run_within(scale, &out, &err, Duration::from_secs(120));
+    let (status, text, stderr) = (ran.status, ran.stdout, ran.stderr);
     assert!(status.success(), "{status}: {text}\n{stderr}");
     let r: serde_json::Value =
         serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("{e}: {text}\n{stderr}"));

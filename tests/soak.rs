@@ -4,8 +4,10 @@
 //! verdict's allowance, ingest and sampling never stall for 10 s, few sample queries wait, and
 //! nothing is lost or refused.
 
+mod support;
+
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// The learner's updates/s alone on this machine, now (`bench learner`, one thread, 4 s): what
 /// the soak's learner rate is held against.
@@ -41,32 +43,12 @@ fn sixty_four_actors_hold_memory_and_rates_steady() {
         dir.join("stderr.log"),
         dir.join("soak.csv"),
     );
-    let mut child = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
-        .args(["bench", "soak", "--actors", "64", "--warmup", "20"])
+    let mut soak = Command::new(env!("CARGO_BIN_EXE_latentdrive"));
+    soak.args(["bench", "soak", "--actors", "64", "--warmup", "20"])
         .args(["--seconds", "40", "--json", "--check", "--csv"])
-        .arg(&csv)
-        .stdin(Stdio::null())
-        .stdout(std::fs::File::create(&out).unwrap())
-        .stderr(std::fs::File::create(&err).unwrap())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(240);
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!(
-                "the soak did not end within 240 s:\n{}",
-                std::fs::read_to_string(&err).unwrap_or_default()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    };
-    let stderr = std::fs::read_to_string(&err).unwrap_or_default();
-    let text = std::fs::read_to_string(&out).unwrap();
+        .arg(&csv);
+    let ran = support::run_within(soak, &out, &err, Duration::from_secs(240));
+    let (status, text, stderr) = (ran.status, ran.stdout, ran.stderr);
     assert!(status.success(), "{status}: {text}\n{stderr}");
     let r: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
     let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} missing: {r}"));

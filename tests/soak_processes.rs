@@ -4,8 +4,10 @@
 //! 10-minute run is the same command, recorded in BENCHMARKS.md). At the end the actors are
 //! stopped and every transition each one made must have been accepted exactly once.
 
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+mod support;
+
+use std::process::Command;
+use std::time::Duration;
 
 #[test]
 fn four_actor_processes_deliver_every_transition_exactly_once() {
@@ -13,39 +15,19 @@ fn four_actor_processes_deliver_every_transition_exactly_once() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let (out, err) = (dir.join("report.json"), dir.join("stderr.log"));
-    let mut child = Command::new(env!("CARGO_BIN_EXE_latentdrive"))
-        .args([
-            "bench",
-            "soak",
-            "--processes",
-            "--actors",
-            "4",
-            "--envs",
-            "1",
-        ])
-        .args(["--warmup", "15", "--seconds", "20", "--json", "--check"])
-        .stdin(Stdio::null())
-        .stdout(std::fs::File::create(&out).unwrap())
-        .stderr(std::fs::File::create(&err).unwrap())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(240);
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!(
-                "the soak did not end within 240 s:\n{}",
-                std::fs::read_to_string(&err).unwrap_or_default()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    };
-    let stderr = std::fs::read_to_string(&err).unwrap_or_default();
-    let text = std::fs::read_to_string(&out).unwrap();
+    let mut soak = Command::new(env!("CARGO_BIN_EXE_latentdrive"));
+    soak.args([
+        "bench",
+        "soak",
+        "--processes",
+        "--actors",
+        "4",
+        "--envs",
+        "1",
+    ])
+    .args(["--warmup", "15", "--seconds", "20", "--json", "--check"]);
+    let ran = support::run_within(soak, &out, &err, Duration::from_secs(240));
+    let (status, text, stderr) = (ran.status, ran.stdout, ran.stderr);
     assert!(status.success(), "{status}: {text}\n{stderr}");
     let r: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
     assert_eq!(r["failures"], serde_json::json!([]), "{r}");

@@ -405,7 +405,6 @@ mod tests {
             lateral_offset: 0.0,
             speed: 6.0,
             barrier_gap: f32::INFINITY,
-            curvature: 0.0,
             pose: Pose {
                 x: 0.0,
                 y: 0.0,

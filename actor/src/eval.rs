@@ -10,7 +10,7 @@ use latentdrive_perception::dataset::{DatasetError, DatasetWriter};
 use latentdrive_perception::encoder::env_frames;
 use latentdrive_policy::QPolicy;
 use latentdrive_sim::outcome::{self, Failure};
-use latentdrive_sim::{Gpu, Scenario, SimError, StepInfo, VecEnv};
+use latentdrive_sim::{Episode, Gpu, Scenario, SimError, StepInfo, VecEnv};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::sync::Arc;
@@ -141,14 +141,16 @@ struct Totals {
 }
 
 impl Totals {
-    fn add(&mut self, episode: usize, tally: &EpisodeTally, last: &StepInfo, cfg: &Config) {
+    fn add(&mut self, episode: usize, tally: &EpisodeTally, ended: &Episode, cfg: &Config) {
+        let last = ended.info();
         let success = is_success(last, &cfg.sim);
         if self.outcomes.len() <= episode {
             self.outcomes.resize(episode + 1, None);
         }
         self.outcomes[episode] = Some(success);
         let max_steps = cfg.sim.max_episode_steps;
-        if let Some(f) = outcome::failure(last, tally.reversals.recent(), max_steps) {
+        let (curvature, reversals) = (ended.curvature(), tally.reversals.recent());
+        if let Some(f) = outcome::failure(last, curvature, reversals, max_steps) {
             self.failures.add(f);
         }
         self.episodes += 1;
@@ -222,8 +224,8 @@ pub fn evaluate(
         Lane::fill(&mut lanes, e, &scenarios, start)?;
         let mut book = Book {
             recorder: recorder.as_mut(),
-            finished: |episode: usize, tally: &EpisodeTally, last: &StepInfo| {
-                totals.add(episode, tally, last, e.cfg);
+            finished: |episode: usize, tally: &EpisodeTally, ended: &Episode| {
+                totals.add(episode, tally, ended, e.cfg);
                 done.set(done.get() + limit.saturating_sub(tally.steps as u64));
             },
             stepped: |steps| {
@@ -240,8 +242,8 @@ pub fn evaluate(
     Ok(totals.report(episodes, e.track, e.weather))
 }
 
-/// Where a wave's steps are told: the recorder, each finished episode's tally and last step,
-/// and how many episodes took each step.
+/// Where a wave's steps are told: the recorder, each finished episode's tally and the
+/// episode itself (its last step, its road), and how many episodes took each step.
 struct Book<'r, F, S> {
     recorder: Option<&'r mut DatasetWriter>,
     finished: F,
@@ -377,7 +379,7 @@ impl Lane {
     /// Tallies (and records) the step just taken, in environment order.
     fn book<F, S>(&mut self, book: &mut Book<'_, F, S>) -> Result<(), EvalError>
     where
-        F: FnMut(usize, &EpisodeTally, &StepInfo),
+        F: FnMut(usize, &EpisodeTally, &Episode),
         S: FnMut(u64),
     {
         if !std::mem::take(&mut self.stepped) {
@@ -396,7 +398,8 @@ impl Lane {
             }
             if info.done() {
                 self.active[i] = false;
-                (book.finished)(self.first_episode + i, &self.tallies[i], &info);
+                let ended = self.env.episode(i);
+                (book.finished)(self.first_episode + i, &self.tallies[i], ended);
             }
         }
         Ok(())
@@ -412,7 +415,7 @@ fn drive_wave<F, S>(
     book: &mut Book<'_, F, S>,
 ) -> Result<(), EvalError>
 where
-    F: FnMut(usize, &EpisodeTally, &StepInfo),
+    F: FnMut(usize, &EpisodeTally, &Episode),
     S: FnMut(u64),
 {
     lanes[0].think(e);

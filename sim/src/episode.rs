@@ -75,9 +75,6 @@ pub struct StepInfo {
     pub speed: f32,
     /// Distance from the footprint to the nearest barrier face, metres (infinite if none).
     pub barrier_gap: f32,
-    /// Signed curvature of the road where the car is, 1/m, positive where it bends left
-    /// ([`Track::curvature_at`](crate::track::Track::curvature_at)).
-    pub curvature: f32,
     pub pose: Pose,
 }
 
@@ -175,7 +172,6 @@ impl Episode {
                 lateral_offset: 0.0,
                 speed: 0.0,
                 barrier_gap: f32::INFINITY,
-                curvature: 0.0,
                 pose,
             },
         };
@@ -187,6 +183,13 @@ impl Episode {
     /// The last step's report (or the reset's).
     pub fn info(&self) -> &StepInfo {
         &self.last
+    }
+
+    /// Signed curvature of the road where the car was at its last step, 1/m, positive where
+    /// it bends left ([`Track::curvature_at`]); computed on demand (the outcome of a failed
+    /// episode asks once), not on every step.
+    pub fn curvature(&self) -> f32 {
+        self.track.curvature_at(self.last.distance + START_S)
     }
 
     pub fn done(&self) -> bool {
@@ -246,7 +249,6 @@ impl Episode {
             lateral_offset,
             speed: self.world.speed(),
             barrier_gap: gap.unwrap_or(f32::INFINITY),
-            curvature: self.track.curvature_at(centre.s),
             pose,
         }
     }

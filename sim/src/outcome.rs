@@ -83,31 +83,32 @@ impl Reversals {
 }
 
 /// How the episode whose last step is `last` failed; `None` when it succeeded (ran to
-/// `max_steps` without crashing or leaving the road). `reversals`: its steering reversals in
-/// its last [`OSCILLATION_WINDOW`] steps.
-pub fn failure(last: &StepInfo, reversals: u32, max_steps: u32) -> Option<Failure> {
+/// `max_steps` without crashing or leaving the road). `curvature`: the road's where it ended
+/// ([`Episode::curvature`](crate::Episode::curvature)); `reversals`: its steering reversals
+/// in its last [`OSCILLATION_WINDOW`] steps.
+pub fn failure(last: &StepInfo, curvature: f32, reversals: u32, max_steps: u32) -> Option<Failure> {
     if !last.terminated {
         return (last.step < max_steps).then_some(Failure::Short);
     }
     Some(if last.crashed {
-        Failure::Crash(place(last))
+        Failure::Crash(place(last, curvature))
     } else if reversals >= OSCILLATION_REVERSALS {
         Failure::Oscillation
     } else {
-        Failure::OffRoad(place(last))
+        Failure::OffRoad(place(last, curvature))
     })
 }
 
-/// Which side of the bend the car is on at `info`: the side of the road's centre line it is
-/// on, against the way the road bends there.
-pub fn place(info: &StepInfo) -> Place {
-    if info.curvature.abs() < STRAIGHT_CURVATURE {
+/// Which side of the bend the car is on at `info`, where the road's curvature is
+/// `curvature`: the side of the road's centre line it is on, against the way the road bends.
+pub fn place(info: &StepInfo, curvature: f32) -> Place {
+    if curvature.abs() < STRAIGHT_CURVATURE {
         return Place::Straight;
     }
     // The car's offset from the road's centre line, positive left; a bend to the left has
     // its inside on the left.
     let left = info.lateral_offset + OWN_LANE_D > 0.0;
-    if left == (info.curvature > 0.0) {
+    if left == (curvature > 0.0) {
         Place::Inside
     } else {
         Place::Outside
@@ -119,7 +120,8 @@ mod tests {
     use super::*;
     use crate::physics::Pose;
 
-    fn off_road(road_d: f32, curvature: f32) -> StepInfo {
+    /// The last step of an episode that left the road `road_d` from the centre line.
+    fn off_road(road_d: f32) -> StepInfo {
         StepInfo {
             step: 120,
             steer: 0.0,
@@ -133,7 +135,6 @@ mod tests {
             lateral_offset: road_d - OWN_LANE_D,
             speed: 6.0,
             barrier_gap: f32::INFINITY,
-            curvature,
             pose: Pose {
                 x: 0.0,
                 y: 0.0,
@@ -147,40 +148,40 @@ mod tests {
         use Failure::{Crash, OffRoad, Oscillation};
         use Place::{Inside, Outside, Straight};
         // A left bend (radius 20 m): off on the left is the inside, on the right the outside.
-        assert_eq!(failure(&off_road(4.5, 0.05), 0, 500), Some(OffRoad(Inside)));
+        assert_eq!(failure(&off_road(4.5), 0.05, 0, 500), Some(OffRoad(Inside)));
         assert_eq!(
-            failure(&off_road(-4.5, 0.05), 0, 500),
+            failure(&off_road(-4.5), 0.05, 0, 500),
             Some(OffRoad(Outside))
         );
         // A right bend: the other way round.
         assert_eq!(
-            failure(&off_road(4.5, -0.05), 0, 500),
+            failure(&off_road(4.5), -0.05, 0, 500),
             Some(OffRoad(Outside))
         );
         assert_eq!(
-            failure(&off_road(-4.5, -0.05), 0, 500),
+            failure(&off_road(-4.5), -0.05, 0, 500),
             Some(OffRoad(Inside))
         );
         // Nearly straight.
         assert_eq!(
-            failure(&off_road(-4.5, 0.001), 0, 500),
+            failure(&off_road(-4.5), 0.001, 0, 500),
             Some(OffRoad(Straight))
         );
         // Swinging wins over leaving the road, a crash over both; a crash has its side too.
         assert_eq!(
-            failure(&off_road(-4.5, 0.05), OSCILLATION_REVERSALS, 500),
+            failure(&off_road(-4.5), 0.05, OSCILLATION_REVERSALS, 500),
             Some(Oscillation)
         );
-        let crash = |d, k| StepInfo {
+        let crash = |d| StepInfo {
             crashed: true,
-            ..off_road(d, k)
+            ..off_road(d)
         };
         assert_eq!(
-            failure(&crash(-4.5, 0.05), OSCILLATION_REVERSALS, 500),
+            failure(&crash(-4.5), 0.05, OSCILLATION_REVERSALS, 500),
             Some(Crash(Outside))
         );
-        assert_eq!(failure(&crash(4.5, 0.05), 0, 500), Some(Crash(Inside)));
-        assert_eq!(failure(&crash(4.5, 0.0), 0, 500), Some(Crash(Straight)));
+        assert_eq!(failure(&crash(4.5), 0.05, 0, 500), Some(Crash(Inside)));
+        assert_eq!(failure(&crash(4.5), 0.0, 0, 500), Some(Crash(Straight)));
     }
 
     #[test]
@@ -189,11 +190,11 @@ mod tests {
             terminated: false,
             truncated: true,
             step: 500,
-            ..off_road(-1.75, 0.0)
+            ..off_road(-1.75)
         };
-        assert_eq!(failure(&done, 0, 500), None);
+        assert_eq!(failure(&done, 0.0, 0, 500), None);
         let short = StepInfo { step: 430, ..done };
-        assert_eq!(failure(&short, 0, 500), Some(Failure::Short));
+        assert_eq!(failure(&short, 0.0, 0, 500), Some(Failure::Short));
     }
 
     #[test]

@@ -59,7 +59,8 @@ pub struct Delivery {
     /// Resent messages the replay service already held (dropped there, not taken twice).
     pub duplicates_dropped: u64,
     pub resends: u64,
-    /// Messages still in its outbox, unacknowledged, or dropped from it when it stopped.
+    /// When it stopped: messages still in its outbox, those of them sent but not yet
+    /// acknowledged, and messages its outbox dropped over the run.
     pub left_in_outbox: usize,
     pub unacked: usize,
     pub dropped_batches: u64,
